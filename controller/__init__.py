@@ -1,0 +1,1 @@
+"""The bench controller: strategies, offline simulation commands, and (later) the daemon."""

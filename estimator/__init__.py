@@ -1,0 +1,1 @@
+"""Pure physics of the magnetic hammer: parameters, closed forms, estimators (no I/O)."""

@@ -1,0 +1,27 @@
+"""Typed wrappers around numba so that mypy --strict sees through the decorators."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, TypeVar, cast
+
+import numba
+from numba.experimental import jitclass as _jitclass
+
+F = TypeVar("F", bound=Callable[..., Any])
+T = TypeVar("T")
+
+
+def njit(func: F) -> F:
+    """Compile a hot function (cached on disk, releases the GIL)."""
+    return cast(F, numba.njit(cache=True, nogil=True)(func))
+
+
+def jitclass(spec: list[tuple[str, Any]]) -> Callable[[type[T]], type[T]]:
+    """Compile a small stateful class (the switching policies)."""
+    return cast(Callable[[type[T]], type[T]], _jitclass(spec))
+
+
+float64 = numba.float64
+int64 = numba.int64
+boolean = numba.boolean

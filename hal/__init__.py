@@ -1,0 +1,1 @@
+"""Hardware abstraction layer (the contract and its backends arrive with the daemon issues)."""
