@@ -34,6 +34,7 @@ STATUS_TIME = 1
 STATUS_STALLED = 2
 STATUS_SEGMENTS = 3
 STATUS_RESONANT_DRIVE = 4
+STATUS_ZENO = 5  # events without progress in time: a numerical dead end, reported
 
 # Kinds of segment dynamics in the rolling model.
 _SLIDE = 0
@@ -119,16 +120,28 @@ def _brent(c: np.ndarray, w: float, om: float, a: float, b: float, fa: float, fb
 
 
 @njit
+def _mag(c: np.ndarray) -> float:
+    r = 0.0
+    for i in range(_NB):
+        r += abs(c[i])
+    return r
+
+
+@njit
 def _side(c: np.ndarray, dc: np.ndarray, ddc: np.ndarray, w: float, om: float, atol: float) -> float:
-    """Which side of zero g is on, or about to be on when g(0) ≈ 0 (0: g ≡ 0 to 2nd order)."""
+    """Which side of zero g is on, or about to be on when g(0) ≈ 0 (0: g ≡ 0 to 2nd order).
+
+    A derivative counts only above rounding of its own terms: a touch like v ∝ −τ² must
+    not be read from the noise in v'(0).
+    """
     g0 = _qeval(c, 0.0, w, om)
     if abs(g0) > atol:
         return 1.0 if g0 > 0.0 else -1.0
     d1 = _qeval(dc, 0.0, w, om)
-    if d1 != 0.0:
+    if abs(d1) > 1e-12 * _mag(dc):
         return 1.0 if d1 > 0.0 else -1.0
     d2 = _qeval(ddc, 0.0, w, om)
-    if d2 != 0.0:
+    if abs(d2) > 1e-12 * _mag(ddc):
         return 1.0 if d2 > 0.0 else -1.0
     return 0.0
 
@@ -297,6 +310,7 @@ def run_exact(
     n_ev = 0
     status = STATUS_SEGMENTS
     seg = 0
+    idle = 0
     # zero tests on g(0): wider than the rounding left by a bracketed event
     xatol = 1e-13
     vatol = 1e-13
@@ -495,6 +509,10 @@ def run_exact(
             t_lo = (tn - t_hi) - y
             t_hi = tn
         t = t_hi + t_lo
+        idle = idle + 1 if tau_evt <= 1e-13 and kind != -1 else 0
+        if idle > 64:
+            status = STATUS_ZENO
+            break
         # -- handle the event --
         if kind == -1:
             if tau_evt == tau_s:

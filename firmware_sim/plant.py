@@ -46,6 +46,7 @@ class EndReason(IntEnum):
     STALLED = _k.STATUS_STALLED
     SEGMENTS = _k.STATUS_SEGMENTS
     RESONANT_DRIVE = _k.STATUS_RESONANT_DRIVE
+    ZENO = _k.STATUS_ZENO
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,286 @@
+"""`hammer`: the command line. JSON on stdout with --json; logs and progress on stderr."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+from controller.config import ROBOT_FLAGS, ConfigError, RobotConfig, robot_config
+from controller.simulation import default_t_s, linspace, run_strategy, sweep
+from controller.strategies import STRATEGIES
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """Bad flags or values: one line on stderr, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{self.prog}: error: {message}")
+
+
+def _number(kind: Callable[[str], Any], check: Callable[[Any], bool], what: str) -> Callable[[str], Any]:
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a valid {kind.__name__}") from None
+        if not check(value):
+            raise argparse.ArgumentTypeError(f"{text!r}: must be {what}")
+        return value
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def _finite(x: float) -> bool:
+    return math.isfinite(x)
+
+
+POSITIVE = _number(float, lambda x: _finite(x) and x > 0, "> 0")
+NONNEG = _number(float, lambda x: _finite(x) and x >= 0, ">= 0")
+FINITE = _number(float, _finite, "a finite number")
+COUNT = _number(int, lambda n: n >= 1, ">= 1")
+
+
+def _add_robot_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("physical parameters (defaults: thesis §4.1)")
+    g.add_argument("--params", type=Path, metavar="FILE", help="TOML file with a [robot] section")
+    g.add_argument("--k", type=FINITE, metavar="N_PER_M", help="spring constant (50)")
+    g.add_argument("--e", type=FINITE, metavar="E", help="coefficient of restitution (0.9)")
+    g.add_argument("--force", type=FINITE, metavar="N", help="magnetic force F_mag (1.5e-3)")
+    g.add_argument("--length", type=FINITE, metavar="M", help="free length L (0.03)")
+    g.add_argument("--mass", type=FINITE, metavar="KG", help="sphere mass (5.58e-4)")
+    g.add_argument("--sphere-radius", type=FINITE, metavar="M", help="sphere radius (0.0025)")
+    g.add_argument("--friction", type=FINITE, metavar="N", help="Coulomb friction (0)")
+    g.add_argument("--mu-k", type=FINITE, metavar="MU", help="rolling-model μ_k (0.2)")
+    g.add_argument(
+        "--friction-model",
+        choices=("coulomb", "rolling"),
+        help="Coulomb friction of --friction, or thesis §5.5.1 rolling/sliding (coulomb)",
+    )
+
+
+def _robot(args: argparse.Namespace) -> RobotConfig:
+    return robot_config(args.params, {key: getattr(args, key) for key in ROBOT_FLAGS})
+
+
+def _emit_json(obj: Any) -> None:
+    json.dump(obj, sys.stdout, allow_nan=False)
+    sys.stdout.write("\n")
+
+
+def _floats(a: np.ndarray) -> list[float]:
+    return [float(x) for x in a]
+
+
+def _warn(msg: str) -> None:
+    print(f"hammer: warning: {msg}", file=sys.stderr)
+
+
+# --- hammer sim ---------------------------------------------------------------------------
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    robot = _robot(args)
+    params = robot.params()
+    t_s = args.ts if args.ts is not None else default_t_s(params)
+    traj = run_strategy(
+        params,
+        args.strategy,
+        args.impacts,
+        t_s=t_s,
+        freq=args.freq,
+        friction_model=robot.friction_model,
+    )
+    n = traj.impact_speeds.size
+    if n < args.impacts:
+        _warn(f"only {n} of {args.impacts} impacts: the run ended ({traj.end_reason.name.lower()})")
+    if args.json:
+        _emit_json(
+            {
+                "impact_times": _floats(traj.impact_times),
+                "impact_velocities": _floats(traj.impact_speeds),
+                "strategy": args.strategy,
+                "t_s": t_s if args.strategy == "partial" else None,
+                "freq": args.freq if args.strategy.startswith("open") else None,
+                "end_reason": traj.end_reason.name.lower(),
+            }
+        )
+        return EXIT_OK
+    speeds = traj.impact_speeds
+    rows = [
+        ("strategy", args.strategy),
+        ("impacts", f"{n}"),
+        ("simulated time", f"{traj.final_time:.6g} s"),
+    ]
+    if args.strategy == "partial":
+        rows.append(("t_s", f"{t_s:.6g} s"))
+    if args.strategy.startswith("open"):
+        rows.append(("frequency", f"{args.freq:.6g} Hz"))
+    if n:
+        rows += [
+            ("first impact speed", f"{speeds[0]:.6f} m/s"),
+            ("last impact speed", f"{speeds[-1]:.6f} m/s"),
+            ("mean impact speed", f"{float(np.mean(speeds)):.6f} m/s"),
+            ("max impact speed", f"{float(np.max(speeds)):.6f} m/s"),
+        ]
+    rows.append(("ended by", traj.end_reason.name.lower()))
+    width = max(len(r[0]) for r in rows)
+    for key, value in rows:
+        print(f"{key:<{width}}  {value}")
+    return EXIT_OK
+
+
+# --- hammer sweep -------------------------------------------------------------------------
+
+
+def _progress_bar(label: str) -> Callable[[int, int], None] | None:
+    if not sys.stderr.isatty():
+        return None
+
+    def show(done: int, total: int) -> None:
+        filled = round(30 * done / total)
+        end = "\n" if done == total else ""
+        sys.stderr.write(f"\r{label} [{'#' * filled}{'.' * (30 - filled)}] {done}/{total}{end}")
+        sys.stderr.flush()
+
+    return show
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    robot = _robot(args)
+    if args.freq_max < args.freq_min:
+        raise UsageError(
+            f"hammer sweep: error: --freq-max {args.freq_max} must be >= --freq-min {args.freq_min}"
+        )
+    if args.avg_to < args.avg_from:
+        raise UsageError(
+            f"hammer sweep: error: --avg-to {args.avg_to} must be >= --avg-from {args.avg_from}"
+        )
+    freqs = linspace(args.freq_min, args.freq_max, args.points)
+    result = sweep(
+        robot.params(),
+        args.strategy,
+        freqs,
+        args.avg_from,
+        args.avg_to,
+        friction_model=robot.friction_model,
+        progress=_progress_bar(f"sweep {args.strategy}"),
+    )
+    short = [f for f, ok in zip(result.freq, result.complete, strict=True) if not ok]
+    if short:
+        _warn(f"{len(short)} frequencies ended before impact {args.avg_to}: {short}")
+    if args.json:
+        _emit_json(
+            {
+                "freq": result.freq,
+                "v_avg": result.v_avg,
+                "v_avg_ideal": result.v_avg_ideal,
+                "complete": result.complete,
+                "strategy": args.strategy,
+                "avg_from": args.avg_from,
+                "avg_to": args.avg_to,
+            }
+        )
+        return EXIT_OK
+    print(f"{'freq (Hz)':>10}  {'v_avg (m/s)':>12}")
+    for f, v in zip(result.freq, result.v_avg, strict=True):
+        print(f"{f:>10.4g}  {'-' if v is None else f'{v:.6f}':>12}")
+    ideal = result.v_avg_ideal
+    print(f"ideal closed loop over the same impacts: {'-' if ideal is None else f'{ideal:.6f}'} m/s")
+    return EXIT_OK
+
+
+# --- hammer figures / demo ----------------------------------------------------------------
+
+
+def cmd_figures(args: argparse.Namespace) -> int:
+    from controller import figures  # matplotlib only when a picture is wanted
+
+    robot = _robot(args)
+    for path in figures.write_all(robot, args.out, progress=lambda msg: print(msg, file=sys.stderr)):
+        print(path)
+    return EXIT_OK
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from controller import figures
+
+    robot = _robot(args)
+    table, png = figures.demo(robot, args.out, args.impacts)
+    print(table)
+    print(f"picture: {png}")
+    return EXIT_OK
+
+
+# --- entry point --------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="hammer", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("sim", help="simulate one strategy on the exact plant")
+    p.add_argument("--strategy", choices=STRATEGIES, default="ideal")
+    p.add_argument("--ts", type=POSITIVE, metavar="S", help="partial: t_s (default: ideal at resonance)")
+    p.add_argument("--freq", type=POSITIVE, default=7.5, metavar="HZ", help="open loop: f (7.5)")
+    p.add_argument("--impacts", type=COUNT, default=1000, metavar="N")
+    p.add_argument("--json", action="store_true", help="JSON on stdout")
+    _add_robot_flags(p)
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("sweep", help="average impact speed against driving frequency")
+    p.add_argument("--strategy", choices=("partial", "open-square", "open-sine"), required=True)
+    p.add_argument("--freq-min", type=POSITIVE, required=True, metavar="HZ")
+    p.add_argument("--freq-max", type=POSITIVE, required=True, metavar="HZ")
+    p.add_argument("--points", type=COUNT, required=True, metavar="N")
+    p.add_argument("--avg-from", type=COUNT, required=True, metavar="A", help="first impact (1-based)")
+    p.add_argument("--avg-to", type=COUNT, required=True, metavar="B", help="last impact (included)")
+    p.add_argument("--json", action="store_true", help="JSON on stdout")
+    _add_robot_flags(p)
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("figures", help="write PNGs (and their data as JSON) of thesis figures")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    _add_robot_flags(p)
+    p.set_defaults(func=cmd_figures)
+
+    p = sub.add_parser("demo", help="compare the strategies on the thesis parameters")
+    p.add_argument("--out", type=Path, default=Path("demo-out"), metavar="DIR")
+    p.add_argument("--impacts", type=COUNT, default=1000, metavar="N")
+    _add_robot_flags(p)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        code: int = args.func(args)
+        return code
+    except UsageError as exc:
+        print(str(exc), file=sys.stderr)
+        return EXIT_USAGE
+    except (ConfigError, ValueError) as exc:
+        print(f"hammer: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("hammer: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

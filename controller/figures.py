@@ -1,0 +1,181 @@
+"""PNG figures reproducing the thesis plots, each with its data beside it as JSON."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # no display anywhere
+import matplotlib.pyplot as plt
+import numpy as np
+
+from controller.config import RobotConfig
+from controller.simulation import average_speed, default_t_s, linspace, run_strategy, sweep
+from estimator import closed_form as cf
+from estimator.params import HammerParams
+from firmware_sim.plant import EventKind
+
+Progress = Callable[[str], None]
+
+
+def _params_note(p: HammerParams) -> str:
+    return (
+        f"k = {p.k:g} N/m, e = {p.e:g}, F = {p.force:g} N, L = {p.length:g} m, "
+        f"m = {p.mass:g} kg, friction = {p.friction:g} N"
+    )
+
+
+def _save(fig: Any, out: Path, name: str, data: dict[str, Any]) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
+    png = out / f"{name}.png"
+    fig.savefig(png, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    (out / f"{name}.json").write_text(json.dumps(data, indent=1, allow_nan=False) + "\n")
+    return png
+
+
+def fig_4_1(p: HammerParams, out: Path) -> Path:
+    """Ideal closed-loop impact speed over 150 impacts for several e."""
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    data: dict[str, Any] = {"impact": list(range(1, 151)), "series": []}
+    for e in (0.5, 0.6, 0.7, 0.8, 0.9):
+        q = dataclasses.replace(p, e=e)
+        traj = run_strategy(q, "ideal", 150)
+        v = traj.impact_speeds
+        vres = cf.v_res(q.k, e, q.force, q.length, q.mass, q.friction)
+        (line,) = ax.plot(np.arange(1, v.size + 1), v, label=f"e = {e:g}")
+        ax.axhline(vres, color=line.get_color(), ls=":", lw=0.8)
+        data["series"].append({"e": e, "impact_velocity": v.tolist(), "v_res_eq_4_1": vres})
+    ax.set_xlabel("impact number")
+    ax.set_ylabel("impact velocity (m/s)")
+    ax.set_title("Fig. 4.1: ideal closed loop from rest (dotted: v_res, eq. 4.1)")
+    ax.legend(title="coefficient of restitution")
+    ax.grid(alpha=0.3)
+    fig.text(0.01, -0.02, _params_note(p), fontsize=7)
+    return _save(fig, out, "fig4_1", data)
+
+
+def fig_4_2(p: HammerParams, out: Path) -> Path:
+    """Ideal closed-loop force (gradient) against time for 50 impacts."""
+    traj = run_strategy(p, "ideal", 50, log_events=True)
+    kinds = traj.event_kinds
+    switch = (kinds == int(EventKind.IMPACT)) | (kinds == int(EventKind.REVERSAL))
+    t_sw = traj.event_times[switch]
+    level_after = np.where(kinds[switch] == int(EventKind.IMPACT), -1.0, 1.0)
+    t = np.concatenate(([0.0], t_sw))
+    f_mN = np.concatenate(([-1.0], level_after)) * p.force * 1e3
+    fig, ax = plt.subplots(figsize=(8, 3.8))
+    ax.step(t, f_mN, where="post", lw=0.9, label="F_mag (+: anterior, toward the plate)")
+    ax.plot(traj.impact_times, np.zeros_like(traj.impact_times), "k|", ms=8, label="impacts")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("applied force (mN)")
+    ax.set_title("Fig. 4.2: ideal closed-loop input for 50 impacts")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    periods = np.diff(traj.impact_times)
+    data = {
+        "switch_times_s": t.tolist(),
+        "force_N": (f_mN / 1e3).tolist(),
+        "impact_times_s": traj.impact_times.tolist(),
+        "impact_period_s": periods.tolist(),
+    }
+    return _save(fig, out, "fig4_2", data)
+
+
+def fig_4_3(p: HammerParams, out: Path, progress: Progress) -> Path:
+    """Average impact speed, impacts 100–1100, against driving frequency."""
+    freqs = linspace(1.0, 20.0, 40)
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    data: dict[str, Any] = {"freq_hz": freqs, "avg_from": 100, "avg_to": 1100}
+    ideal = None
+    for strategy, style in (("open-square", "-"), ("open-sine", "--"), ("partial", "-")):
+        progress(f"fig4_3: sweeping {strategy}")
+        res = sweep(p, strategy, freqs, 100, 1100)
+        ax.plot(freqs, [np.nan if v is None else v for v in res.v_avg], style, marker=".", label=strategy)
+        data[strategy] = res.v_avg
+        ideal = res.v_avg_ideal
+    f_ideal = 1.0 / (2.0 * default_t_s(p))
+    ax.plot([f_ideal], [ideal], "o", color="green", ms=9, label="ideal closed loop")
+    data["ideal"] = {"freq_hz": f_ideal, "v_avg": ideal}
+    ax.set_xlabel("driving frequency f (Hz); partial loop: t_s = 1/(2f)")
+    ax.set_ylabel("mean impact velocity, impacts 100–1100 (m/s)")
+    ax.set_title("Fig. 4.3: open loop vs partially vs ideally closed loop")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.text(0.01, -0.02, _params_note(p), fontsize=7)
+    return _save(fig, out, "fig4_3", data)
+
+
+def fig_4_6(p: HammerParams, out: Path, progress: Progress) -> Path:
+    """Partial loop, impacts 100–200, for several Coulomb friction forces."""
+    freqs = linspace(1.0, 20.0, 40)
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    data: dict[str, Any] = {"freq_hz": freqs, "avg_from": 100, "avg_to": 200, "series": []}
+    for share in (0.0, 0.1, 0.2, 0.3, 0.4):
+        q = dataclasses.replace(p, friction=share * p.force)
+        progress(f"fig4_6: friction {share:.0%} of F")
+        res = sweep(q, "partial", freqs, 100, 200)
+        (line,) = ax.plot(freqs, [np.nan if v is None else v for v in res.v_avg], label=f"{share:.0%} of F")
+        f_ideal = 1.0 / (2.0 * default_t_s(q))
+        ax.plot([f_ideal], [res.v_avg_ideal], "o", color=line.get_color(), ms=8)
+        data["series"].append(
+            {
+                "friction_N": q.friction,
+                "v_avg": res.v_avg,
+                "ideal": {"freq_hz": f_ideal, "v_avg": res.v_avg_ideal},
+            }
+        )
+    ax.set_xlabel("driving frequency f = 1/(2 t_s) (Hz)")
+    ax.set_ylabel("mean impact velocity, impacts 100–200 (m/s)")
+    ax.set_title("Fig. 4.6: partial loop with Coulomb friction (circles: ideal loop)")
+    ax.legend(title="friction")
+    ax.grid(alpha=0.3)
+    return _save(fig, out, "fig4_6", data)
+
+
+def write_all(robot: RobotConfig, out: Path, progress: Progress) -> list[Path]:
+    p = robot.params()
+    paths = [fig_4_1(p, out), fig_4_2(p, out)]
+    paths.append(fig_4_3(p, out, progress))
+    paths.append(fig_4_6(p, out, progress))
+    return paths
+
+
+def demo(robot: RobotConfig, out: Path, n_impacts: int) -> tuple[str, Path]:
+    """Ideal, partial and open loop on the same plant: a table and a picture."""
+    p = robot.params()
+    first = max(1, n_impacts // 10)
+    runs = [
+        ("ideal", "ideal closed loop", {}),
+        ("partial", f"partial, t_s = {default_t_s(p) * 1e3:.2f} ms", {}),
+        ("open-square", "open loop square, 7.5 Hz", {"freq": 7.5}),
+        ("open-sine", "open loop sine, 7.5 Hz", {"freq": 7.5}),
+    ]
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    lines = [
+        f"{'strategy':<30} {'impacts':>7} {f'mean v {first}-{n_impacts}':>16} {'last v':>9} {'rate':>9}",
+    ]
+    data: dict[str, Any] = {}
+    for name, label, kw in runs:
+        traj = run_strategy(p, name, n_impacts, friction_model=robot.friction_model, **kw)
+        v = traj.impact_speeds
+        mean = average_speed(traj, first, n_impacts)
+        rate = v.size / traj.final_time if traj.final_time > 0 else 0.0
+        lines.append(
+            f"{label:<30} {v.size:>7} {'-' if mean is None else f'{mean:.4f} m/s':>16} "
+            f"{(f'{v[-1]:.4f}' if v.size else '-'):>9} {rate:>6.2f} Hz"
+        )
+        ax.plot(np.arange(1, v.size + 1), v, lw=0.8, label=label)
+        data[name] = {"impact_velocity": v.tolist(), "mean": mean}
+    ax.set_xlabel("impact number")
+    ax.set_ylabel("impact velocity (m/s)")
+    ax.set_title("Strategies on the simulated bench, from rest")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    png = _save(fig, out, "demo_strategies", data)
+    return "\n".join(lines), png

@@ -1,0 +1,104 @@
+"""Offline runs: a strategy composed with the exact plant, and frequency sweeps (thesis §4.3)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.strategies import make_strategy
+from estimator.closed_form import ideal_switch_time
+from estimator.params import HammerParams
+from firmware_sim.plant import FrictionModel, Trajectory, simulate_exact
+
+
+def default_t_s(params: HammerParams) -> float:
+    """t_s of the ideal closed loop at resonance (impact → maximum compression), s."""
+    friction = params.friction if params.friction < params.force else 0.0
+    return ideal_switch_time(params.k, params.e, params.force, params.length, params.mass, friction)
+
+
+def run_strategy(
+    params: HammerParams,
+    strategy: str,
+    n_impacts: int,
+    *,
+    t_s: float | None = None,
+    freq: float = 7.5,
+    friction_model: FrictionModel = "coulomb",
+    log_events: bool = False,
+) -> Trajectory:
+    """One run from rest on the plate."""
+    policy = make_strategy(
+        strategy, t_s=default_t_s(params) if t_s is None else t_s, freq=freq
+    )
+    return simulate_exact(
+        params, policy, n_impacts, friction_model=friction_model, log_events=log_events
+    )
+
+
+def average_speed(traj: Trajectory, first: int, last: int) -> float | None:
+    """Mean impact speed over impacts first..last (1-based, both included); None if none ran."""
+    speeds = traj.impact_speeds[first - 1 : last]
+    return float(np.mean(speeds)) if speeds.size else None
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    freq: list[float]
+    v_avg: list[float | None]
+    v_avg_ideal: float | None
+    complete: list[bool]  # every impact up to avg_to happened
+
+
+def sweep(
+    params: HammerParams,
+    strategy: str,
+    freqs: Sequence[float],
+    avg_from: int,
+    avg_to: int,
+    *,
+    friction_model: FrictionModel = "coulomb",
+    workers: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> SweepResult:
+    """Average impact speed against driving frequency; partial uses t_s = 1/(2f).
+
+    The compiled plant releases the GIL, so threads run the frequencies in parallel.
+    """
+    if strategy not in ("partial", "open-square", "open-sine"):
+        raise ValueError(f"strategy = {strategy!r}: choose partial, open-square or open-sine")
+
+    def one(f: float) -> Trajectory:
+        return run_strategy(
+            params, strategy, avg_to, t_s=1.0 / (2.0 * f), freq=f, friction_model=friction_model
+        )
+
+    if not freqs:
+        raise ValueError("freqs: need at least one frequency")
+    # compile (or load) the kernel for this policy type before the threads need it
+    run_strategy(params, strategy, 1, t_s=1.0 / (2.0 * freqs[0]), freq=freqs[0])
+    n_workers = workers or min(len(freqs), os.cpu_count() or 1) or 1
+    results: list[Trajectory] = []
+    with ThreadPoolExecutor(max_workers=n_workers) as pool:
+        for i, traj in enumerate(pool.map(one, freqs)):
+            results.append(traj)
+            if progress is not None:
+                progress(i + 1, len(freqs))
+    ideal = run_strategy(params, "ideal", avg_to, friction_model=friction_model)
+    return SweepResult(
+        freq=[float(f) for f in freqs],
+        v_avg=[average_speed(t, avg_from, avg_to) for t in results],
+        v_avg_ideal=average_speed(ideal, avg_from, avg_to),
+        complete=[t.impact_speeds.size >= avg_to for t in results],
+    )
+
+
+def linspace(lo: float, hi: float, n: int) -> list[float]:
+    """n evenly spaced values including both ends."""
+    if n == 1:
+        return [lo]
+    return [lo + (hi - lo) * i / (n - 1) for i in range(n)]
