@@ -54,7 +54,7 @@ def fig_4_1(p: HammerParams, out: Path) -> Path:
     ax.set_xlabel("impact number")
     ax.set_ylabel("impact velocity (m/s)")
     ax.set_title("Fig. 4.1: ideal closed loop from rest (dotted: v_res, eq. 4.1)")
-    ax.legend(title="coefficient of restitution")
+    ax.legend(title="coefficient of restitution", loc="center right")
     ax.grid(alpha=0.3)
     fig.text(0.01, -0.02, _params_note(p), fontsize=7)
     return _save(fig, out, "fig4_1", data)
@@ -75,7 +75,8 @@ def fig_4_2(p: HammerParams, out: Path) -> Path:
     ax.set_xlabel("time (s)")
     ax.set_ylabel("applied force (mN)")
     ax.set_title("Fig. 4.2: ideal closed-loop input for 50 impacts")
-    ax.legend(loc="upper right", fontsize=8)
+    ax.set_ylim(-1.3 * p.force * 1e3, 1.3 * p.force * 1e3)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, fontsize=8)
     ax.grid(alpha=0.3)
     periods = np.diff(traj.impact_times)
     data = {
