@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from firmware_sim._jit import njit
+from firmware_sim._jit import njit, njit_generic
 
 # Sensor/plant event codes written to the event log.
 EV_IMPACT = 0
@@ -43,6 +43,7 @@ _GRIP = 2  # rolling without slip held by friction (the Filippov limit of slidin
 
 _NB = 7
 _HORIZON_S = 1.0
+_TIE_S = 1e-13  # a mode change this close to another event yields: the policy must see that one
 _INF = math.inf
 
 
@@ -253,7 +254,7 @@ def _log(
     return n + 1
 
 
-@njit
+@njit_generic
 def run_exact(
     policy,  # type: ignore[no-untyped-def]
     prm: np.ndarray,
@@ -409,7 +410,12 @@ def run_exact(
             _qderiv(X, w, om, V)
             _qderiv(V, w, om, A)
             # -- boundaries --
+            # on a boundary (within rounding) and moving into it: the event is now
             if not in_spring:
+                if x >= length - xatol and v > 0.0:
+                    tau_evt, kind = 0.0, EV_IMPACT
+                elif x <= xatol and v < 0.0:
+                    tau_evt, kind = 0.0, EV_SPRING_CONTACT
                 for i in range(_NB):
                     G[i] = X[i]
                 G[0] -= length
@@ -434,6 +440,8 @@ def run_exact(
                             # inside the beam is between the edges: moving in blocks it
                             kind = EV_BEAM_BLOCK if (s < 0.0) == (edge == 0) else EV_BEAM_CLEAR
             else:
+                if x >= -xatol and v > 0.0:
+                    tau_evt, kind = 0.0, EV_SPRING_RELEASE
                 s = _side(X, V, A, w, om, xatol)
                 tt = _first_crossing(X, V, w, om, tau_max, s, xatol) if s < 0.0 else _INF
                 if tt < tau_evt:
@@ -466,7 +474,7 @@ def run_exact(
                         G[0] -= sg * thresholds[j]
                         s = _side(G, DG, DDG, w, om, fatol)
                         tt = _first_crossing(G, DG, w, om, tau_max, s, fatol)
-                        if tt < tau_evt:
+                        if tt < tau_evt - _TIE_S:
                             tau_evt, kind = tt, EV_ROLL
                 if roll_kind == _SLIDE:
                     alpha = 2.5 * fmu * sgn / (m * rs)
@@ -482,7 +490,7 @@ def run_exact(
                         s = _side(G, DG, DDG, w, om, vatol)
                         tt = _first_crossing(G, DG, w, om, tau_max, s, vatol)
                         G[0] += off
-                        if tt < tau_evt:
+                        if tt < tau_evt - _TIE_S:
                             tau_evt, kind = tt, EV_ROLL
             if tau_evt > tau_max:
                 tau_evt = tau_max

@@ -13,8 +13,14 @@ T = TypeVar("T")
 
 
 def njit(func: F) -> F:
-    """Compile a hot function (cached on disk, releases the GIL)."""
+    """Compile a hot function of plain numbers and arrays (cached on disk, releases the GIL)."""
     return cast(F, numba.njit(cache=True, nogil=True)(func))
+
+
+def njit_generic(func: F) -> F:
+    """Compile a function specialised per policy class (not cached: the on-disk index would
+    pickle every jitclass type it ever saw, and fail to load where one is not importable)."""
+    return cast(F, numba.njit(cache=False, nogil=True)(func))
 
 
 def jitclass(spec: list[tuple[str, Any]]) -> Callable[[type[T]], type[T]]:

@@ -15,6 +15,7 @@ from typing import Protocol
 
 import numpy as np
 from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
 
 from estimator.params import HammerParams
 from firmware_sim.plant import (
@@ -71,6 +72,30 @@ def _event(func: Callable[[float, FloatArray], float], direction: float) -> Call
     return ev
 
 
+def _missed_crossing(
+    sol: object, t_rev: float, in_spring: bool, length: float
+) -> tuple[float, EventKind] | None:
+    """A boundary crossed and re-crossed inside one step shows no sign change at the step
+    ends; only a reversal turns x back, so a reversal beyond a boundary betrays it."""
+    dense = sol.sol  # type: ignore[attr-defined]
+    x_rev = float(dense(t_rev)[0])
+    if in_spring:
+        if x_rev <= 0.0:
+            return None
+        bound, kind = 0.0, EventKind.SPRING_RELEASE
+    elif x_rev < 0.0:
+        bound, kind = 0.0, EventKind.SPRING_CONTACT
+    elif x_rev > length:
+        bound, kind = length, EventKind.IMPACT
+    else:
+        return None
+    sign = 1.0 if x_rev > bound else -1.0
+    steps = [float(tt) for tt in sol.t if tt < t_rev]  # type: ignore[attr-defined]
+    t_ok = next(tt for tt in reversed(steps) if sign * (float(dense(tt)[0]) - bound) < 0.0)
+    root = brentq(lambda tt: float(dense(tt)[0]) - bound, t_ok, t_rev, xtol=1e-15, rtol=1e-15)
+    return float(root), kind
+
+
 def simulate_numeric(
     params: HammerParams,
     policy: SwitchingPolicy,
@@ -111,6 +136,14 @@ def simulate_numeric(
             reason = EndReason.TIME
             break
         segments += 1
+        if not stuck:
+            # a crossing that fell on the end of the last span is not reported by solve_ivp
+            if not in_spring and x <= 0.0 and v < 0.0:
+                x, in_spring = 0.0, True
+                log.append((t, int(EventKind.SPRING_CONTACT), x, v))
+            elif in_spring and x >= 0.0 and v > 0.0:
+                x, in_spring = 0.0, False
+                log.append((t, int(EventKind.SPRING_RELEASE), x, v))
         c, a, om, phi = policy.drive(t)
         t_seg = t
 
@@ -185,7 +218,10 @@ def simulate_numeric(
         events.append(_event(lambda tt, y: y[1], -sgn))
         kinds.append(EventKind.REVERSAL)
         y0 = np.concatenate(([x, v], z))
-        sol = solve_ivp(rhs, (t, t_end), y0, method="DOP853", rtol=rtol, atol=atol, events=events)
+        sol = solve_ivp(
+            rhs, (t, t_end), y0, method="DOP853", rtol=rtol, atol=atol, events=events,
+            dense_output=True,
+        )
         hit = [(float(te[0]), i) for i, te in enumerate(sol.t_events) if len(te)]
         if not hit:
             t = t_end
@@ -194,10 +230,15 @@ def simulate_numeric(
             if t_end == t_sched:
                 policy.on_scheduled(t)
             continue
-        t, i_ev = min(hit)
-        y = sol.y_events[i_ev][0]
-        x, v, z = float(y[0]), float(y[1]), np.asarray(y[2:], dtype=np.float64)
+        t_hit, i_ev = min(hit)
         kind = kinds[i_ev]
+        if kind is EventKind.REVERSAL:
+            missed = _missed_crossing(sol, t_hit, in_spring, length)
+            if missed is not None:
+                t_hit, kind = missed
+        y = sol.sol(t_hit) if kind is not kinds[i_ev] else sol.y_events[i_ev][0]
+        t = t_hit
+        x, v, z = float(y[0]), float(y[1]), np.asarray(y[2:], dtype=np.float64)
         if kind is EventKind.IMPACT:
             x = length
             if v <= REST_SPEED_M_PER_S:

@@ -1,0 +1,129 @@
+"""Numeric mode (adaptive DOP853 + event location) against the exact mode, same policies."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from controller.simulation import default_t_s
+from controller.strategies import (
+    IdealClosedLoop,
+    OpenLoopSine,
+    OpenLoopSquare,
+    PartiallyClosedLoop,
+)
+from estimator.params import HammerParams
+from firmware_sim.numeric import simulate_numeric
+from firmware_sim.plant import FloatArray, Start, simulate_exact
+
+P = HammerParams()
+
+
+def _max_rel(a: np.ndarray, b: np.ndarray) -> float:
+    assert a.shape == b.shape
+    return float(np.max(np.abs(a / b - 1.0)))
+
+
+def _compare(p: HammerParams, make: object, n: int) -> tuple[float, float]:
+    exact = simulate_exact(p, make(), n)  # type: ignore[operator]
+    numeric = simulate_numeric(p, make(), n)  # type: ignore[operator]
+    assert exact.impact_times.size == numeric.impact_times.size == n
+    intervals = _max_rel(np.diff(exact.impact_times), np.diff(numeric.impact_times))
+    first = abs(exact.impact_times[0] / numeric.impact_times[0] - 1.0)
+    return max(intervals, first), _max_rel(exact.impact_speeds, numeric.impact_speeds)
+
+
+@pytest.mark.parametrize("friction_share", [0.0, 0.3])
+@pytest.mark.parametrize("strategy", ["ideal", "partial"])
+def test_first_100_impacts_agree(strategy: str, friction_share: float) -> None:
+    p = dataclasses.replace(P, friction=friction_share * P.force)
+    t_s = default_t_s(p)
+    make = IdealClosedLoop if strategy == "ideal" else (lambda: PartiallyClosedLoop(t_s))
+    dt_err, v_err = _compare(p, make, 100)
+    assert dt_err <= 1e-8
+    assert v_err <= 1e-8
+
+
+@pytest.mark.parametrize("make", [lambda: OpenLoopSquare(7.5), lambda: OpenLoopSine(7.5)])
+def test_open_loop_drives_agree_and_converge(make: object) -> None:
+    # open loop is chaotic (ERRATA): a 1e-15 m change of the start moves a later impact by
+    # orders of magnitude more. Compare to 1e-8 where the plant itself is insensitive
+    # (< 1e-9 for that nudge), and require convergence with the tolerance beyond.
+    n = 6
+    exact = simulate_exact(P, make(), n).impact_times  # type: ignore[operator]
+    nudged = simulate_exact(P, make(), n, start=Start(P.length - 1e-15, 0.0, True)).impact_times  # type: ignore[operator]
+    sensitivity = np.abs(nudged / exact - 1.0)
+    calm = sensitivity < 1e-9
+    assert 2 <= calm.sum() < n
+    errs = []
+    for rtol in (1e-10, 1e-12):
+        num = simulate_numeric(P, make(), n, rtol=rtol, atol=1e-16).impact_times  # type: ignore[operator]
+        errs.append(np.abs(num / exact - 1.0))
+    assert np.max(errs[1][calm]) <= 1e-8
+    assert np.all(errs[1][~calm] < errs[0][~calm] / 10)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    k=st.floats(1.0, 5000.0),
+    e=st.floats(0.05, 0.98),
+    force=st.floats(2e-4, 1e-2),
+    length=st.floats(0.005, 0.08),
+    mass=st.floats(1e-4, 5e-3),
+    friction_share=st.sampled_from([0.0, 0.1, 0.45]),
+    ts_scale=st.one_of(st.none(), st.floats(0.3, 2.5)),
+)
+def test_random_plants_agree(
+    k: float,
+    e: float,
+    force: float,
+    length: float,
+    mass: float,
+    friction_share: float,
+    ts_scale: float | None,
+) -> None:
+    p = HammerParams(k=k, e=e, force=force, length=length, mass=mass, friction=friction_share * force)
+    if ts_scale is None:
+        make: object = IdealClosedLoop
+    else:
+        t_s = ts_scale * default_t_s(p)
+        make = lambda: PartiallyClosedLoop(t_s)  # noqa: E731
+    dt_err, v_err = _compare(p, make, 12)
+    assert dt_err <= 1e-8
+    assert v_err <= 1e-8
+
+
+@dataclass(frozen=True)
+class LaggedForce:
+    """F = F_mag·z with dz/dt = (level − z)/τ: a first-order coil-like state."""
+
+    force: float
+    tau_s: float
+
+    @property
+    def n_states(self) -> int:
+        return 1
+
+    def initial_states(self) -> FloatArray:
+        return np.array([-1.0])
+
+    def evaluate(self, t: float, x: float, v: float, z: FloatArray, level: float) -> tuple[float, FloatArray]:
+        return self.force * float(z[0]), np.array([(level - z[0]) / self.tau_s])
+
+
+def test_state_dependent_force_law_runs_and_tends_to_the_exact_plant() -> None:
+    # a lag delays every switch by ~τ: the loss of speed must shrink with τ
+    exact = simulate_exact(P, IdealClosedLoop(), 10).impact_speeds
+    losses = []
+    for tau in (1e-3, 1e-4):
+        lag = simulate_numeric(P, IdealClosedLoop(), 10, force_law=LaggedForce(P.force, tau))
+        losses.append(float(np.max(np.abs(lag.impact_speeds / exact - 1.0))))
+    assert losses[1] < losses[0] / 5
+    assert 0 < losses[1] < 2e-2
+    assert math.isfinite(losses[0])
