@@ -78,7 +78,10 @@ def main(argv: list[str]) -> int:
     names = argv or list(BENCHMARKS)
     for name in names:
         if name not in BENCHMARKS:
-            print(f"bench: unknown benchmark {name!r} (known: {', '.join(BENCHMARKS)})", file=sys.stderr)
+            print(
+                f"bench: unknown benchmark {name!r} (known: {', '.join(BENCHMARKS)})",
+                file=sys.stderr,
+            )
             return 2
         BENCHMARKS[name]()
     return 0

@@ -34,8 +34,15 @@ def ideal_impact_speeds(p: HammerParams, n_impacts: int) -> np.ndarray:
     while len(speeds) < n_impacts:
         events = [reversal] if level < 0 else [impact]
         sol = solve_ivp(
-            rhs, (t, t + 10.0), [x, v], method="RK45", rtol=1e-10, atol=1e-13,
-            max_step=1e-3, events=events, args=(level,),
+            rhs,
+            (t, t + 10.0),
+            [x, v],
+            method="RK45",
+            rtol=1e-10,
+            atol=1e-13,
+            max_step=1e-3,
+            events=events,
+            args=(level,),
         )
         t = float(sol.t_events[0][0])
         x, v = (float(c) for c in sol.y_events[0][0])

@@ -29,7 +29,9 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: error: {message}")
 
 
-def _number(kind: Callable[[str], Any], check: Callable[[Any], bool], what: str) -> Callable[[str], Any]:
+def _number(
+    kind: Callable[[str], Any], check: Callable[[Any], bool], what: str
+) -> Callable[[str], Any]:
     def parse(text: str) -> Any:
         try:
             value = kind(text)
@@ -198,7 +200,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     for f, v in zip(result.freq, result.v_avg, strict=True):
         print(f"{f:>10.4g}  {'-' if v is None else f'{v:.6f}':>12}")
     ideal = result.v_avg_ideal
-    print(f"ideal closed loop over the same impacts: {'-' if ideal is None else f'{ideal:.6f}'} m/s")
+    print(
+        f"ideal closed loop over the same impacts: {'-' if ideal is None else f'{ideal:.6f}'} m/s"
+    )
     return EXIT_OK
 
 
@@ -209,7 +213,9 @@ def cmd_figures(args: argparse.Namespace) -> int:
     from controller import figures  # matplotlib only when a picture is wanted
 
     robot = _robot(args)
-    for path in figures.write_all(robot, args.out, progress=lambda msg: print(msg, file=sys.stderr)):
+    for path in figures.write_all(
+        robot, args.out, progress=lambda msg: print(msg, file=sys.stderr)
+    ):
         print(path)
     return EXIT_OK
 
@@ -233,7 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sim", help="simulate one strategy on the exact plant")
     p.add_argument("--strategy", choices=STRATEGIES, default="ideal")
-    p.add_argument("--ts", type=POSITIVE, metavar="S", help="partial: t_s (default: ideal at resonance)")
+    p.add_argument(
+        "--ts", type=POSITIVE, metavar="S", help="partial: t_s (default: ideal at resonance)"
+    )
     p.add_argument("--freq", type=POSITIVE, default=7.5, metavar="HZ", help="open loop: f (7.5)")
     p.add_argument("--impacts", type=COUNT, default=1000, metavar="N")
     p.add_argument("--json", action="store_true", help="JSON on stdout")
@@ -245,8 +253,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--freq-min", type=POSITIVE, required=True, metavar="HZ")
     p.add_argument("--freq-max", type=POSITIVE, required=True, metavar="HZ")
     p.add_argument("--points", type=COUNT, required=True, metavar="N")
-    p.add_argument("--avg-from", type=COUNT, required=True, metavar="A", help="first impact (1-based)")
-    p.add_argument("--avg-to", type=COUNT, required=True, metavar="B", help="last impact (included)")
+    p.add_argument(
+        "--avg-from", type=COUNT, required=True, metavar="A", help="first impact (1-based)"
+    )
+    p.add_argument(
+        "--avg-to", type=COUNT, required=True, metavar="B", help="last impact (included)"
+    )
     p.add_argument("--json", action="store_true", help="JSON on stdout")
     _add_robot_flags(p)
     p.set_defaults(func=cmd_sweep)

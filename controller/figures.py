@@ -21,6 +21,7 @@ from estimator.params import HammerParams
 from firmware_sim.plant import EventKind
 
 Progress = Callable[[str], None]
+OPEN_LOOP_HZ = 7.5  # the demo's open-loop frequency: inside the thesis' 5–10 Hz optimum
 
 
 def _params_note(p: HammerParams) -> str:
@@ -97,11 +98,19 @@ def fig_4_3(p: HammerParams, out: Path, progress: Progress) -> Path:
     for strategy, style in (("open-square", "-"), ("open-sine", "--"), ("partial", "-")):
         progress(f"fig4_3: sweeping {strategy}")
         res = sweep(p, strategy, freqs, 100, 1100)
-        ax.plot(freqs, [np.nan if v is None else v for v in res.v_avg], style, marker=".", label=strategy)
+        ax.plot(
+            freqs,
+            [np.nan if v is None else v for v in res.v_avg],
+            style,
+            marker=".",
+            label=strategy,
+        )
         data[strategy] = res.v_avg
         ideal = res.v_avg_ideal
     f_ideal = 1.0 / (2.0 * default_t_s(p))
-    ax.plot([f_ideal], [ideal], "o", color="green", ms=9, label="ideal closed loop")
+    ax.plot(
+        [f_ideal], [np.nan if ideal is None else ideal], "o", color="green", ms=9, label="ideal"
+    )
     data["ideal"] = {"freq_hz": f_ideal, "v_avg": ideal}
     ax.set_xlabel("driving frequency f (Hz); partial loop: t_s = 1/(2f)")
     ax.set_ylabel("mean impact velocity, impacts 100–1100 (m/s)")
@@ -121,9 +130,12 @@ def fig_4_6(p: HammerParams, out: Path, progress: Progress) -> Path:
         q = dataclasses.replace(p, friction=share * p.force)
         progress(f"fig4_6: friction {share:.0%} of F")
         res = sweep(q, "partial", freqs, 100, 200)
-        (line,) = ax.plot(freqs, [np.nan if v is None else v for v in res.v_avg], label=f"{share:.0%} of F")
+        (line,) = ax.plot(
+            freqs, [np.nan if v is None else v for v in res.v_avg], label=f"{share:.0%} of F"
+        )
         f_ideal = 1.0 / (2.0 * default_t_s(q))
-        ax.plot([f_ideal], [res.v_avg_ideal], "o", color=line.get_color(), ms=8)
+        ideal = np.nan if res.v_avg_ideal is None else res.v_avg_ideal
+        ax.plot([f_ideal], [ideal], "o", color=line.get_color(), ms=8)
         data["series"].append(
             {
                 "friction_N": q.friction,
@@ -152,18 +164,21 @@ def demo(robot: RobotConfig, out: Path, n_impacts: int) -> tuple[str, Path]:
     p = robot.params()
     first = max(1, n_impacts // 10)
     runs = [
-        ("ideal", "ideal closed loop", {}),
-        ("partial", f"partial, t_s = {default_t_s(p) * 1e3:.2f} ms", {}),
-        ("open-square", "open loop square, 7.5 Hz", {"freq": 7.5}),
-        ("open-sine", "open loop sine, 7.5 Hz", {"freq": 7.5}),
+        ("ideal", "ideal closed loop"),
+        ("partial", f"partial, t_s = {default_t_s(p) * 1e3:.2f} ms"),
+        ("open-square", f"open loop square, {OPEN_LOOP_HZ:g} Hz"),
+        ("open-sine", f"open loop sine, {OPEN_LOOP_HZ:g} Hz"),
     ]
     fig, ax = plt.subplots(figsize=(8, 4.5))
     lines = [
-        f"{'strategy':<30} {'impacts':>7} {f'mean v {first}-{n_impacts}':>16} {'last v':>9} {'rate':>9}",
+        f"{'strategy':<30} {'impacts':>7} {f'mean v {first}-{n_impacts}':>16} "
+        f"{'last v':>9} {'rate':>9}",
     ]
     data: dict[str, Any] = {}
-    for name, label, kw in runs:
-        traj = run_strategy(p, name, n_impacts, friction_model=robot.friction_model, **kw)
+    for name, label in runs:
+        traj = run_strategy(
+            p, name, n_impacts, freq=OPEN_LOOP_HZ, friction_model=robot.friction_model
+        )
         v = traj.impact_speeds
         mean = average_speed(traj, first, n_impacts)
         rate = v.size / traj.final_time if traj.final_time > 0 else 0.0

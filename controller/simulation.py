@@ -32,9 +32,7 @@ def run_strategy(
     log_events: bool = False,
 ) -> Trajectory:
     """One run from rest on the plate."""
-    policy = make_strategy(
-        strategy, t_s=default_t_s(params) if t_s is None else t_s, freq=freq
-    )
+    policy = make_strategy(strategy, t_s=default_t_s(params) if t_s is None else t_s, freq=freq)
     return simulate_exact(
         params, policy, n_impacts, friction_model=friction_model, log_events=log_events
     )

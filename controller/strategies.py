@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 from firmware_sim._jit import float64, int64, jitclass
+from firmware_sim.policy import SwitchingPolicy
 
 POSTERIOR = -1.0
 ANTERIOR = 1.0
@@ -120,7 +121,7 @@ class OpenLoopSine:
 STRATEGIES = ("ideal", "partial", "open-square", "open-sine")
 
 
-def make_strategy(name: str, *, t_s: float, freq: float) -> object:
+def make_strategy(name: str, *, t_s: float, freq: float) -> SwitchingPolicy:
     """A fresh policy by its command-line name (each run needs its own: policies hold state)."""
     if name == "ideal":
         return IdealClosedLoop()

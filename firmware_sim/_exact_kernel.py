@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from firmware_sim._jit import njit, njit_generic
+from firmware_sim.policy import SwitchingPolicy
 
 # Sensor/plant event codes written to the event log.
 EV_IMPACT = 0
@@ -49,7 +50,7 @@ _INF = math.inf
 
 @njit
 def _qeval(c: np.ndarray, tau: float, w: float, om: float) -> float:
-    r = c[0] + tau * (c[1] + tau * c[2])
+    r: float = c[0] + tau * (c[1] + tau * c[2])
     if c[3] != 0.0 or c[4] != 0.0:
         r += c[3] * math.cos(w * tau) + c[4] * math.sin(w * tau)
     if c[5] != 0.0 or c[6] != 0.0:
@@ -129,7 +130,9 @@ def _mag(c: np.ndarray) -> float:
 
 
 @njit
-def _side(c: np.ndarray, dc: np.ndarray, ddc: np.ndarray, w: float, om: float, atol: float) -> float:
+def _side(
+    c: np.ndarray, dc: np.ndarray, ddc: np.ndarray, w: float, om: float, atol: float
+) -> float:
     """Which side of zero g is on, or about to be on when g(0) ≈ 0 (0: g ≡ 0 to 2nd order).
 
     A derivative counts only above rounding of its own terms: a touch like v ∝ −τ² must
@@ -256,7 +259,7 @@ def _log(
 
 @njit_generic
 def run_exact(
-    policy,  # type: ignore[no-untyped-def]
+    policy: SwitchingPolicy,
     prm: np.ndarray,
     beams: np.ndarray,
     x0: float,
@@ -563,7 +566,7 @@ def run_exact(
                 if abs(fnet) <= fc:
                     stuck = True
                     n_ev = _log(log_t, log_kind, log_x, log_v, n_ev, t, EV_STICK, x, 0.0)
-        elif kind == EV_BEAM_BLOCK or kind == EV_BEAM_CLEAR:
+        elif kind == EV_BEAM_BLOCK or kind == EV_BEAM_CLEAR:  # noqa: SIM109 (numba: no tuple `in`)
             x = edge_x
             n_ev = _log(log_t, log_kind, log_x, log_v, n_ev, t, kind, x, v)
         elif kind == EV_ROLL:

@@ -6,7 +6,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar, cast
 
 import numba
-from numba.experimental import jitclass as _jitclass
+from numba.experimental import jitclass as _jitclass  # type: ignore[attr-defined]
 
 F = TypeVar("F", bound=Callable[..., Any])
 T = TypeVar("T")

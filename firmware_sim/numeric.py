@@ -65,6 +65,20 @@ class ConstantForceLaw:
         return self.force * level, np.zeros(0)
 
 
+@dataclass(frozen=True)
+class _Drive:
+    """The policy's drive from time t0: level c + a·sin(Ω·(t − t0) + φ)."""
+
+    c: float
+    a: float
+    om: float
+    phi: float
+    t0: float
+
+    def level(self, t: float) -> float:
+        return self.c + self.a * math.sin(self.om * (t - self.t0) + self.phi) if self.a else self.c
+
+
 def _event(func: Callable[[float, FloatArray], float], direction: float) -> Callable[..., float]:
     ev: Callable[..., float] = func
     ev.terminal = True  # type: ignore[attr-defined]
@@ -125,9 +139,6 @@ def simulate_numeric(
     segments = 0
     budget = max_segments if max_segments is not None else 10_000 + 400 * n_impacts
 
-    def spring(xx: float) -> float:
-        return -k * xx if in_spring else 0.0
-
     while segments < budget:
         if len(impacts) >= n_impacts:
             reason = EndReason.IMPACTS
@@ -144,11 +155,8 @@ def simulate_numeric(
             elif in_spring and x >= 0.0 and v > 0.0:
                 x, in_spring = 0.0, False
                 log.append((t, int(EventKind.SPRING_RELEASE), x, v))
-        c, a, om, phi = policy.drive(t)
-        t_seg = t
-
-        def level(tt: float, c: float = c, a: float = a, om: float = om, phi: float = phi) -> float:
-            return c + a * math.sin(om * (tt - t_seg) + phi) if a != 0.0 else c
+        drive = _Drive(*policy.drive(t), t0=t)
+        k_now = k if in_spring else 0.0
 
         t_sched = policy.next_scheduled()
         t_end = min(t_sched, t + _HORIZON_S, t_max)
@@ -159,20 +167,22 @@ def simulate_numeric(
         if stuck:
             hold_fwd = not at_plate
 
-            def f_net(tt: float, zz: FloatArray) -> float:
-                return law.evaluate(tt, x, 0.0, zz, level(tt))[0] + spring(x)
+            def f_net(
+                tt: float, zz: FloatArray, x: float = x, d: _Drive = drive, ks: float = k_now
+            ) -> float:
+                return law.evaluate(tt, x, 0.0, zz, d.level(tt))[0] - ks * x
 
             f0 = f_net(t, z)
             if f0 < -fc or (hold_fwd and f0 > fc):
                 stuck = at_plate = False
                 log.append((t, int(EventKind.UNSTICK), x, 0.0))
                 continue
-            if nz == 0 and a == 0.0 and t_sched == math.inf:
+            if nz == 0 and drive.a == 0.0 and t_sched == math.inf:
                 reason = EndReason.STALLED
                 break
 
-            def rhs_stuck(tt: float, y: FloatArray) -> FloatArray:
-                return law.evaluate(tt, x, 0.0, y, level(tt))[1]
+            def rhs_stuck(tt: float, y: FloatArray, x: float = x, d: _Drive = drive) -> FloatArray:
+                return law.evaluate(tt, x, 0.0, y, d.level(tt))[1]
 
             events = [_event(lambda tt, y: f_net(tt, y) + fc, -1.0)]
             if hold_fwd:
@@ -195,13 +205,15 @@ def simulate_numeric(
         if v != 0.0:
             sgn = 1.0 if v > 0.0 else -1.0
         else:
-            sgn = 1.0 if law.evaluate(t, x, 0.0, z, level(t))[0] + spring(x) > 0.0 else -1.0
+            sgn = 1.0 if law.evaluate(t, x, 0.0, z, drive.level(t))[0] - k_now * x > 0.0 else -1.0
 
-        def rhs(tt: float, y: FloatArray, sgn: float = sgn) -> FloatArray:
-            force, dz = law.evaluate(tt, y[0], y[1], y[2:], level(tt))
+        def rhs(
+            tt: float, y: FloatArray, sgn: float = sgn, d: _Drive = drive, ks: float = k_now
+        ) -> FloatArray:
+            force, dz = law.evaluate(tt, y[0], y[1], y[2:], d.level(tt))
             out = np.empty(2 + nz)
             out[0] = y[1]
-            out[1] = (force + spring(y[0]) - fc * sgn) / m
+            out[1] = (force - ks * y[0] - fc * sgn) / m
             out[2:] = dz
             return out
 
@@ -219,7 +231,13 @@ def simulate_numeric(
         kinds.append(EventKind.REVERSAL)
         y0 = np.concatenate(([x, v], z))
         sol = solve_ivp(
-            rhs, (t, t_end), y0, method="DOP853", rtol=rtol, atol=atol, events=events,
+            rhs,
+            (t, t_end),
+            y0,
+            method="DOP853",
+            rtol=rtol,
+            atol=atol,
+            events=events,
             dense_output=True,
         )
         hit = [(float(te[0]), i) for i, te in enumerate(sol.t_events) if len(te)]
@@ -260,7 +278,7 @@ def simulate_numeric(
             policy.on_reversal(t, x)
             c2, a2, _om2, phi2 = policy.drive(t)
             lvl = c2 + a2 * math.sin(phi2)
-            if abs(law.evaluate(t, x, 0.0, z, lvl)[0] + spring(x)) <= fc:
+            if abs(law.evaluate(t, x, 0.0, z, lvl)[0] - (k * x if in_spring else 0.0)) <= fc:
                 stuck = True
                 log.append((t, int(EventKind.STICK), x, 0.0))
     times = np.array([i[0] for i in impacts])

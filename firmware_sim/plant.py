@@ -17,6 +17,7 @@ import numpy.typing as npt
 
 from estimator.params import HammerParams
 from firmware_sim import _exact_kernel as _k
+from firmware_sim.policy import SwitchingPolicy
 
 FrictionModel = Literal["coulomb", "rolling"]
 FloatArray = npt.NDArray[np.float64]
@@ -89,17 +90,19 @@ class Trajectory:
     @property
     def impact_intervals(self) -> FloatArray:
         """Δt between consecutive impacts, s."""
-        return np.diff(self.impact_times)
+        dt: FloatArray = np.diff(self.impact_times)
+        return dt
 
     def events_of(self, kind: EventKind) -> FloatArray:
         """Times of the logged events of one kind."""
-        return self.event_times[self.event_kinds == int(kind)]
+        times: FloatArray = self.event_times[self.event_kinds == int(kind)]
+        return times
 
 
 def kernel_params(params: HammerParams, friction_model: FrictionModel) -> FloatArray:
     if friction_model not in ("coulomb", "rolling"):
         raise ValueError(f"friction_model = {friction_model!r}: choose coulomb or rolling")
-    return np.array(
+    prm: FloatArray = np.array(
         [
             params.mass,
             params.k,
@@ -114,11 +117,12 @@ def kernel_params(params: HammerParams, friction_model: FrictionModel) -> FloatA
             REST_SPEED_M_PER_S,
         ]
     )
+    return prm
 
 
 def simulate_exact(
     params: HammerParams,
-    policy: object,
+    policy: SwitchingPolicy,
     n_impacts: int,
     *,
     start: Start | None = None,

@@ -88,7 +88,9 @@ def test_random_plants_agree(
     friction_share: float,
     ts_scale: float | None,
 ) -> None:
-    p = HammerParams(k=k, e=e, force=force, length=length, mass=mass, friction=friction_share * force)
+    p = HammerParams(
+        k=k, e=e, force=force, length=length, mass=mass, friction=friction_share * force
+    )
     if ts_scale is None:
         make: object = IdealClosedLoop
     else:
@@ -113,7 +115,9 @@ class LaggedForce:
     def initial_states(self) -> FloatArray:
         return np.array([-1.0])
 
-    def evaluate(self, t: float, x: float, v: float, z: FloatArray, level: float) -> tuple[float, FloatArray]:
+    def evaluate(
+        self, t: float, x: float, v: float, z: FloatArray, level: float
+    ) -> tuple[float, FloatArray]:
         return self.force * float(z[0]), np.array([(level - z[0]) / self.tau_s])
 
 

@@ -19,7 +19,11 @@ P = HammerParams()
 
 def thesis_v_res(k: float, e: float, F: float, L: float, m: float) -> float:
     # eq. 4.1 typed from the thesis, independently of estimator.closed_form
-    inner = (e**2 + 1) * F - k * L * (e**2 - 1) + math.sqrt((2 - 2 * e**4) * k * L * F + (1 + e**2) ** 2 * F**2)
+    inner = (
+        (e**2 + 1) * F
+        - k * L * (e**2 - 1)
+        + math.sqrt((2 - 2 * e**4) * k * L * F + (1 + e**2) ** 2 * F**2)
+    )
     return 2 * math.sqrt(F * inner / (k * m)) / (1 - e**2)
 
 
@@ -83,7 +87,9 @@ def test_first_impact_from_rest_matches_kinematics() -> None:
     assert contact == pytest.approx(t_free, abs=1e-12)
     assert reversal - contact == pytest.approx(t_comp, abs=1e-12)
     assert release - reversal == pytest.approx(t_back, abs=1e-12)
-    assert traj.event_x[traj.event_kinds == EventKind.REVERSAL][0] == pytest.approx(-x_cs, rel=1e-12)
+    assert traj.event_x[traj.event_kinds == EventKind.REVERSAL][0] == pytest.approx(
+        -x_cs, rel=1e-12
+    )
 
 
 def test_frictionless_energy_is_conserved_between_impacts() -> None:
@@ -148,8 +154,8 @@ def test_beam_blocked_while_centre_within_radius() -> None:
     for n in range(1, 29):
         t_imp = traj.impact_times[n - 1]
         v = P.e * traj.impact_speeds[n - 1]
-        out_block = [b for b in blocks if t_imp < b < traj.impact_times[n]][0]
-        out_clear = [c for c in clears if t_imp < c < traj.impact_times[n]][0]
+        out_block = next(b for b in blocks if t_imp < b < traj.impact_times[n])
+        out_clear = next(c for c in clears if t_imp < c < traj.impact_times[n])
 
         def reach(d: float, v: float = v) -> float:
             return 2 * d / (v + math.sqrt(v * v + 2 * a * d))
@@ -206,7 +212,10 @@ def test_friction_reduces_ideal_speed_as_an_effective_force() -> None:
 
 def test_rolling_model_without_friction_coefficient_is_frictionless() -> None:
     p = dataclasses.replace(P, mu_k=0.0)
-    for pol_a, pol_b in ((IdealClosedLoop(), IdealClosedLoop()), (PartiallyClosedLoop(0.03), PartiallyClosedLoop(0.03))):
+    for pol_a, pol_b in (
+        (IdealClosedLoop(), IdealClosedLoop()),
+        (PartiallyClosedLoop(0.03), PartiallyClosedLoop(0.03)),
+    ):
         a = simulate_exact(p, pol_a, 50, friction_model="rolling")
         b = simulate_exact(p, pol_b, 50)
         np.testing.assert_allclose(a.impact_times, b.impact_times, rtol=1e-12)
@@ -221,5 +230,5 @@ def test_sine_drive_at_spring_resonance_is_refused() -> None:
 def test_invalid_parameters_name_the_field() -> None:
     with pytest.raises(ValueError, match="mass"):
         HammerParams(mass=-1.0)
-    with pytest.raises(ValueError, match="e = 1.0"):
+    with pytest.raises(ValueError, match=r"e = 1\.0"):
         HammerParams(e=1.0)

@@ -1,0 +1,249 @@
+"""`hammer sim` and `hammer sweep`: contracts (JSON keys, defaults), errors (exit 2, one line)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.cli import main
+from controller.simulation import default_t_s
+from estimator.params import HammerParams
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_sim_json_contract(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run(capsys, "sim", "--strategy", "ideal", "--impacts", "30", "--json")
+    assert code == 0
+    doc = json.loads(out)
+    assert {"impact_times", "impact_velocities"} <= doc.keys()
+    assert len(doc["impact_times"]) == len(doc["impact_velocities"]) == 30
+    assert np.all(np.diff(doc["impact_times"]) > 0)
+
+
+def test_sim_partial_defaults_to_ideal_t_s(capsys: pytest.CaptureFixture[str]) -> None:
+    _, out, _ = run(capsys, "sim", "--strategy", "partial", "--impacts", "5", "--json")
+    explicit_ts = default_t_s(HammerParams())
+    _, out2, _ = run(
+        capsys,
+        "sim",
+        "--strategy",
+        "partial",
+        "--impacts",
+        "5",
+        "--ts",
+        repr(explicit_ts),
+        "--json",
+    )
+    assert json.loads(out)["t_s"] == explicit_ts
+    assert json.loads(out)["impact_times"] == json.loads(out2)["impact_times"]
+
+
+def test_sim_flags_change_the_physics(capsys: pytest.CaptureFixture[str]) -> None:
+    _, base, _ = run(capsys, "sim", "--impacts", "400", "--json")
+    _, stiff, _ = run(capsys, "sim", "--impacts", "400", "--k", "200", "--json")
+    _, friction, _ = run(capsys, "sim", "--impacts", "400", "--friction", "3e-4", "--json")
+    v = [json.loads(o)["impact_velocities"][-1] for o in (base, stiff, friction)]
+    assert v[1] < v[0]
+    assert v[2] < v[0]
+
+
+def test_sim_open_loop_frequency_matters(capsys: pytest.CaptureFixture[str]) -> None:
+    outs = [
+        run(capsys, "sim", "--strategy", "open-square", "--freq", f, "--impacts", "50", "--json")[1]
+        for f in ("5", "7.5")
+    ]
+    a, b = (json.loads(o)["impact_times"] for o in outs)
+    assert a != b
+
+
+def test_sim_table_without_json(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run(capsys, "sim", "--impacts", "20")
+    assert code == 0
+    assert "last impact speed" in out
+
+
+def test_params_file_and_flag_override(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    f = tmp_path / "robot.toml"
+    f.write_text("[robot]\nk = 80.0\ne = 0.8\n")
+    _, from_file, _ = run(capsys, "sim", "--impacts", "10", "--params", str(f), "--json")
+    _, flags, _ = run(capsys, "sim", "--impacts", "10", "--k", "80", "--e", "0.8", "--json")
+    _, override, _ = run(
+        capsys, "sim", "--impacts", "10", "--params", str(f), "--e", "0.9", "--k", "50", "--json"
+    )
+    _, default, _ = run(capsys, "sim", "--impacts", "10", "--json")
+    assert json.loads(from_file) == json.loads(flags)
+    assert json.loads(override) == json.loads(default)
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["sim", "--mass", "-1"], "--mass"),
+        (["sim", "--e", "1.0"], "--e"),
+        (["sim", "--e", "-0.1"], "--e"),
+        (["sim", "--length", "0"], "--length"),
+        (["sim", "--k", "abc"], "--k"),
+        (["sim", "--force", "nan"], "--force"),
+        (["sim", "--friction", "-1"], "--friction"),
+        (["sim", "--ts", "-0.1", "--strategy", "partial"], "--ts"),
+        (["sim", "--impacts", "0"], "--impacts"),
+        (["sim", "--strategy", "bogus"], "--strategy"),
+        (["sim", "--friction-model", "viscous"], "--friction-model"),
+        (
+            [
+                "sweep",
+                "--strategy",
+                "partial",
+                "--freq-min",
+                "5",
+                "--freq-max",
+                "1",
+                "--points",
+                "3",
+                "--avg-from",
+                "1",
+                "--avg-to",
+                "2",
+            ],
+            "--freq-max",
+        ),
+        (
+            [
+                "sweep",
+                "--strategy",
+                "partial",
+                "--freq-min",
+                "1",
+                "--freq-max",
+                "5",
+                "--points",
+                "3",
+                "--avg-from",
+                "9",
+                "--avg-to",
+                "2",
+            ],
+            "--avg-to",
+        ),
+        (
+            [
+                "sweep",
+                "--strategy",
+                "ideal",
+                "--freq-min",
+                "1",
+                "--freq-max",
+                "5",
+                "--points",
+                "3",
+                "--avg-from",
+                "1",
+                "--avg-to",
+                "2",
+            ],
+            "--strategy",
+        ),
+        (["sim", "--params", "/nonexistent/robot.toml"], "/nonexistent/robot.toml"),
+        (["sim", "--sine-freq", "3"], "--sine-freq"),
+    ],
+)
+def test_bad_input_one_line_exit_2(
+    argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, err = run(capsys, *argv)
+    assert code == 2
+    assert out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert needle in lines[0]
+    assert "Traceback" not in err
+
+
+def test_unknown_key_in_params_file_is_an_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    f = tmp_path / "robot.toml"
+    f.write_text("[robot]\nmas = 1e-3\n")
+    code, _, err = run(capsys, "sim", "--params", str(f))
+    assert code == 2
+    assert "robot.mas" in err and "unknown key" in err
+
+
+def test_bad_value_in_params_file_names_file_and_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    f = tmp_path / "robot.toml"
+    f.write_text("[robot]\nmass = -2.0\n")
+    code, _, err = run(capsys, "sim", "--params", str(f))
+    assert code == 2
+    assert f"{f}: robot.mass" in err
+
+
+def test_sweep_contract_and_consistency_with_sim(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run(
+        capsys,
+        "sweep",
+        "--strategy",
+        "partial",
+        "--freq-min",
+        "8",
+        "--freq-max",
+        "16",
+        "--points",
+        "5",
+        "--avg-from",
+        "10",
+        "--avg-to",
+        "40",
+        "--json",
+    )
+    assert code == 0
+    doc = json.loads(out)
+    assert {"freq", "v_avg", "v_avg_ideal"} <= doc.keys()
+    assert doc["freq"] == [8.0, 10.0, 12.0, 14.0, 16.0]
+    # each point is the partial loop at t_s = 1/(2f), averaged over impacts 10..40 inclusive
+    _, sim_out, _ = run(
+        capsys, "sim", "--strategy", "partial", "--ts", repr(1 / 32), "--impacts", "40", "--json"
+    )
+    v = json.loads(sim_out)["impact_velocities"]
+    assert doc["v_avg"][-1] == pytest.approx(float(np.mean(v[9:40])), rel=1e-15)
+    _, ideal_out, _ = run(capsys, "sim", "--strategy", "ideal", "--impacts", "40", "--json")
+    vi = json.loads(ideal_out)["impact_velocities"]
+    assert doc["v_avg_ideal"] == pytest.approx(float(np.mean(vi[9:40])), rel=1e-15)
+
+
+def test_installed_entry_point_runs() -> None:
+    exe = Path(sys.executable).with_name("hammer")
+    proc = subprocess.run(
+        [str(exe), "sim", "--impacts", "3", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert len(json.loads(proc.stdout)["impact_times"]) == 3
+    bad = subprocess.run(
+        [str(exe), "sim", "--mass", "0"], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert bad.returncode == 2
+    assert "--mass" in bad.stderr and "Traceback" not in bad.stderr
+    assert math.isfinite(json.loads(proc.stdout)["impact_velocities"][0])
+
+
+def test_deploy_example_params_are_the_defaults(capsys: pytest.CaptureFixture[str]) -> None:
+    example = Path(__file__).parent.parent / "deploy" / "thesis-robot.toml"
+    _, from_file, _ = run(capsys, "sim", "--impacts", "20", "--params", str(example), "--json")
+    _, default, _ = run(capsys, "sim", "--impacts", "20", "--json")
+    assert json.loads(from_file) == json.loads(default)
