@@ -44,6 +44,7 @@ _GRIP = 2  # rolling without slip held by friction (the Filippov limit of slidin
 
 _NB = 7
 _HORIZON_S = 1.0
+_COINCIDE_S = 1e-12  # events closer than this to a segment start are taken at its start
 _TIE_S = 1e-13  # a mode change this close to another event yields: the policy must see that one
 _INF = math.inf
 
@@ -381,6 +382,12 @@ def run_exact(
             # --- moving: pick the dynamics of this segment ---
             w2 = k / m if in_spring else 0.0
             fnet0 = FN[0] + FN[5]
+            f_slow = fnet0 if rolling or v == 0.0 else fnet0 - (fc if v > 0.0 else -fc)
+            if v != 0.0 and v * f_slow < 0.0 and abs(v) * m <= _COINCIDE_S * abs(f_slow):
+                # the velocity zero falls within rounding of this segment's start (an event
+                # just before it, e.g. t_s = t_c3): it is a reversal now, not a motion
+                kind = EV_REVERSAL
+                tau_evt = 0.0
             roll_kind = _SLIDE
             sgn = 0.0
             if rolling:

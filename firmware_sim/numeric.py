@@ -29,6 +29,7 @@ from firmware_sim.plant import (
 from firmware_sim.policy import SwitchingPolicy
 
 _HORIZON_S = 1.0
+_COINCIDE_S = 1e-12  # a velocity zero this close to a segment start is taken at the start
 
 
 class ForceLaw(Protocol):
@@ -202,6 +203,18 @@ def simulate_numeric(
                     policy.on_scheduled(t)
             continue
         # moving: the friction direction is fixed for the segment
+        f0 = law.evaluate(t, x, v, z, drive.level(t))[0] - k_now * x
+        f_slow = f0 if v == 0.0 else f0 - (fc if v > 0.0 else -fc)
+        if v != 0.0 and v * f_slow < 0.0 and abs(v) * m <= _COINCIDE_S * abs(f_slow):
+            # a velocity zero within rounding of this start (an event just before it)
+            v = 0.0
+            log.append((t, int(EventKind.REVERSAL), x, 0.0))
+            policy.on_reversal(t, x)
+            drive = _Drive(*policy.drive(t), t0=t)
+            if abs(law.evaluate(t, x, 0.0, z, drive.level(t))[0] - k_now * x) <= fc:
+                stuck = True
+                log.append((t, int(EventKind.STICK), x, 0.0))
+                continue
         if v != 0.0:
             sgn = 1.0 if v > 0.0 else -1.0
         else:

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import assume, example, given
 from hypothesis import strategies as st
 
 from controller.simulation import default_t_s
@@ -20,7 +20,7 @@ from controller.strategies import (
 )
 from estimator.params import HammerParams
 from firmware_sim.numeric import simulate_numeric
-from firmware_sim.plant import FloatArray, Start, simulate_exact
+from firmware_sim.plant import EventKind, FloatArray, Start, Trajectory, simulate_exact
 
 P = HammerParams()
 
@@ -30,13 +30,39 @@ def _max_rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(a / b - 1.0)))
 
 
-def _compare(p: HammerParams, make: object, n: int) -> tuple[float, float]:
+# Where the plate is only touched, the runs cannot be compared digit by digit: an event
+# time is good to δx/v, so below V_FLOOR an impact speed carries a·δx/v² of relative error
+# (2e-9 at 1e-3 m/s for δx = 1e-15 m, 2e-5 at 1e-5 m/s), and a zero-speed touch (a rest,
+# or a turn right at the plate) is timed only to √(2·δx/a) ≈ 3e-8 s and may resolve
+# either way. Such touches happen when a low-e run dies out, or when the sphere returns
+# from rest under a constant force (t_s ≥ t_c5). Impacts before the first touch in
+# either run are compared.
+V_FLOOR_M_PER_S = 1e-3
+
+
+def _first_touch(traj: Trajectory, length: float) -> float:
+    slow = traj.impact_times[traj.impact_speeds < V_FLOOR_M_PER_S]
+    rests = traj.events_of(EventKind.REST_ON_PLATE)
+    turns = traj.event_kinds == EventKind.REVERSAL
+    at_plate = traj.event_times[turns & (traj.event_x > length - 1e-9)]
+    return float(min(np.min(x, initial=np.inf) for x in (slow, rests, at_plate)))
+
+
+def _compare(p: HammerParams, make: object, n: int) -> tuple[float, float, int]:
+    """Largest relative differences of the impact intervals and speeds, and how many
+    impacts were compared."""
     exact = simulate_exact(p, make(), n)  # type: ignore[operator]
     numeric = simulate_numeric(p, make(), n)  # type: ignore[operator]
-    assert exact.impact_times.size == numeric.impact_times.size == n
-    intervals = _max_rel(np.diff(exact.impact_times), np.diff(numeric.impact_times))
-    first = abs(exact.impact_times[0] / numeric.impact_times[0] - 1.0)
-    return max(intervals, first), _max_rel(exact.impact_speeds, numeric.impact_speeds)
+    touch = min(_first_touch(exact, p.length), _first_touch(numeric, p.length))
+    n_ok = int(np.searchsorted(exact.impact_times, touch - 1e-6))
+    if n_ok < 3:
+        return 0.0, 0.0, n_ok
+    assert numeric.impact_times.size >= n_ok
+    t_e, t_n = exact.impact_times[:n_ok], numeric.impact_times[:n_ok]
+    intervals = _max_rel(np.diff(t_e), np.diff(t_n))
+    first = abs(t_e[0] / t_n[0] - 1.0)
+    speeds = _max_rel(exact.impact_speeds[:n_ok], numeric.impact_speeds[:n_ok])
+    return max(intervals, first), speeds, n_ok
 
 
 @pytest.mark.parametrize("friction_share", [0.0, 0.3])
@@ -45,7 +71,8 @@ def test_first_100_impacts_agree(strategy: str, friction_share: float) -> None:
     p = dataclasses.replace(P, friction=friction_share * P.force)
     t_s = default_t_s(p)
     make = IdealClosedLoop if strategy == "ideal" else (lambda: PartiallyClosedLoop(t_s))
-    dt_err, v_err = _compare(p, make, 100)
+    dt_err, v_err, n_ok = _compare(p, make, 100)
+    assert n_ok == 100
     assert dt_err <= 1e-8
     assert v_err <= 1e-8
 
@@ -69,7 +96,6 @@ def test_open_loop_drives_agree_and_converge(make: object) -> None:
     assert np.all(errs[1][~calm] < errs[0][~calm] / 10)
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     k=st.floats(1.0, 5000.0),
     e=st.floats(0.05, 0.98),
@@ -78,6 +104,16 @@ def test_open_loop_drives_agree_and_converge(make: object) -> None:
     mass=st.floats(1e-4, 5e-3),
     friction_share=st.sampled_from([0.0, 0.1, 0.45]),
     ts_scale=st.one_of(st.none(), st.floats(0.3, 2.5)),
+)
+# found on a clean checkout: t_s = t_c3 to 1e-14, the switch just before the velocity zero
+@example(
+    k=1.0,
+    e=0.125,
+    force=0.0078125,
+    length=0.0625,
+    mass=0.00390625,
+    friction_share=0.1,
+    ts_scale=1.0,
 )
 def test_random_plants_agree(
     k: float,
@@ -96,7 +132,8 @@ def test_random_plants_agree(
     else:
         t_s = ts_scale * default_t_s(p)
         make = lambda: PartiallyClosedLoop(t_s)  # noqa: E731
-    dt_err, v_err = _compare(p, make, 12)
+    dt_err, v_err, n_ok = _compare(p, make, 12)
+    assume(n_ok >= 3)
     assert dt_err <= 1e-8
     assert v_err <= 1e-8
 
