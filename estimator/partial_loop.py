@@ -20,7 +20,8 @@ posterior force. All functions broadcast over numpy arrays.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -219,6 +220,13 @@ def _case6(ts: Array, th: Thresholds, p: Plant) -> tuple[Array, Array]:
     return ts + t_fly, v_imp
 
 
+def _subset(th: Thresholds, shape: tuple[int, ...], mask: npt.NDArray[np.bool_]) -> Thresholds:
+    picked: dict[str, Any] = {
+        f.name: np.broadcast_to(getattr(th, f.name), shape)[mask] for f in fields(th)
+    }
+    return Thresholds(**picked)
+
+
 def delta_t(t_s: npt.ArrayLike, v0: npt.ArrayLike, p: Plant) -> Cycle:
     """Δt(t_s, v0+) of eq. 4.9, the impact speed at its end, and the case; broadcasts.
 
@@ -259,9 +267,7 @@ def delta_t(t_s: npt.ArrayLike, v0: npt.ArrayLike, p: Plant) -> Cycle:
             continue
         tsm = ts[mask]
         if n in (3, 4, 5, 6):
-            th = Thresholds(
-                *(sub(getattr(th_small, name), mask) for name in Thresholds.__dataclass_fields__)
-            )
+            th = _subset(th_small, shape, mask)
         if n == 1:
             d, v = _case1(tsm, v0b[mask], p)
         elif n == 2:
