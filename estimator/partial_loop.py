@@ -112,16 +112,20 @@ def thresholds(v0: npt.ArrayLike, p: Plant) -> Thresholds:
     x_cs = (np.sqrt(fe * fe + k * m * v1 * v1) + fe) / k  # eq. 4.7 with v = v0
     fr = F + f  # rebound under the posterior force: equilibrium at −(F + f)/k
     rebounds = k * x_cs - F > f
-    exits = x_cs >= 2.0 * fr / k
+    # energy: F's work cancels over in-and-out, friction takes f per metre each way, so
+    # the exit and return speeds carry no cancellation (exactly v1 and v0 when f = 0)
+    v_exit_sq = v1 * v1 - 4.0 * f * x_cs / m
+    v_ret_sq = v0 * v0 - 4.0 * f * (L + x_cs) / m
+    exits = v_exit_sq >= 0.0
+    reaches = v_ret_sq >= 0.0
     with np.errstate(invalid="ignore", divide="ignore"):
-        t_out = np.arccos(-fr / (k * x_cs - fr)) / w
-        v_exit = np.where(
-            exits, np.sqrt(np.maximum(k * x_cs * x_cs - 2.0 * fr * x_cs, 0.0) / m), np.nan
-        )
+        v_exit = np.where(exits, np.sqrt(np.maximum(v_exit_sq, 0.0)), np.nan)
+        # rebound arc about −(F + f)/k: ωτ = π − atan(k·v_exit/(ω(F + f))); arctan, not
+        # arccos, keeps a nearly tangent exit accurate
+        t_out = (np.pi - np.arctan(k * v_exit / (w * fr))) / w
         t_c4 = np.where(exits, t_c3 + t_out, np.nan)  # eq. 4.13 when f = 0
         # under the posterior force after leaving the spring: back to the plate, or turn
-        reaches = v_exit * v_exit >= 2.0 * a2 * L
-        v_ret = np.where(reaches, np.sqrt(np.maximum(v_exit * v_exit - 2.0 * a2 * L, 0.0)), np.nan)
+        v_ret = np.where(reaches, np.sqrt(np.maximum(v_ret_sq, 0.0)), np.nan)
         t_c5 = np.where(reaches, t_c4 + 2.0 * L / (v_exit + v_ret), np.nan)  # eq. 4.14 when f = 0
         t_turn = np.where(exits, t_c4 + v_exit / a2, np.where(rebounds, t_c3 + np.pi / w, np.inf))
     t_end = np.where(np.isnan(t_c5), t_turn, t_c5)
@@ -131,8 +135,10 @@ def thresholds(v0: npt.ArrayLike, p: Plant) -> Thresholds:
 def _rebound_from_rest(y: Array, p: Plant) -> tuple[Array, Array]:
     """From rest at compression y, force anterior: time to leave the spring, exit speed."""
     fe = p.force - p.friction
-    t = np.arccos(fe / (p.k * y + fe)) / p.omega  # eq. 4.35 / 4.5
     v = np.sqrt((p.k * y * y + 2.0 * fe * y) / p.mass)  # eq. 4.39
+    # eq. 4.35 / 4.5 is acos(F/(k·y + F))/ω; the same angle as atan(k·v/(ωF)) keeps its
+    # accuracy for small y, where acos near 1 loses half the digits
+    t = np.arctan(p.k * v / (p.omega * fe)) / p.omega
     return t, v
 
 
@@ -175,11 +181,12 @@ def _case3(ts: Array, th: Thresholds, p: Plant) -> tuple[Array, Array]:
     # switch while compressing: go on compressing against F + f, then rebound with F − f
     # (eq. 4.25 is wrong in print, ERRATA; the energy form below replaces 4.25–4.32)
     x, v = _in_compression(ts - th.t_c2, th.v_spring, p)
-    w, fc = p.omega, p.force + p.friction
-    u = x - fc / p.k
-    amp = np.hypot(u, v / w)
-    theta0 = np.arctan2(-v / w, u)  # in (π/2, π]: the turn is at θ = π
-    y = amp - fc / p.k
+    w, k, fc = p.omega, p.k, p.force + p.friction
+    theta0 = np.arctan2(-v / w, x - fc / k)  # in (π/2, π]: the turn is at θ = π
+    # compression y by energy about the new equilibrium (no difference of near-equals):
+    # k·y² + 2·fc·y = m·v² + k·x² − 2·fc·x
+    rhs = p.mass * v * v + k * x * x - 2.0 * fc * x
+    y = rhs / (np.sqrt(fc * fc + k * rhs) + fc)
     t_reb, v_out = _rebound_from_rest(y, p)
     t_fly, v_imp = _to_plate_from_spring(v_out, p)
     return ts + (np.pi - theta0) / w + t_reb + t_fly, v_imp
@@ -201,11 +208,10 @@ def _case5(ts: Array, th: Thresholds, p: Plant) -> tuple[Array, Array]:
     u0 = -th.x_cs + fr / k
     x = np.where(stuck, -th.x_cs, -fr / k + u0 * np.cos(w * tau))
     v = np.where(stuck, 0.0, -u0 * w * np.sin(w * tau))
-    u = x - fe / k
-    amp = np.hypot(u, v / w)
-    theta0 = np.arctan2(-v / w, u)  # in (−π, −π/2): leaving when u = −(F − f)/k
-    theta_out = -np.arccos(np.clip(-fe / (k * amp), -1.0, 1.0))
-    v_out = w * np.sqrt(np.maximum(amp * amp - (fe / k) ** 2, 0.0))
+    theta0 = np.arctan2(-v / w, x - fe / k)  # in (−π, −π/2): leaving when x = 0
+    # exit speed by energy, exit angle −π + atan(k·v_out/(ω(F − f))) (not an arccos)
+    v_out = np.sqrt(np.maximum(v * v + (k * x * x - 2.0 * fe * x) / p.mass, 0.0))
+    theta_out = -np.pi + np.arctan(k * v_out / (w * fe))
     t_fly, v_imp = _to_plate_from_spring(v_out, p)
     return ts + (theta_out - theta0) / w + t_fly, v_imp
 

@@ -420,21 +420,25 @@ def run_exact(
             _qderiv(X, w, om, V)
             _qderiv(V, w, om, A)
             # -- boundaries --
-            # on a boundary (within rounding) and moving into it: the event is now
+            # _side reads v, then the acceleration, when x sits on a boundary: heading out
+            # of the region there (even from v = 0) means the boundary event is now
+            _qderiv(A, w, om, DDG)
             if not in_spring:
-                if x >= length - xatol and v > 0.0:
-                    tau_evt, kind = 0.0, EV_IMPACT
-                elif x <= xatol and v < 0.0:
-                    tau_evt, kind = 0.0, EV_SPRING_CONTACT
                 for i in range(_NB):
                     G[i] = X[i]
                 G[0] -= length
                 s = _side(G, V, A, w, om, xatol)
-                tt = _first_crossing(G, V, w, om, tau_max, s, xatol) if s < 0.0 else _INF
+                if s > 0.0:
+                    tt = 0.0
+                else:
+                    tt = _first_crossing(G, V, w, om, tau_max, s, xatol)
                 if tt < tau_evt:
                     tau_evt, kind = tt, EV_IMPACT
                 s = _side(X, V, A, w, om, xatol)
-                tt = _first_crossing(X, V, w, om, tau_max, s, xatol) if s > 0.0 else _INF
+                if s < 0.0:
+                    tt = 0.0
+                else:
+                    tt = _first_crossing(X, V, w, om, tau_max, s, xatol)
                 if tt < tau_evt:
                     tau_evt, kind = tt, EV_SPRING_CONTACT
                 for b in range(nbeam):
@@ -450,14 +454,14 @@ def run_exact(
                             # inside the beam is between the edges: moving in blocks it
                             kind = EV_BEAM_BLOCK if (s < 0.0) == (edge == 0) else EV_BEAM_CLEAR
             else:
-                if x >= -xatol and v > 0.0:
-                    tau_evt, kind = 0.0, EV_SPRING_RELEASE
                 s = _side(X, V, A, w, om, xatol)
-                tt = _first_crossing(X, V, w, om, tau_max, s, xatol) if s < 0.0 else _INF
+                if s > 0.0:
+                    tt = 0.0
+                else:
+                    tt = _first_crossing(X, V, w, om, tau_max, s, xatol)
                 if tt < tau_evt:
                     tau_evt, kind = tt, EV_SPRING_RELEASE
             # -- velocity zero --
-            _qderiv(A, w, om, DDG)
             s = _side(V, A, DDG, w, om, vatol)
             tt = _first_crossing(V, A, w, om, tau_max, s, vatol)
             if tt < tau_evt:
