@@ -16,7 +16,10 @@ import numpy as np
 
 from bench.thesis_method import ideal_impact_speeds
 from controller.simulation import linspace, run_strategy, sweep
+from controller.strategies import PartiallyClosedLoop
 from estimator.params import HammerParams
+from estimator.partial_loop import Plant, delta_t, thresholds
+from firmware_sim.plant import Start, simulate_exact
 
 
 def _median_time(fn: Callable[[], Any], repeats: int) -> float:
@@ -71,7 +74,69 @@ def sweep_fig43() -> None:
     )
 
 
-BENCHMARKS = {"sim_ideal_1000": sim_ideal_1000, "sweep_fig43": sweep_fig43}
+def model_dt_per_s() -> None:
+    p = HammerParams()
+    plant = Plant(p.k, p.force, p.length, p.mass)
+    ts = np.linspace(1e-4, 0.3, 2000)[:, None]
+    v0 = np.linspace(0.0, 1.5, 1000)[None, :]
+    wall = _median_time(lambda: delta_t(ts, v0, plant), repeats=5)
+    n = ts.size * v0.size
+    _emit(
+        name="model_dt_per_s",
+        value=n / wall,
+        unit="evaluations/s",
+        baseline=1e7,
+        ratio=n / wall / 1e7,
+        detail="Δt(t_s, v0+) on a 2000 x 1000 grid, all seven cases, one thread",
+        goal="value >= 1e7",
+    )
+
+
+def model_accuracy() -> None:
+    """Largest relative error of the closed forms against the exact simulator, per case,
+    over seeded random plants (k 0.5–2e4 N/m, friction 0/10/45 % of F)."""
+    rng = np.random.default_rng(20261213)
+    worst: dict[str, float] = {}
+    for _ in range(3000):
+        force = rng.uniform(1e-4, 2e-2)
+        hp = HammerParams(
+            k=float(np.exp(rng.uniform(np.log(0.5), np.log(2e4)))),
+            force=force,
+            length=rng.uniform(0.003, 0.1),
+            mass=float(np.exp(rng.uniform(np.log(5e-5), np.log(1e-2)))),
+            friction=float(rng.choice([0.0, 0.1, 0.45])) * force,
+        )
+        plant = Plant(hp.k, hp.force, hp.length, hp.mass, hp.friction)
+        v0 = rng.uniform(0.02, 4.0) * np.sqrt(2 * plant.a_along * plant.length)
+        th = thresholds(np.array(v0), plant)
+        t_s = rng.uniform(0.0, 1.2) * float(th.t_end if np.isfinite(th.t_end) else th.t_c3)
+        cyc = delta_t(t_s, v0, plant)
+        if int(cyc.case) == 0 or t_s <= 0:
+            continue
+        traj = simulate_exact(hp, PartiallyClosedLoop(t_s), 1, start=Start.after_impact(hp, v0))
+        key = f"case_{int(cyc.case)}"
+        err = max(
+            abs(float(cyc.dt) / traj.impact_times[0] - 1),
+            abs(float(cyc.v_impact) / traj.impact_speeds[0] - 1),
+        )
+        worst[key] = max(worst.get(key, 0.0), err)
+    _emit(
+        name="model_accuracy",
+        value=max(worst.values()),
+        unit="max relative error (Δt and impact speed)",
+        baseline=1e-9,
+        ratio=max(worst.values()) / 1e-9,
+        per_case=dict(sorted(worst.items())),
+        goal="<= 1e-9",
+    )
+
+
+BENCHMARKS = {
+    "sim_ideal_1000": sim_ideal_1000,
+    "sweep_fig43": sweep_fig43,
+    "model_dt_per_s": model_dt_per_s,
+    "model_accuracy": model_accuracy,
+}
 
 
 def main(argv: list[str]) -> int:

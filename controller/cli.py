@@ -13,7 +13,8 @@ from typing import Any, NoReturn
 import numpy as np
 
 from controller.config import ROBOT_FLAGS, ConfigError, RobotConfig, robot_config
-from controller.simulation import default_t_s, linspace, run_strategy, sweep
+from controller.simulation import default_t_s, ideal_loop_summary, linspace, run_strategy, sweep
+from estimator.partial_loop import Plant, delta_t, thresholds
 from controller.strategies import STRATEGIES
 
 EXIT_OK = 0
@@ -206,6 +207,73 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# --- hammer model --------------------------------------------------------------------------
+
+
+def _ts_list(text: str) -> list[float]:
+    values = []
+    for part in text.split(","):
+        try:
+            value = float(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{part!r} is not a number") from None
+        if not (math.isfinite(value) and value >= 0):
+            raise argparse.ArgumentTypeError(f"{part!r}: each t_s must be >= 0 s")
+        values.append(value)
+    return values
+
+
+def _null(x: float) -> float | None:
+    return None if not math.isfinite(x) else float(x)
+
+
+def cmd_model(args: argparse.Namespace) -> int:
+    robot = _robot(args)
+    if robot.friction_model != "coulomb":
+        raise UsageError(
+            "hammer model: error: --friction-model rolling: the closed forms cover Coulomb "
+            "friction only (use hammer sim)"
+        )
+    if args.ts is not None and args.v0 is None:
+        raise UsageError("hammer model: error: --ts needs --v0 (the post-impact speed)")
+    p = robot.params()
+    if p.friction >= p.force:
+        raise UsageError(
+            f"hammer model: error: --friction {p.friction}: must be below --force {p.force} "
+            "(the sphere never moves)"
+        )
+    doc: dict[str, Any] = ideal_loop_summary(p)
+    if args.v0 is not None:
+        plant = Plant(p.k, p.force, p.length, p.mass, p.friction)
+        th = thresholds(np.array(args.v0), plant)
+        doc["v0"] = args.v0
+        doc["t_c"] = [_null(float(getattr(th, f"t_c{i}"))) for i in range(1, 6)]
+        if args.ts is not None:
+            cyc = delta_t(np.array(args.ts), args.v0, plant)
+            doc["ts"] = args.ts
+            doc["dt"] = [_null(x) for x in cyc.dt]
+            doc["case"] = [int(c) for c in cyc.case]
+            doc["v_impact"] = [_null(x) for x in cyc.v_impact]
+    if args.json:
+        _emit_json(doc)
+        return EXIT_OK
+    units = {"v_res": "m/s", "x_cs": "m", "omega": "rad/s", "v0": "m/s"}
+    print("ideal closed loop at resonance")
+    for key in ("v_res", "t_res", "t_pos1", "t_pos2", "t_ant1", "t_ant2", "x_cs", "omega"):
+        print(f"  {key:<7} {doc[key]:.9g} {units.get(key, 's')}")
+    if "t_c" in doc:
+        print(f"partial loop after an impact at v0+ = {args.v0:g} m/s")
+        for i, t in enumerate(doc["t_c"], start=1):
+            print(f"  t_c{i}    {'absent' if t is None else f'{t:.9g} s'}")
+    if "ts" in doc:
+        print(f"  {'t_s (s)':>12} {'case':>4} {'dt (s)':>14} {'v_impact (m/s)':>15}")
+        for t, c, d, v in zip(doc["ts"], doc["case"], doc["dt"], doc["v_impact"], strict=True):
+            d_txt = "-" if d is None else f"{d:.9g}"
+            v_txt = "-" if v is None else f"{v:.9g}"
+            print(f"  {t:>12.6g} {c:>4} {d_txt:>14} {v_txt:>15}")
+    return EXIT_OK
+
+
 # --- hammer figures / demo ----------------------------------------------------------------
 
 
@@ -262,6 +330,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="JSON on stdout")
     _add_robot_flags(p)
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser(
+        "model", help="closed forms: ideal resonance, partial-loop thresholds and Δt"
+    )
+    p.add_argument("--v0", type=NONNEG, metavar="V", help="post-impact speed v0+, m/s")
+    p.add_argument("--ts", type=_ts_list, metavar="T1,T2,…", help="switching times t_s, s")
+    p.add_argument("--json", action="store_true", help="JSON on stdout")
+    _add_robot_flags(p)
+    p.set_defaults(func=cmd_model)
 
     p = sub.add_parser("figures", help="write PNGs (and their data as JSON) of thesis figures")
     p.add_argument("--out", type=Path, required=True, metavar="DIR")

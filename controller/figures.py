@@ -18,6 +18,7 @@ from controller.config import RobotConfig
 from controller.simulation import average_speed, default_t_s, linspace, run_strategy, sweep
 from estimator import closed_form as cf
 from estimator.params import HammerParams
+from estimator.partial_loop import Array, Plant, delta_t, thresholds
 from firmware_sim.plant import EventKind
 
 Progress = Callable[[str], None]
@@ -151,11 +152,145 @@ def fig_4_6(p: HammerParams, out: Path, progress: Progress) -> Path:
     return _save(fig, out, "fig4_6", data)
 
 
+CASE_COLOURS = {
+    1: "#4c72b0",
+    2: "#55a868",
+    3: "#c44e52",
+    4: "#000000",
+    5: "#8172b2",
+    6: "#ccb974",
+    7: "#64b5cd",
+}
+CASE_NAMES = {
+    1: "i: turns before the spring",
+    2: "ii: switch before the spring",
+    3: "iii: switch while compressing",
+    5: "v: switch during the rebound",
+    6: "vi: switch after the spring",
+    7: "vii: no switch before impact",
+}
+
+
+def _plant(p: HammerParams) -> Plant:
+    return Plant(p.k, p.force, p.length, p.mass, p.friction)
+
+
+def fig_4_5(p: HammerParams, out: Path) -> Path:
+    """Δt against t_s for several v0+, the regions of eq. 4.9 shaded."""
+    plant = _plant(p)
+    ts = np.linspace(1e-4, 0.3, 1500)[:, None]
+    v_dense = np.linspace(0.0, 1.5, 151)[None, :]
+    dense = delta_t(ts, v_dense, plant)
+    fig, ax = plt.subplots(figsize=(8, 5.2))
+    for case, colour in CASE_COLOURS.items():
+        if case == 4:
+            continue
+        d = np.where(dense.case == case, dense.dt, np.nan)
+        ax.plot(ts[:, 0], d, color=colour, lw=0.6, alpha=0.35)
+        ax.plot([], [], color=colour, lw=6, alpha=0.5, label=CASE_NAMES[case])
+    highlight = [0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5]
+    data: dict[str, Any] = {"t_s": ts[:, 0].tolist(), "curves": []}
+    for v0 in highlight:
+        cyc = delta_t(ts[:, 0], v0, plant)
+        ax.plot(ts[:, 0], cyc.dt, color="k", lw=1.0)
+        j = int(np.argmin(np.abs(ts[:, 0] - 0.27)))
+        ax.annotate(
+            f"{v0:g} m/s",
+            (ts[j, 0], cyc.dt[j]),
+            fontsize=7,
+            xytext=(2, 2),
+            textcoords="offset points",
+        )
+        tc3 = float(thresholds(np.array(v0), plant).t_c3)
+        ax.plot([tc3], [float(delta_t(tc3, v0, plant).dt)], "ko", ms=3)
+        data["curves"].append({"v0": v0, "dt": cyc.dt.tolist(), "case": cyc.case.tolist()})
+    ax.plot(ts[:, 0], (2 + np.sqrt(2)) * ts[:, 0], "k--", lw=0.8, label="Δt = (2 + √2)·t_s")
+    ax.plot([], [], "ko", ms=3, label="iv: t_s = t_c3 (ideal switch)")
+    ax.set_xlim(0, 0.3)
+    ax.set_ylim(0, 0.45)
+    ax.set_xlabel("posterior switching time t_s (s)")
+    ax.set_ylabel("time between impacts Δt (s)")
+    ax.set_title("Fig. 4.5: Δt against t_s; black: v0+ = 0 … 1.5 m/s")
+    ax.legend(fontsize=7, loc="upper left")
+    ax.grid(alpha=0.3)
+    fig.text(0.01, -0.02, _params_note(p), fontsize=7)
+    return _save(fig, out, "fig4_5", data)
+
+
+def solution_count(ts: Array, dt_levels: Array, v0: Array, p: Plant) -> Array:
+    """How many v0+ in the sampled range give each (t_s, Δt): 0, 1 (region B), 2+ (A)."""
+    surf = delta_t(ts[:, None], v0[None, :], p).dt  # (n_ts, n_v0)
+    diff = surf[:, None, :] - dt_levels[None, :, None]  # (n_ts, n_levels, n_v0)
+    sign = np.sign(diff)
+    crossings = np.sum(sign[:, :, 1:] * sign[:, :, :-1] < 0, axis=2)
+    return crossings.T  # (n_levels, n_ts)
+
+
+def fig_4_7_4_8(p: HammerParams, out: Path) -> list[Path]:
+    """The Δt surface over (t_s, v0+) and its side view with regions A (two v0+) and B."""
+    plant = _plant(p)
+    ts = np.linspace(2e-3, 0.2, 160)
+    v0 = np.linspace(0.0, 1.5, 121)
+    cyc = delta_t(ts[:, None], v0[None, :], plant)
+    fig = plt.figure(figsize=(8, 6))
+    ax = fig.add_subplot(projection="3d")
+    T, V = np.meshgrid(ts, v0, indexing="ij")
+    colours = np.vectorize(lambda c: CASE_COLOURS.get(int(c), "#999999"))(cyc.case)
+    ax.plot_surface(
+        T,
+        V,
+        cyc.dt,
+        facecolors=colours,
+        rstride=2,
+        cstride=2,
+        linewidth=0,
+        antialiased=False,
+        shade=False,
+    )
+    ax.set_xlabel("t_s (s)")
+    ax.set_ylabel("v0+ (m/s)")
+    ax.set_zlabel("Δt (s)")
+    ax.set_title("Fig. 4.7: Δt(t_s, v0+), coloured by case of eq. 4.9")
+    for case in (1, 2, 3, 5, 6, 7):
+        ax.plot([], [], color=CASE_COLOURS[case], lw=6, label=CASE_NAMES[case])
+    ax.legend(fontsize=7, loc="upper left")
+    ax.view_init(elev=28, azim=-135)
+    data = {"t_s": ts.tolist(), "v0": v0.tolist(), "dt": cyc.dt.tolist(), "case": cyc.case.tolist()}
+    surface_png = _save(fig, out, "fig4_7", data)
+
+    levels = np.linspace(0.02, 0.45, 260)
+    count = solution_count(ts, levels, np.linspace(0.0, 1.5, 601), plant)
+    fig, ax = plt.subplots(figsize=(8, 5.2))
+    cmap = matplotlib.colors.ListedColormap(["#ffffff", "#b7d7e8", "#f4b6b6"])
+    ax.imshow(
+        np.minimum(count, 2),
+        origin="lower",
+        aspect="auto",
+        cmap=cmap,
+        vmin=0,
+        vmax=2,
+        extent=(ts[0], ts[-1], levels[0], levels[-1]),
+    )
+    cs = ax.contour(T, cyc.dt, V, levels=[0.25, 0.5, 0.75, 1.0, 1.25], colors="k", linewidths=0.6)
+    ax.clabel(cs, fmt="%.2f m/s", fontsize=7)
+    ax.plot([], [], color="#b7d7e8", lw=8, label="B: one v0+ (unique estimate)")
+    ax.plot([], [], color="#f4b6b6", lw=8, label="A: two v0+ (spring contact decides)")
+    ax.set_xlabel("t_s (s)")
+    ax.set_ylabel("Δt (s)")
+    ax.set_title("Fig. 4.8: side view; lines: v0+ along the surface")
+    ax.legend(fontsize=8, loc="upper left")
+    side = {"t_s": ts.tolist(), "dt_levels": levels.tolist(), "solutions": count.tolist()}
+    return [surface_png, _save(fig, out, "fig4_8", side)]
+
+
 def write_all(robot: RobotConfig, out: Path, progress: Progress) -> list[Path]:
     p = robot.params()
     paths = [fig_4_1(p, out), fig_4_2(p, out)]
     paths.append(fig_4_3(p, out, progress))
+    progress("fig4_5, fig4_7, fig4_8: closed-form Δt")
+    paths.append(fig_4_5(p, out))
     paths.append(fig_4_6(p, out, progress))
+    paths += fig_4_7_4_8(p, out)
     return paths
 
 

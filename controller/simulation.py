@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.strategies import make_strategy
+from estimator import closed_form as cf
 from estimator.closed_form import ideal_switch_time
 from estimator.params import HammerParams
 from firmware_sim.plant import FrictionModel, Trajectory, simulate_exact
@@ -19,6 +20,24 @@ def default_t_s(params: HammerParams) -> float:
     """t_s of the ideal closed loop at resonance (impact → maximum compression), s."""
     friction = params.friction if params.friction < params.force else 0.0
     return ideal_switch_time(params.k, params.e, params.force, params.length, params.mass, friction)
+
+
+def ideal_loop_summary(params: HammerParams) -> dict[str, float]:
+    """v_res, t_res, its four parts, x_cs (at resonance) and ω (eqs. 4.1–4.8)."""
+    args = (params.force, params.length, params.mass, params.friction)
+    k, e = params.k, params.e
+    v = cf.v_res(k, e, *args)
+    x = float(cf.x_cs(e * v, k, *args))
+    return {
+        "v_res": v,
+        "t_res": cf.t_res(k, e, *args),
+        "t_pos1": float(cf.t_pos1(e * v, *args)),
+        "t_pos2": float(cf.t_pos2(e * v, k, *args)),
+        "t_ant1": float(cf.t_ant1(x, k, params.force, params.mass, params.friction)),
+        "t_ant2": float(cf.t_ant2(v, *args)),
+        "x_cs": x,
+        "omega": cf.omega(k, params.mass),
+    }
 
 
 def run_strategy(

@@ -247,3 +247,67 @@ def test_deploy_example_params_are_the_defaults(capsys: pytest.CaptureFixture[st
     _, from_file, _ = run(capsys, "sim", "--impacts", "20", "--params", str(example), "--json")
     _, default, _ = run(capsys, "sim", "--impacts", "20", "--json")
     assert json.loads(from_file) == json.loads(default)
+
+
+def test_model_json_contract(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run(capsys, "model", "--json")
+    assert code == 0
+    doc = json.loads(out)
+    keys = {"v_res", "t_res", "t_pos1", "t_pos2", "t_ant1", "t_ant2", "x_cs", "omega"}
+    assert keys <= doc.keys()
+    assert doc["t_res"] == pytest.approx(
+        doc["t_pos1"] + doc["t_pos2"] + doc["t_ant1"] + doc["t_ant2"]
+    )
+    # against the simulator: the ideal loop settles at v_res with period t_res
+    _, sim, _ = run(capsys, "sim", "--impacts", "300", "--json")
+    times = json.loads(sim)["impact_times"]
+    assert json.loads(sim)["impact_velocities"][-1] == pytest.approx(doc["v_res"], rel=1e-12)
+    assert times[-1] - times[-2] == pytest.approx(doc["t_res"], rel=1e-10)
+
+
+def test_model_thresholds_and_dt(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run(capsys, "model", "--v0", "0.3", "--ts", "0.01,0.05,0.1,0.2", "--json")
+    assert code == 0
+    doc = json.loads(out)
+    assert len(doc["t_c"]) == 5 and all(t is not None for t in doc["t_c"])
+    assert doc["ts"] == [0.01, 0.05, 0.1, 0.2]
+    assert doc["case"] == [1, 2, 6, 7]
+    assert len(doc["dt"]) == len(doc["v_impact"]) == 4
+    assert doc["dt"][-1] == pytest.approx(doc["t_c"][4])  # case vii: Δt = t_c5
+    # t_c1 is null when v0+² ≥ 2aL
+    _, fast, _ = run(capsys, "model", "--v0", "1.0", "--json")
+    assert json.loads(fast)["t_c"][0] is None
+
+
+def test_model_friction_gives_absent_thresholds_and_case_0(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    code, out, _ = run(
+        capsys, "model", "--friction", "7e-4", "--v0", "0.05", "--ts", "0.02,0.3", "--json"
+    )
+    assert code == 0
+    doc = json.loads(out)
+    assert doc["t_c"][4] is None  # never back on the plate under the posterior force
+    assert doc["case"][1] == 0 and doc["dt"][1] is None
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["model", "--ts", "0.1"], "--ts needs --v0"),
+        (["model", "--v0", "-1"], "--v0"),
+        (["model", "--v0", "0.3", "--ts", "0.1,x"], "--ts"),
+        (["model", "--friction", "2e-3"], "--friction"),
+        (["model", "--friction-model", "rolling"], "--friction-model"),
+    ],
+)
+def test_model_bad_input(argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = run(capsys, *argv)
+    assert code == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1 and needle in err
+
+
+def test_model_table(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run(capsys, "model", "--v0", "0.3", "--ts", "0.05")
+    assert code == 0
+    assert "v_res" in out and "t_c5" in out and "case" in out

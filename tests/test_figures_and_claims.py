@@ -107,6 +107,31 @@ def test_fig_4_6_cut_off_frequency_falls_with_friction(figures: Path) -> None:
     assert heavy[-1][2] < heavy[0][2]  # ...at a lower frequency the higher the friction
 
 
+def test_fig_4_5_shows_all_cases_and_the_region_i_line(figures: Path) -> None:
+    doc = _data(figures, "fig4_5")
+    ts = np.array(doc["t_s"])
+    seen = set()
+    for curve in doc["curves"]:
+        seen |= set(curve["case"])
+        if curve["v0"] == 0.0:
+            dt, case = np.array(curve["dt"]), np.array(curve["case"])
+            np.testing.assert_allclose(dt[case == 1], (2 + np.sqrt(2)) * ts[case == 1], rtol=1e-13)
+    assert {1, 2, 3, 5, 6, 7} <= seen
+
+
+def test_fig_4_8_regions_a_and_b(figures: Path) -> None:
+    _data(figures, "fig4_7")
+    doc = _data(figures, "fig4_8")
+    count = np.array(doc["solutions"])  # (levels, t_s)
+    ts = np.array(doc["t_s"])
+    levels = np.array(doc["dt_levels"])
+    # thesis §4.2.3: two v0+ for high Δt at low t_s (A), one for low Δt at high t_s (B)
+    low_ts, high_ts = ts < 0.02, ts > 0.12
+    high_dt, low_dt = levels > 0.25, (levels > 0.06) & (levels < 0.2)
+    assert np.any(count[np.ix_(high_dt, low_ts)] >= 2)
+    assert np.all(count[np.ix_(low_dt, high_ts)] == 1)
+
+
 def test_demo_prints_table_and_picture(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["demo", "--out", str(tmp_path), "--impacts", "200"]) == 0
     out = capsys.readouterr().out
