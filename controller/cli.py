@@ -14,8 +14,8 @@ import numpy as np
 
 from controller.config import ROBOT_FLAGS, ConfigError, RobotConfig, robot_config
 from controller.simulation import default_t_s, ideal_loop_summary, linspace, run_strategy, sweep
-from estimator.partial_loop import Plant, delta_t, thresholds
 from controller.strategies import STRATEGIES
+from estimator.partial_loop import Plant, delta_t, thresholds
 
 EXIT_OK = 0
 EXIT_USAGE = 2

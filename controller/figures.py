@@ -13,6 +13,7 @@ import matplotlib
 matplotlib.use("Agg")  # no display anywhere
 import matplotlib.pyplot as plt
 import numpy as np
+import numpy.typing as npt
 
 from controller.config import RobotConfig
 from controller.simulation import average_speed, default_t_s, linspace, run_strategy, sweep
@@ -217,12 +218,12 @@ def fig_4_5(p: HammerParams, out: Path) -> Path:
     return _save(fig, out, "fig4_5", data)
 
 
-def solution_count(ts: Array, dt_levels: Array, v0: Array, p: Plant) -> Array:
+def solution_count(ts: Array, dt_levels: Array, v0: Array, p: Plant) -> npt.NDArray[np.int64]:
     """How many v0+ in the sampled range give each (t_s, Δt): 0, 1 (region B), 2+ (A)."""
     surf = delta_t(ts[:, None], v0[None, :], p).dt  # (n_ts, n_v0)
     diff = surf[:, None, :] - dt_levels[None, :, None]  # (n_ts, n_levels, n_v0)
     sign = np.sign(diff)
-    crossings = np.sum(sign[:, :, 1:] * sign[:, :, :-1] < 0, axis=2)
+    crossings: npt.NDArray[np.int64] = np.sum(sign[:, :, 1:] * sign[:, :, :-1] < 0, axis=2)
     return crossings.T  # (n_levels, n_ts)
 
 
