@@ -15,6 +15,7 @@ import numpy as np
 from controller.config import ROBOT_FLAGS, ConfigError, RobotConfig, robot_config
 from controller.simulation import default_t_s, ideal_loop_summary, linspace, run_strategy, sweep
 from controller.strategies import STRATEGIES
+from firmware_sim.plant import EventKind, Trajectory
 from estimator.partial_loop import Plant, delta_t, thresholds
 
 EXIT_OK = 0
@@ -98,6 +99,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
     robot = _robot(args)
     params = robot.params()
     t_s = args.ts if args.ts is not None else default_t_s(params)
+    for xb in args.beam:
+        if not 0.0 <= xb <= params.length:
+            raise UsageError(
+                f"hammer sim: error: --beam {xb}: must lie in the free region [0, L = {params.length}]"
+            )
     traj = run_strategy(
         params,
         args.strategy,
@@ -105,6 +111,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         t_s=t_s,
         freq=args.freq,
         friction_model=robot.friction_model,
+        beams=tuple(args.beam),
+        log_events=args.events or bool(args.beam),
     )
     n = traj.impact_speeds.size
     if n < args.impacts:
@@ -118,6 +126,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
                 "t_s": t_s if args.strategy == "partial" else None,
                 "freq": args.freq if args.strategy.startswith("open") else None,
                 "end_reason": traj.end_reason.name.lower(),
+                **_event_log(traj, args),
             }
         )
         return EXIT_OK
@@ -143,6 +152,23 @@ def cmd_sim(args: argparse.Namespace) -> int:
     for key, value in rows:
         print(f"{key:<{width}}  {value}")
     return EXIT_OK
+
+
+def _event_log(traj: Trajectory, args: argparse.Namespace) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if args.beam:
+        block = traj.event_kinds == EventKind.BEAM_BLOCK
+        clear = traj.event_kinds == EventKind.BEAM_CLEAR
+        out["beam_block_times"] = _floats(traj.event_times[block])
+        out["beam_clear_times"] = _floats(traj.event_times[clear])
+    if args.events:
+        out["events"] = [
+            {"t": float(t), "kind": EventKind(k).name.lower(), "x": float(x), "v": float(v)}
+            for t, k, x, v in zip(
+                traj.event_times, traj.event_kinds, traj.event_x, traj.event_v, strict=True
+            )
+        ]
+    return out
 
 
 # --- hammer sweep -------------------------------------------------------------------------
@@ -312,6 +338,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--freq", type=POSITIVE, default=7.5, metavar="HZ", help="open loop: f (7.5)")
     p.add_argument("--impacts", type=COUNT, default=1000, metavar="N")
+    p.add_argument(
+        "--beam",
+        type=NONNEG,
+        action="append",
+        default=[],
+        metavar="M",
+        help="a laser beam at x = M (repeatable): JSON gains beam_block_times, beam_clear_times",
+    )
+    p.add_argument("--events", action="store_true", help="JSON gains the full event log")
     p.add_argument("--json", action="store_true", help="JSON on stdout")
     _add_robot_flags(p)
     p.set_defaults(func=cmd_sim)

@@ -48,12 +48,13 @@ def run_strategy(
     t_s: float | None = None,
     freq: float = 7.5,
     friction_model: FrictionModel = "coulomb",
+    beams: tuple[float, ...] = (),
     log_events: bool = False,
 ) -> Trajectory:
     """One run from rest on the plate."""
     policy = make_strategy(strategy, t_s=default_t_s(params) if t_s is None else t_s, freq=freq)
     return simulate_exact(
-        params, policy, n_impacts, friction_model=friction_model, log_events=log_events
+        params, policy, n_impacts, friction_model=friction_model, beams=beams, log_events=log_events
     )
 
 
