@@ -15,8 +15,8 @@ import numpy as np
 from controller.config import ROBOT_FLAGS, ConfigError, RobotConfig, robot_config
 from controller.simulation import default_t_s, ideal_loop_summary, linspace, run_strategy, sweep
 from controller.strategies import STRATEGIES
-from firmware_sim.plant import EventKind, Trajectory
 from estimator.partial_loop import Plant, delta_t, thresholds
+from firmware_sim.plant import EventKind, Trajectory
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -102,7 +102,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     for xb in args.beam:
         if not 0.0 <= xb <= params.length:
             raise UsageError(
-                f"hammer sim: error: --beam {xb}: must lie in the free region [0, L = {params.length}]"
+                f"hammer sim: error: --beam {xb}: must lie in the free region "
+                f"[0, L = {params.length}]"
             )
     traj = run_strategy(
         params,

@@ -314,12 +314,12 @@ def test_model_table(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_sim_beam_times_give_the_laser_speed(capsys: pytest.CaptureFixture[str]) -> None:
-    # thesis §5.3: the beam is interrupted for t_i = 2·r_s/v
+    # thesis §5.3: the beam is interrupted for t_i = 2·r_s/v; under the constant force in the
+    # free region 2·r_s/t_i is exactly the mean of the speeds at the two edges
     _, out, _ = run(capsys, "sim", "--impacts", "200", "--beam", "0.015", "--events", "--json")
     doc = json.loads(out)
     block, clear = np.array(doc["beam_block_times"]), np.array(doc["beam_clear_times"])
     assert block.size == clear.size == 400
-    at_block = {e["t"]: e["v"] for e in doc["events"] if e["kind"] == "beam_block"}
-    v = np.array([abs(at_block[t]) for t in block])
-    t_i = clear - block
-    np.testing.assert_allclose(2 * 0.0025 / t_i, v, rtol=5e-3)  # speed changes across the beam
+    speed = {e["t"]: abs(e["v"]) for e in doc["events"] if e["kind"].startswith("beam")}
+    mean = np.array([(speed[b] + speed[c]) / 2 for b, c in zip(block, clear, strict=True)])
+    np.testing.assert_allclose(2 * 0.0025 / (clear - block), mean, rtol=1e-9)
