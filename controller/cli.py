@@ -301,6 +301,94 @@ def cmd_model(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# --- hammer coil / mri / buoyancy ------------------------------------------------------------
+
+
+def cmd_coil(args: argparse.Namespace) -> int:
+    from estimator.bench_coils import DRIVER_V, Bench, rise_time
+
+    bench = Bench(gap=args.gap)
+    i_ant, i_post = bench.currents(args.energised, args.current)
+    b, g = bench.axis_field(i_ant, i_post, 0.0)
+    force, saturated = bench.force(0.0, i_ant, i_post, args.sphere_radius, args.mu_r, args.ms)
+    r = bench.resistance
+    ind = bench.self_inductance()
+    doc = {
+        "B_center_T": float(b),
+        "dBdz_center_T_per_m": float(g),
+        "R_ohm": r,
+        "L_H": ind,
+        "M_mutual_H": bench.mutual_inductance(),
+        "didt_max_A_per_s": DRIVER_V / ind,
+        "force_center_N": float(force),
+        "rise_time_s": rise_time(r, ind, target=abs(args.current)),
+        "saturated": bool(saturated),
+        "turns": bench.turns,
+        "energised": args.energised,
+        "current_A": args.current,
+        "gap_m": args.gap,
+    }
+    if args.axis_plot is not None:
+        from controller import figures
+
+        doc["axis_plot"] = str(figures.coil_axis_plot(bench, args, args.axis_plot))
+    if args.json:
+        _emit_json(
+            {
+                k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                for k, v in doc.items()
+            }
+        )
+        return EXIT_OK
+    for key, value in doc.items():
+        print(f"{key:<20} {value:.6g}" if isinstance(value, float) else f"{key:<20} {value}")
+    return EXIT_OK
+
+
+def cmd_mri(args: argparse.Namespace) -> int:
+    from estimator.magnetics import mri_force
+
+    force, saturated = mri_force(args.b0, args.gradient, args.sphere_radius, args.mu_r, args.ms)
+    doc = {"force_N": force, "saturated": saturated}
+    if args.json:
+        _emit_json(doc)
+    else:
+        print(f"force     {force:.6g} N\nsaturated {saturated}")
+    return EXIT_OK
+
+
+def cmd_buoyancy(args: argparse.Namespace) -> int:
+    from estimator.magnetics import buoyancy
+
+    doc = buoyancy(args.volume, args.mass, args.fluid_density)
+    if args.json:
+        _emit_json(doc)
+    else:
+        for key, value in doc.items():
+            print(f"{key:<24} {value}")
+    return EXIT_OK
+
+
+def _add_sphere_flags(p: argparse.ArgumentParser) -> None:
+    from estimator.magnetics import MS_STEEL_A_PER_M
+
+    p.add_argument("--sphere-radius", type=POSITIVE, default=0.0025, metavar="M")
+    p.add_argument(
+        "--mu-r",
+        type=_number(float, lambda x: _finite(x) and x >= 1, ">= 1"),
+        default=1000.0,
+        metavar="X",
+        help="relative permeability (1000)",
+    )
+    p.add_argument(
+        "--ms",
+        type=POSITIVE,
+        default=MS_STEEL_A_PER_M,
+        metavar="A_PER_M",
+        help=f"saturation magnetisation ({MS_STEEL_A_PER_M:g}, bearing steel)",
+    )
+
+
 # --- hammer figures / demo ----------------------------------------------------------------
 
 
@@ -375,6 +463,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="JSON on stdout")
     _add_robot_flags(p)
     p.set_defaults(func=cmd_model)
+
+    p = sub.add_parser("coil", help="the Table 5.1 bench coils: field, R, L, force at the centre")
+    p.add_argument("--current", type=FINITE, default=15.0, metavar="A")
+    p.add_argument(
+        "--gap", type=POSITIVE, default=0.05, metavar="M", help="face-to-face gap (0.05)"
+    )
+    p.add_argument(
+        "--energised",
+        choices=("anterior", "posterior", "both-same", "both-opposite"),
+        default="posterior",
+    )
+    p.add_argument(
+        "--axis-plot", type=Path, metavar="FILE.png", help="B, dB/dz and force along the axis"
+    )
+    p.add_argument("--json", action="store_true", help="JSON on stdout")
+    _add_sphere_flags(p)
+    p.set_defaults(func=cmd_coil)
+
+    p = sub.add_parser("mri", help="force on the saturated sphere in an MRI gradient")
+    p.add_argument("--b0", type=POSITIVE, required=True, metavar="T")
+    p.add_argument(
+        "--gradient", type=FINITE, required=True, metavar="T_PER_M", help="40 mT/m is 0.04"
+    )
+    p.add_argument("--json", action="store_true", help="JSON on stdout")
+    _add_sphere_flags(p)
+    p.set_defaults(func=cmd_mri)
+
+    p = sub.add_parser("buoyancy", help="density of a robot design against blood (eq. 3.13)")
+    p.add_argument("--volume", type=POSITIVE, required=True, metavar="M3")
+    p.add_argument("--mass", type=POSITIVE, required=True, metavar="KG")
+    p.add_argument("--fluid-density", type=POSITIVE, default=1060.0, metavar="KG_PER_M3")
+    p.add_argument("--json", action="store_true", help="JSON on stdout")
+    p.set_defaults(func=cmd_buoyancy)
 
     p = sub.add_parser("figures", help="write PNGs (and their data as JSON) of thesis figures")
     p.add_argument("--out", type=Path, required=True, metavar="DIR")

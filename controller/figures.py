@@ -18,6 +18,7 @@ import numpy.typing as npt
 from controller.config import RobotConfig
 from controller.simulation import average_speed, default_t_s, linspace, run_strategy, sweep
 from estimator import closed_form as cf
+from estimator.bench_coils import LENGTH_M, Bench
 from estimator.params import HammerParams
 from estimator.partial_loop import Array, Plant, delta_t, thresholds
 from firmware_sim.plant import EventKind
@@ -331,3 +332,34 @@ def demo(robot: RobotConfig, out: Path, n_impacts: int) -> tuple[str, Path]:
     ax.grid(alpha=0.3)
     png = _save(fig, out, "demo_strategies", data)
     return "\n".join(lines), png
+
+
+def coil_axis_plot(bench: Bench, args: Any, path: Path) -> Path:
+    """B, dB/dz and the force on the sphere along the bench axis."""
+    i_ant, i_post = bench.currents(args.energised, args.current)
+    half = bench.gap / 2 + LENGTH_M + 0.03
+    z = np.linspace(-half, half, 801)
+    b, g = bench.axis_field(i_ant, i_post, z)
+    f, _ = bench.force(z, i_ant, i_post, args.sphere_radius, args.mu_r, args.ms)
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
+    for ax, y, label in zip(
+        axes,
+        (b * 1e3, g, f * 1e3),
+        ("B_z (mT)", "dB_z/dz (T/m)", "force on sphere (mN)"),
+        strict=True,
+    ):
+        ax.plot(z * 1e3, y)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        for coil in (bench.posterior, bench.anterior):
+            lo = (coil.z_center - coil.length / 2) * 1e3
+            ax.axvspan(lo, lo + coil.length * 1e3, color="orange", alpha=0.15)
+    axes[-1].set_xlabel("z along the axis (mm); shaded: windings; + toward the anterior coil")
+    axes[0].set_title(
+        f"Bench coils ({args.energised}, {args.current:g} A, gap {bench.gap * 1e3:g} mm, "
+        f"{bench.turns:g} turns); sphere r = {args.sphere_radius * 1e3:g} mm"
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path

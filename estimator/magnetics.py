@@ -1,0 +1,236 @@
+"""Fields, inductances and forces of circular coils, and the force on the steel sphere.
+
+Pure, vectorised functions of numbers and arrays (SI units; axisymmetric: ρ radial, z
+axial). The loop field avoids the cancellations of the Smythe form (thesis eqs. 3.5–3.6,
+garbled in print; ERRATA) near the axis and far away: with D₂ = (a+ρ)² + z²,
+D₁ = (a−ρ)² + z², m = 4aρ/D₂ and
+
+    g(m) = [m·K(m) − (2 − m)(K(m) − E(m))]/m²   (a power series below m = 0.3),
+
+    B_z = (μ0·I/π)·a²·(E − 4ρ²·g/D₂)/(D₁·√D₂),    B_ρ = (4μ0·I/π)·a²·ρ·z·g/(D₁·D₂^{3/2}),
+
+which equal the Smythe expressions identically and keep full precision on the axis
+(B_ρ ∝ ρ), in the far field (the dipole) and near the wire (K from ellipkm1(D₁/D₂)).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy.constants import mu_0
+from scipy.special import ellipe, ellipkm1, gammaln
+
+Array = npt.NDArray[np.float64]
+ArrayLike = npt.ArrayLike
+
+MU0 = mu_0  # vacuum permeability, CODATA 2018 (scipy.constants), H/m
+
+
+def _series_coefficients(n_terms: int) -> tuple[Array, Array]:
+    """Taylor coefficients of g(m) and of f1(m) = (K − E)/m, from those of K and E."""
+    n = np.arange(n_terms + 2)
+    c2 = np.exp(2.0 * (gammaln(2 * n + 1) - 2 * n * np.log(2.0) - 2 * gammaln(n + 1)))
+    k_n = c2  # K = π/2·Σ k_n mⁿ
+    e_n = c2 / (1.0 - 2.0 * n)  # E = π/2·Σ e_n mⁿ
+    j = np.arange(2, n_terms + 2)
+    g = 0.5 * np.pi * (2.0 * k_n[j - 1] - e_n[j - 1] - 2.0 * (k_n[j] - e_n[j]))
+    f1 = 0.5 * np.pi * (k_n[1 : n_terms + 1] - e_n[1 : n_terms + 1])
+    return g, f1
+
+
+_G_SERIES, _F1_SERIES = _series_coefficients(44)  # 0.3⁴⁴ ≈ 1e-23: series exhausted
+_M_SERIES = 0.3
+
+
+def _g_f1(m: Array) -> tuple[Array, Array]:
+    """g(m) and f1(m) = (K − E)/m, accurate for all m in [0, 1)."""
+    g = np.empty_like(m)
+    f1 = np.empty_like(m)
+    small = m < _M_SERIES
+    ms = m[small]
+    g[small] = np.polynomial.polynomial.polyval(ms, _G_SERIES)
+    f1[small] = np.polynomial.polynomial.polyval(ms, _F1_SERIES)
+    mb = m[~small]
+    k = ellipkm1(1.0 - mb)
+    e = ellipe(mb)
+    g[~small] = (mb * k - (2.0 - mb) * (k - e)) / (mb * mb)
+    f1[~small] = (k - e) / mb
+    return g, f1
+
+
+def loop_field(
+    a: ArrayLike, current: ArrayLike, rho: ArrayLike, z: ArrayLike
+) -> tuple[Array, Array]:
+    """(B_ρ, B_z) in T of a loop of radius a (m) in the plane z = 0 carrying current (A).
+
+    On the wire itself the field is infinite; there (ρ = a, z = 0) NaN is returned.
+    """
+    a, current, rho, z = np.broadcast_arrays(
+        *(np.asarray(v, dtype=np.float64) for v in (a, current, rho, z))
+    )
+    d2 = (a + rho) ** 2 + z * z
+    d1 = (a - rho) ** 2 + z * z
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m = np.where(d2 > 0, 4.0 * a * rho / d2, 0.0)
+        g, _ = _g_f1(np.ravel(m))
+        g = g.reshape(m.shape)
+        e = ellipe(m)
+        bz = MU0 * current / np.pi * a * a * (e - 4.0 * rho * rho * g / d2) / (d1 * np.sqrt(d2))
+        br = 4.0 * MU0 * current / np.pi * a * a * rho * z * g / (d1 * d2**1.5)
+    on_wire = d1 == 0
+    return np.where(on_wire, np.nan, br), np.where(on_wire, np.nan, bz)
+
+
+def loop_axis_field(a: ArrayLike, current: ArrayLike, z: ArrayLike) -> tuple[Array, Array]:
+    """B_z and dB_z/dz on the axis of a loop: μ0·I·a²/(2(a²+z²)^{3/2}) and its derivative."""
+    a, current, z = (np.asarray(v, dtype=np.float64) for v in (a, current, z))
+    s = a * a + z * z
+    bz = MU0 * current * a * a / (2.0 * s**1.5)
+    return bz, -3.0 * z * bz / s
+
+
+def mutual_inductance_loops(a: ArrayLike, b: ArrayLike, d: ArrayLike) -> Array:
+    """Mutual inductance (H) of coaxial loops of radii a, b (m), d (m) apart.
+
+    μ0·√(ab)·[(2/k − k)K − (2/k)E] (Maxwell), rewritten as μ0·√(ab)·k³·(f1 − g) with
+    k² = 4ab/((a+b)² + d²): no cancellation when the loops are far apart.
+    """
+    a, b, d = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (a, b, d)))
+    m = 4.0 * a * b / ((a + b) ** 2 + d * d)
+    g, f1 = _g_f1(np.ravel(m))
+    out: Array = MU0 * np.sqrt(a * b) * m**1.5 * (f1 - g).reshape(m.shape)
+    return out
+
+
+@dataclass(frozen=True)
+class ThickCoil:
+    """A solenoid with a rectangular winding section: radii r_in..r_out, axial length, turns,
+    centred at z_center on the axis (all m). The current density is uniform."""
+
+    r_in: float
+    r_out: float
+    length: float
+    turns: float
+    z_center: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.r_in < self.r_out:
+            raise ValueError(f"radii {self.r_in!r}, {self.r_out!r}: need 0 < r_in < r_out")
+        if self.length <= 0 or self.turns <= 0:
+            raise ValueError("length and turns must be > 0")
+
+    def nodes(self, n_r: int, n_z: int) -> tuple[Array, Array, Array]:
+        """Gauss–Legendre loops (radius, z, turns carried) that stand for the winding."""
+        xr, wr = np.polynomial.legendre.leggauss(n_r)
+        xz, wz = np.polynomial.legendre.leggauss(n_z)
+        radii = 0.5 * (self.r_in + self.r_out) + 0.5 * (self.r_out - self.r_in) * xr
+        zs = self.z_center + 0.5 * self.length * xz
+        share = np.outer(wr, wz) / 4.0  # weights sum to 4 over [-1, 1]²
+        rr, zz = np.meshgrid(radii, zs, indexing="ij")
+        return rr.ravel(), zz.ravel(), (self.turns * share).ravel()
+
+    def field(
+        self, current: float, rho: ArrayLike, z: ArrayLike, n_r: int = 20, n_z: int = 20
+    ) -> tuple[Array, Array]:
+        """(B_ρ, B_z) in T; accuracy against node count: docs/magnetics.md."""
+        rho = np.asarray(rho, dtype=np.float64)
+        z = np.asarray(z, dtype=np.float64)
+        ra, za, ta = self.nodes(n_r, n_z)
+        br = np.zeros(np.broadcast_shapes(rho.shape, z.shape))
+        bz = np.zeros_like(br)
+        for a_i, z_i, t_i in zip(ra, za, ta, strict=True):
+            dbr, dbz = loop_field(a_i, current * t_i, rho, z - z_i)
+            br += dbr
+            bz += dbz
+        return br, bz
+
+    def axis_field(self, current: float, z: ArrayLike) -> tuple[Array, Array]:
+        """Closed-form B_z and dB_z/dz on the axis (the check on the quadrature)."""
+        z = np.asarray(z, dtype=np.float64) - self.z_center
+        r1, r2, half = self.r_in, self.r_out, 0.5 * self.length
+        c = MU0 * self.turns * current / (2.0 * self.length * (r2 - r1))
+
+        def term(u: Array) -> tuple[Array, Array]:
+            s2 = np.sqrt(r2 * r2 + u * u)
+            s1 = np.sqrt(r1 * r1 + u * u)
+            log = np.log((r2 + s2) / (r1 + s1))
+            # d/du [u·log] = log + u·(u/(s2(r2+s2)) − u/(s1(r1+s1)))
+            return u * log, log + u * u * (1.0 / (s2 * (r2 + s2)) - 1.0 / (s1 * (r1 + s1)))
+
+        fp, dfp = term(z + half)
+        fm, dfm = term(z - half)
+        return c * (fp - fm), c * (dfp - dfm)
+
+
+def coil_mutual_inductance(c1: ThickCoil, c2: ThickCoil, n: int = 16) -> float:
+    """Mutual inductance of two coaxial coils, H: Gauss–Legendre over both windings."""
+    a1, z1, t1 = c1.nodes(n, n)
+    a2, z2, t2 = c2.nodes(n + 1, n + 1)  # distinct nodes: no loop meets itself
+    mm = mutual_inductance_loops(a1[:, None], a2[None, :], z1[:, None] - z2[None, :])
+    return float(np.sum(t1[:, None] * t2[None, :] * mm))
+
+
+def coil_self_inductance(coil: ThickCoil, n: int = 24) -> float:
+    """Self-inductance of a coil, H: its mutual inductance with itself on two staggered
+    node sets (the log singularity of coincident loops is integrable; convergence against
+    n: docs/magnetics.md)."""
+    return coil_mutual_inductance(coil, coil, n)
+
+
+# --- the steel sphere ------------------------------------------------------------------------
+
+MS_STEEL_A_PER_M = 1.6e6  # saturation magnetisation of bearing steel, μ0·Ms ≈ 2.0 T (docs)
+
+
+def effective_susceptibility(mu_r: float) -> float:
+    """M = χ_eff·H_app for a linear sphere, with its demagnetising field H_d = −M/3
+    (ERRATA for eqs. 3.10/3.11): χ_eff = 3(μr − 1)/(μr + 2)."""
+    return 3.0 * (mu_r - 1.0) / (mu_r + 2.0)
+
+
+def sphere_moment(b_app: ArrayLike, radius: float, mu_r: float, ms: float) -> tuple[Array, Array]:
+    """Moment along the applied field (A·m², signed like b_app) and whether it saturated."""
+    b = np.asarray(b_app, dtype=np.float64)
+    volume = 4.0 / 3.0 * math.pi * radius**3
+    magnetisation = effective_susceptibility(mu_r) * b / MU0  # eq. 3.11 as corrected
+    saturated = np.abs(magnetisation) >= ms
+    magnetisation = np.where(saturated, np.sign(b) * ms, magnetisation)
+    return magnetisation * volume, saturated  # eq. 3.9
+
+
+def axial_force_on_sphere(
+    bz: ArrayLike, dbz_dz: ArrayLike, radius: float, mu_r: float, ms: float
+) -> tuple[Array, Array]:
+    """F_z (N) on the sphere on the axis, and whether it saturated.
+
+    Induced (linear) moment: (m·∇)B = χ_eff·V/μ0·B_z·dB_z/dz — half of ∇(m·B) with m(B)
+    differentiated too (ERRATA 3.12). Saturated: ∇(m·B) with m = Ms·V fixed along B.
+    """
+    bz = np.asarray(bz, dtype=np.float64)
+    moment, saturated = sphere_moment(bz, radius, mu_r, ms)
+    force: Array = moment * np.asarray(dbz_dz, dtype=np.float64)  # eq. 3.12, m along z
+    return force, saturated
+
+
+def mri_force(
+    b0: float, gradient: float, radius: float, mu_r: float, ms: float
+) -> tuple[float, bool]:
+    """Force (N) along the gradient on the sphere in an MRI: B = B0 + G (eqs. 3.2–3.4);
+    the field is B0 (the gradient adds a negligible |G·x|), so the moment is m(B0)."""
+    moment, saturated = sphere_moment(b0, radius, mu_r, ms)
+    return float(moment) * gradient, bool(saturated)
+
+
+def buoyancy(volume: float, mass: float, fluid_density: float = 1060.0) -> dict[str, float | bool]:
+    """Neutral buoyancy (eq. 3.13: m = ρ_b·V): density, the excess mass over the displaced
+    fluid (kg), and whether they match within 0.5 %."""
+    density = mass / volume
+    return {
+        "density_kg_per_m3": density,
+        "fluid_density_kg_per_m3": fluid_density,
+        "excess_mass_kg": mass - fluid_density * volume,
+        "neutral": abs(density / fluid_density - 1.0) <= 5e-3,
+    }

@@ -1,0 +1,204 @@
+"""Field code against magpylib, closed forms, finite differences and flux integrals."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import magpylib as magpy
+import numpy as np
+import pytest
+from scipy.integrate import quad
+
+from controller.cli import main
+from estimator.bench_coils import Bench, rise_time
+from estimator.magnetics import (
+    MS_STEEL_A_PER_M,
+    MU0,
+    ThickCoil,
+    axial_force_on_sphere,
+    effective_susceptibility,
+    loop_axis_field,
+    loop_field,
+    mri_force,
+    mutual_inductance_loops,
+)
+
+RNG = np.random.default_rng(5)
+COIL = ThickCoil(0.0127, 0.0458, 0.065, 266, z_center=0.01)
+
+
+def _cart(br: np.ndarray, bz: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    rho = np.hypot(pts[:, 0], pts[:, 1])
+    safe = np.where(rho > 0, rho, 1.0)
+    return np.stack([br * pts[:, 0] / safe, br * pts[:, 1] / safe, bz], axis=1)
+
+
+def _rel(b: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    return np.asarray(np.linalg.norm(b - ref, axis=1) / np.linalg.norm(ref, axis=1))
+
+
+def test_loop_matches_magpylib_everywhere_outside_the_wire() -> None:
+    # 3,000 points from 1e-3 to 1e3 loop radii, on and off the axis, for several loops
+    worst = 0.0
+    for a, current in ((0.03, 2.0), (0.002, -15.0), (0.5, 0.1)):
+        pts = RNG.normal(size=(1000, 3)) * np.exp(RNG.uniform(-7, 7, size=(1000, 1))) * a
+        pts[:50, :2] = 0.0  # on the axis
+        pts[50:100, 2] = 0.0  # in the loop's plane
+        rho = np.hypot(pts[:, 0], pts[:, 1])
+        pts = pts[np.hypot(rho - a, pts[:, 2]) > 1e-3 * a]
+        rho = np.hypot(pts[:, 0], pts[:, 1])
+        br, bz = loop_field(a, current, rho, pts[:, 2])
+        ref = magpy.getB(magpy.current.Circle(current=current, diameter=2 * a), pts)
+        worst = max(worst, float(np.max(_rel(_cart(br, bz, pts), ref))))
+    assert worst <= 1e-12
+
+
+def test_thick_coil_equals_magpylib_sum_of_the_same_loops() -> None:
+    n = 10
+    ra, za, ta = COIL.nodes(n, n)
+    loops = [
+        magpy.current.Circle(current=15.0 * t, diameter=2 * a, position=(0, 0, z))
+        for a, z, t in zip(ra, za, ta, strict=True)
+    ]
+    pts = RNG.uniform(-0.15, 0.15, size=(1500, 3))
+    rho = np.hypot(pts[:, 0], pts[:, 1])
+    outside = ~(
+        (rho > COIL.r_in - 1e-3)
+        & (rho < COIL.r_out + 1e-3)
+        & (np.abs(pts[:, 2] - COIL.z_center) < COIL.length / 2 + 1e-3)
+    )
+    pts, rho = pts[outside], rho[outside]
+    assert len(pts) >= 1000
+    br, bz = COIL.field(15.0, rho, pts[:, 2], n, n)
+    ref = magpy.getB(magpy.Collection(*loops), pts)
+    assert np.max(_rel(_cart(br, bz, pts), ref)) <= 1e-12
+
+
+@pytest.mark.parametrize("n", [20])
+def test_thick_coil_quadrature_against_closed_form_on_axis(n: int) -> None:
+    # docs/magnetics.md: 20 x 20 Gauss–Legendre nodes give 1e-6 on the axis (5.7e-8 seen)
+    z = np.linspace(-0.2, 0.2, 401)
+    _, bz = COIL.field(15.0, np.zeros_like(z), z, n, n)
+    ref, _ = COIL.axis_field(15.0, z)
+    assert np.max(np.abs(bz - ref)) / np.max(np.abs(ref)) <= 1e-6
+
+
+def test_thick_coil_in_the_bore_against_a_converged_quadrature() -> None:
+    # the tube region (ρ < r_in/2): 32 x 32 nodes against 64 x 64 (docs: 4e-8 seen)
+    rho = RNG.uniform(0, COIL.r_in * 0.5, 300)
+    z = RNG.uniform(-0.1, 0.1, 300)
+    br, bz = COIL.field(15.0, rho, z, 32, 32)
+    rbr, rbz = COIL.field(15.0, rho, z, 64, 64)
+    err = np.hypot(br - rbr, bz - rbz) / np.hypot(rbr, rbz)
+    assert np.max(err) <= 1e-6
+
+
+def test_axis_gradients_against_finite_differences() -> None:
+    z = np.linspace(-0.15, 0.15, 61)
+    h = 1e-6
+    _, g = COIL.axis_field(15.0, z)
+    fd = (COIL.axis_field(15.0, z + h)[0] - COIL.axis_field(15.0, z - h)[0]) / (2 * h)
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-9 * np.max(np.abs(g)))
+    _, gl = loop_axis_field(0.02, 3.0, z)
+    fdl = (loop_axis_field(0.02, 3.0, z + h)[0] - loop_axis_field(0.02, 3.0, z - h)[0]) / (2 * h)
+    np.testing.assert_allclose(gl, fdl, rtol=1e-6, atol=1e-9 * np.max(np.abs(gl)))
+    # and the loop field off the axis is the gradient's source: ∂B_ρ/∂z = ∂B_z/∂ρ (curl-free)
+    rho0, z0 = 0.007, 0.013
+    dbr_dz = (loop_field(0.02, 3.0, rho0, z0 + h)[0] - loop_field(0.02, 3.0, rho0, z0 - h)[0]) / (
+        2 * h
+    )
+    dbz_dr = (loop_field(0.02, 3.0, rho0 + h, z0)[1] - loop_field(0.02, 3.0, rho0 - h, z0)[1]) / (
+        2 * h
+    )
+    assert float(dbr_dz) == pytest.approx(float(dbz_dr), rel=1e-6)
+
+
+def test_mutual_inductance_is_the_flux_through_the_other_loop() -> None:
+    # (the flux is taken through the disc that the source wire does not cross)
+    for a, b, d in ((0.03, 0.02, 0.0), (0.02, 0.03, 0.05), (0.01, 0.04, 1.0)):
+        flux, _ = quad(
+            lambda r, a=a, d=d: 2 * math.pi * r * float(loop_field(a, 1.0, r, d)[1]),
+            0,
+            b,
+            epsabs=0,
+            epsrel=1e-13,
+            limit=200,
+        )
+        assert float(mutual_inductance_loops(a, b, d)) == pytest.approx(flux, rel=1e-9)
+    # far apart: two dipoles, μ0·π·a²·b²/(2d³)
+    assert float(mutual_inductance_loops(0.01, 0.02, 10.0)) == pytest.approx(
+        MU0 * math.pi * 1e-4 * 4e-4 / 2e3, rel=1e-5
+    )
+
+
+def test_induced_force_is_minus_grad_of_dipole_energy() -> None:
+    bench = Bench()
+    radius, mu_r = 0.0025, 1000.0
+    volume = 4 / 3 * math.pi * radius**3
+    chi = effective_susceptibility(mu_r)
+    h = 1e-7
+    for z in np.linspace(-0.05, 0.05, 21):
+
+        def energy(zz: float) -> float:
+            b, _ = bench.axis_field(0.0, 15.0, zz)
+            return float(-0.5 * chi * volume * b * b / MU0)  # U of an induced moment
+
+        f, sat = bench.force(z, 0.0, 15.0, radius, mu_r)
+        assert not bool(sat)
+        assert float(f) == pytest.approx(-(energy(z + h) - energy(z - h)) / (2 * h), rel=1e-6)
+
+
+def test_saturated_sphere_force_and_mri() -> None:
+    volume = 4 / 3 * math.pi * 0.0025**3
+    f, sat = axial_force_on_sphere(3.0, 0.5, 0.0025, 1000.0, MS_STEEL_A_PER_M)
+    assert bool(sat) and float(f) == pytest.approx(MS_STEEL_A_PER_M * volume * 0.5)
+    force, saturated = mri_force(1.5, 0.04, 0.0025, 1000.0, MS_STEEL_A_PER_M)
+    assert saturated and force == pytest.approx(MS_STEEL_A_PER_M * volume * 0.04)
+    weak, linear = mri_force(0.01, 0.04, 0.0025, 1000.0, MS_STEEL_A_PER_M)
+    assert not linear and weak == pytest.approx(
+        effective_susceptibility(1000.0) * 0.01 / MU0 * volume * 0.04
+    )
+
+
+def test_bench_against_table_5_1() -> None:
+    bench = Bench()
+    b, _ = bench.axis_field(0.0, 15.0, 0.0)
+    assert float(b) == pytest.approx(11e-3, rel=0.01)  # Table 5.1: 11 mT (10.98 computed)
+    assert bench.resistance == pytest.approx(0.16, rel=0.01)
+    ind = bench.self_inductance()
+    assert ind == pytest.approx(1.59e-3, rel=0.08)  # 1.683 mH computed: see docs
+    assert bench.self_inductance(64) == pytest.approx(ind, rel=2e-3)  # converged to 0.2 %
+    assert rise_time(bench.resistance, ind) == pytest.approx(1.05e-3, rel=0.01)
+
+
+def test_coil_cli_contract(capsys: pytest.CaptureFixture[str], tmp_path: object) -> None:
+    assert main(["coil", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    keys = {
+        "B_center_T",
+        "dBdz_center_T_per_m",
+        "R_ohm",
+        "L_H",
+        "M_mutual_H",
+        "didt_max_A_per_s",
+        "force_center_N",
+        "rise_time_s",
+    }
+    assert keys <= doc.keys()
+    assert doc["didt_max_A_per_s"] == pytest.approx(25.0 / doc["L_H"])
+    # both coils, opposite currents: the fields cancel at the centre, the gradients add
+    # (the anterior coil's gradient there is minus the posterior's)
+    assert main(["coil", "--energised", "both-opposite", "--json"]) == 0
+    opp = json.loads(capsys.readouterr().out)
+    assert abs(opp["B_center_T"]) < 1e-12 and abs(opp["force_center_N"]) < 1e-15
+    assert opp["dBdz_center_T_per_m"] == pytest.approx(-2 * doc["dBdz_center_T_per_m"])
+    assert main(["mri", "--b0", "3", "--gradient", "0.04", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["saturated"] is True
+    assert main(["buoyancy", "--volume", "1e-6", "--mass", "1.06e-3", "--json"]) == 0
+    buoy = json.loads(capsys.readouterr().out)
+    assert buoy["neutral"] is True and abs(buoy["excess_mass_kg"]) < 1e-12
+    assert main(["coil", "--gap", "-1"]) == 2
+    assert "--gap" in capsys.readouterr().err
+    assert main(["mri", "--b0", "1"]) == 2
+    assert "--gradient" in capsys.readouterr().err
