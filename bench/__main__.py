@@ -131,11 +131,91 @@ def model_accuracy() -> None:
     )
 
 
+def field_points_per_s() -> None:
+    """Loop-field evaluations per second (one loop at one point), ours against magpylib's
+    Circle on the same 2 × 400 Gauss–Legendre loops of the bench coils and the same points
+    (they agree to ~1e-14, tests/test_magnetics.py)."""
+    import magpylib as magpy
+
+    from estimator.bench_coils import Bench
+    from estimator.magnetics import loop_field
+
+    bench = Bench()
+    loops = [c.nodes(20, 20) for c in (bench.posterior, bench.anterior)]
+    radii = np.concatenate([n[0] for n in loops])
+    zs = np.concatenate([n[1] for n in loops])
+    currents = 15.0 * np.concatenate([n[2] for n in loops])
+    rng = np.random.default_rng(1)
+    n_pts = 2000
+    rho = rng.uniform(0.0, 0.012, n_pts)  # the bore, where the robot is
+    z = rng.uniform(-0.05, 0.05, n_pts)
+
+    def ours() -> None:
+        loop_field(radii[:, None], currents[:, None], rho[None, :], z[None, :] - zs[:, None])
+
+    collection = magpy.Collection(
+        *[
+            magpy.current.Circle(current=float(i), diameter=2 * float(a), position=(0, 0, float(c)))
+            for a, c, i in zip(radii, zs, currents, strict=True)
+        ]
+    )
+    obs = np.column_stack([rho, np.zeros(n_pts), z])
+
+    def theirs() -> None:
+        magpy.getB(collection, obs)
+
+    n = radii.size * n_pts
+    t_ours = _median_time(ours, repeats=5)
+    t_theirs = _median_time(theirs, repeats=5)
+    _emit(
+        name="field_points_per_s",
+        value=n / t_ours,
+        unit="loop-point field evaluations/s",
+        baseline=n / t_theirs,
+        ratio=t_theirs / t_ours,
+        detail=f"{radii.size} loops x {n_pts} points in the bore, magpylib {magpy.__version__}",
+        goal="ratio >= 2",
+    )
+
+
+def force_law_evals_per_s() -> None:
+    """The bench force law as the numeric plant calls it: the Python scalar path, and the
+    compiled force + coil-state rates (BenchCoilForceLaw.evaluate) of the inner loop."""
+    from controller.simulation import BenchDrive
+
+    p = HammerParams()
+    law = BenchDrive().force_law(p)
+    states = np.array([3.0, 0.1, 0.0, 0.0, 3.0, 0.1])
+    xs = np.linspace(-0.005, 0.03, 1000).tolist()
+
+    def scalar() -> None:
+        for x in xs:
+            law.law.force_scalar(x, 15.0, 0.2)
+
+    def evaluate() -> None:
+        for x in xs:
+            law.evaluate(0.0, x, 0.0, states, 1.0)
+
+    t_scalar = _median_time(scalar, repeats=7) / len(xs)
+    t_eval = _median_time(evaluate, repeats=7) / len(xs)
+    _emit(
+        name="force_law_evals_per_s",
+        value=1.0 / t_eval,
+        unit="evaluations/s (force and dz/dt, compiled)",
+        baseline=1.0 / t_scalar,
+        ratio=t_scalar / t_eval,
+        detail="baseline: BenchForceLaw.force_scalar in pure Python (force only)",
+        goal="report",
+    )
+
+
 BENCHMARKS = {
     "sim_ideal_1000": sim_ideal_1000,
     "sweep_fig43": sweep_fig43,
     "model_dt_per_s": model_dt_per_s,
     "model_accuracy": model_accuracy,
+    "field_points_per_s": field_points_per_s,
+    "force_law_evals_per_s": force_law_evals_per_s,
 }
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -13,8 +14,18 @@ from typing import Any, NoReturn
 import numpy as np
 
 from controller.config import ROBOT_FLAGS, ConfigError, RobotConfig, robot_config
-from controller.simulation import default_t_s, ideal_loop_summary, linspace, run_strategy, sweep
+from controller.simulation import (
+    BenchDrive,
+    default_t_s,
+    ideal_loop_summary,
+    linspace,
+    run_bench_strategy,
+    run_strategy,
+    sweep,
+)
 from controller.strategies import STRATEGIES
+from estimator.bench_coils import I_MAX_A
+from estimator.force_law import scaled_constant_force
 from estimator.partial_loop import Plant, delta_t, thresholds
 from firmware_sim.plant import EventKind, Trajectory
 
@@ -98,23 +109,35 @@ def _warn(msg: str) -> None:
 def cmd_sim(args: argparse.Namespace) -> int:
     robot = _robot(args)
     params = robot.params()
-    t_s = args.ts if args.ts is not None else default_t_s(params)
-    for xb in args.beam:
-        if not 0.0 <= xb <= params.length:
-            raise UsageError(
-                f"hammer sim: error: --beam {xb}: must lie in the free region "
-                f"[0, L = {params.length}]"
+    if args.force_law == "bench":
+        traj, t_s = _sim_bench(args, robot)
+    else:
+        if args.position is not None:
+            raise UsageError("hammer sim: error: --position needs --force-law bench")
+        if args.current is not None:
+            params = dataclasses.replace(
+                params,
+                force=scaled_constant_force(
+                    params.force, args.current, I_MAX_A, args.force_scaling
+                ),
             )
-    traj = run_strategy(
-        params,
-        args.strategy,
-        args.impacts,
-        t_s=t_s,
-        freq=args.freq,
-        friction_model=robot.friction_model,
-        beams=tuple(args.beam),
-        log_events=args.events or bool(args.beam),
-    )
+        t_s = args.ts if args.ts is not None else default_t_s(params)
+        for xb in args.beam:
+            if not 0.0 <= xb <= params.length:
+                raise UsageError(
+                    f"hammer sim: error: --beam {xb}: must lie in the free region "
+                    f"[0, L = {params.length}]"
+                )
+        traj = run_strategy(
+            params,
+            args.strategy,
+            args.impacts,
+            t_s=t_s,
+            freq=args.freq,
+            friction_model=robot.friction_model,
+            beams=tuple(args.beam),
+            log_events=args.events or bool(args.beam),
+        )
     n = traj.impact_speeds.size
     if n < args.impacts:
         _warn(f"only {n} of {args.impacts} impacts: the run ended ({traj.end_reason.name.lower()})")
@@ -127,6 +150,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
                 "t_s": t_s if args.strategy == "partial" else None,
                 "freq": args.freq if args.strategy.startswith("open") else None,
                 "end_reason": traj.end_reason.name.lower(),
+                "force_law": args.force_law,
+                "current_A": args.current,
                 **_event_log(traj, args),
             }
         )
@@ -153,6 +178,35 @@ def cmd_sim(args: argparse.Namespace) -> int:
     for key, value in rows:
         print(f"{key:<{width}}  {value}")
     return EXIT_OK
+
+
+def _sim_bench(args: argparse.Namespace, robot: RobotConfig) -> tuple[Trajectory, float]:
+    """`hammer sim --force-law bench`: numeric mode, coil transients, the bench force law."""
+    if args.beam:
+        raise UsageError("hammer sim: error: --beam: not available with --force-law bench")
+    if robot.friction_model != "coulomb":
+        raise UsageError(
+            "hammer sim: error: --friction-model rolling: --force-law bench runs the numeric "
+            "plant, which has Coulomb friction only"
+        )
+    if args.current is not None and not 0.0 < args.current <= I_MAX_A:
+        raise UsageError(
+            f"hammer sim: error: --current {args.current}: must be in (0, {I_MAX_A:g}] A"
+        )
+    drive = BenchDrive(
+        current_A=I_MAX_A if args.current is None else args.current,
+        gap_m=args.gap,
+        position_m=0.0 if args.position is None else args.position,
+        mu_r=args.mu_r,
+        ms_A_per_m=args.ms,
+    )
+    params = robot.params()
+    t_s = args.ts if args.ts is not None else default_t_s(drive.equivalent_params(params))
+    if args.impacts > 200 and sys.stderr.isatty():
+        _warn(f"the numeric bench plant takes about 0.2 s per impact: {args.impacts} impacts")
+    return run_bench_strategy(
+        params, args.strategy, args.impacts, drive, t_s=t_s, freq=args.freq
+    ), t_s
 
 
 def _event_log(traj: Trajectory, args: argparse.Namespace) -> dict[str, Any]:
@@ -369,10 +423,9 @@ def cmd_buoyancy(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _add_sphere_flags(p: argparse.ArgumentParser) -> None:
+def _add_magnet_flags(p: argparse.ArgumentParser) -> None:
     from estimator.magnetics import MS_STEEL_A_PER_M
 
-    p.add_argument("--sphere-radius", type=POSITIVE, default=0.0025, metavar="M")
     p.add_argument(
         "--mu-r",
         type=_number(float, lambda x: _finite(x) and x >= 1, ">= 1"),
@@ -387,6 +440,11 @@ def _add_sphere_flags(p: argparse.ArgumentParser) -> None:
         metavar="A_PER_M",
         help=f"saturation magnetisation ({MS_STEEL_A_PER_M:g}, bearing steel)",
     )
+
+
+def _add_sphere_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sphere-radius", type=POSITIVE, default=0.0025, metavar="M")
+    _add_magnet_flags(p)
 
 
 # --- hammer figures / demo ----------------------------------------------------------------
@@ -437,7 +495,36 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--events", action="store_true", help="JSON gains the full event log")
     p.add_argument("--json", action="store_true", help="JSON on stdout")
+    g = p.add_argument_group("force law")
+    g.add_argument(
+        "--force-law",
+        choices=("constant", "bench"),
+        default="constant",
+        help="constant F_mag (exact plant), or the Table 5.1 coils with their transients "
+        "(numeric plant) (constant)",
+    )
+    g.add_argument(
+        "--current",
+        type=NONNEG,
+        metavar="A",
+        help="coil current: bench setpoint (15), or constant F_mag scaled from 15 A",
+    )
+    g.add_argument(
+        "--force-scaling",
+        choices=("induced", "saturated"),
+        default="induced",
+        help="constant F_mag against --current: (I/15 A)² induced (bench), linear saturated "
+        "(MRI) (induced)",
+    )
+    g.add_argument(
+        "--position",
+        type=FINITE,
+        metavar="M",
+        help="bench: z of the middle of the free region from the system centre (0)",
+    )
+    g.add_argument("--gap", type=POSITIVE, default=0.05, metavar="M", help="bench coil gap")
     _add_robot_flags(p)
+    _add_magnet_flags(p)
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("sweep", help="average impact speed against driving frequency")

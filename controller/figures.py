@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 from collections.abc import Callable
@@ -16,9 +17,18 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.config import RobotConfig
-from controller.simulation import average_speed, default_t_s, linspace, run_strategy, sweep
+from controller.simulation import (
+    BenchDrive,
+    average_speed,
+    default_t_s,
+    linspace,
+    run_bench_strategy,
+    run_strategy,
+    sweep,
+)
 from estimator import closed_form as cf
 from estimator.bench_coils import LENGTH_M, Bench
+from estimator.magnetics import MS_STEEL_A_PER_M
 from estimator.params import HammerParams
 from estimator.partial_loop import Array, Plant, delta_t, thresholds
 from firmware_sim.plant import EventKind
@@ -285,6 +295,56 @@ def fig_4_7_4_8(p: HammerParams, out: Path) -> list[Path]:
     return [surface_png, _save(fig, out, "fig4_8", side)]
 
 
+def fig_force_law(p: HammerParams, out: Path, n_impacts: int = 30) -> Path:
+    """Ideal closed loop from rest: constant F_mag against the bench force law with coils."""
+    drive = BenchDrive()
+    eq = drive.equivalent_params(p)
+    bench = run_bench_strategy(p, "ideal", n_impacts, drive).impact_speeds
+    const = run_strategy(eq, "ideal", n_impacts).impact_speeds
+    law = drive.force_law(p).law
+    x = np.linspace(-0.01, p.length, 200)
+    fig, (ax_f, ax_v) = plt.subplots(1, 2, figsize=(11, 4.2))
+    ax_f.plot(x * 1e3, law.force(x, 15.0, 0.0) * 1e3, label="anterior coil, 15 A")
+    ax_f.plot(x * 1e3, law.force(x, 0.0, 15.0) * 1e3, label="posterior coil, 15 A")
+    for f in (eq.force, -eq.force):
+        ax_f.axhline(f * 1e3, color="grey", ls=":", lw=0.8)
+    ax_f.axvspan(x[0] * 1e3, 0, color="green", alpha=0.1, label="spring")
+    ax_f.set_xlabel("tube position x (mm); plate at L, toward the anterior coil")
+    ax_f.set_ylabel("force on the sphere (mN)")
+    ax_f.set_title("Bench force law along the tube (dotted: the constant F)")
+    ax_f.legend(fontsize=8)
+    ax_f.grid(alpha=0.3)
+    n = np.arange(1, n_impacts + 1)
+    ax_v.plot(n[: const.size], const, label=f"constant F = {eq.force * 1e3:.3f} mN (exact)")
+    ax_v.plot(n[: bench.size], bench, label="bench law, coil transients (numeric)")
+    ax_v.set_xlabel("impact number")
+    ax_v.set_ylabel("impact velocity (m/s)")
+    ax_v.set_title("Ideal closed loop from rest")
+    ax_v.legend(fontsize=8)
+    ax_v.grid(alpha=0.3)
+    data = {
+        "x": x.tolist(),
+        "force_anterior_15A": law.force(x, 15.0, 0.0).tolist(),
+        "force_posterior_15A": law.force(x, 0.0, 15.0).tolist(),
+        "constant_force_N": eq.force,
+        "impact_velocity_constant": const.tolist(),
+        "impact_velocity_bench": bench.tolist(),
+    }
+    return _save(fig, out, "force_law", data)
+
+
+def coil_axis_figure(out: Path, sphere_radius: float) -> Path:
+    """The force-along-axis plot of `hammer coil --axis-plot` at the defaults."""
+    args = argparse.Namespace(
+        energised="posterior",
+        current=15.0,
+        sphere_radius=sphere_radius,
+        mu_r=1000.0,
+        ms=MS_STEEL_A_PER_M,
+    )
+    return coil_axis_plot(Bench(), args, out / "coil_axis.png")
+
+
 def write_all(robot: RobotConfig, out: Path, progress: Progress) -> list[Path]:
     p = robot.params()
     paths = [fig_4_1(p, out), fig_4_2(p, out)]
@@ -293,6 +353,9 @@ def write_all(robot: RobotConfig, out: Path, progress: Progress) -> list[Path]:
     paths.append(fig_4_5(p, out))
     paths.append(fig_4_6(p, out, progress))
     paths += fig_4_7_4_8(p, out)
+    progress("coil_axis, force_law: the bench coils (numeric plant, about 10 s)")
+    paths.append(coil_axis_figure(out, p.sphere_radius))
+    paths.append(fig_force_law(p, out))
     return paths
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -11,8 +12,13 @@ import numpy as np
 
 from controller.strategies import make_strategy
 from estimator import closed_form as cf
+from estimator.bench_coils import Bench
 from estimator.closed_form import ideal_switch_time
+from estimator.force_law import BenchForceLaw
+from estimator.magnetics import MS_STEEL_A_PER_M
 from estimator.params import HammerParams
+from firmware_sim.coils import BenchCoilForceLaw, CoilParams
+from firmware_sim.numeric import simulate_numeric
 from firmware_sim.plant import FrictionModel, Trajectory, simulate_exact
 
 
@@ -55,6 +61,56 @@ def run_strategy(
     policy = make_strategy(strategy, t_s=default_t_s(params) if t_s is None else t_s, freq=freq)
     return simulate_exact(
         params, policy, n_impacts, friction_model=friction_model, beams=beams, log_events=log_events
+    )
+
+
+@dataclass(frozen=True)
+class BenchDrive:
+    """The bench force law with real coil transients instead of the constant F_mag."""
+
+    current_A: float = 15.0
+    gap_m: float = 0.05
+    position_m: float = 0.0  # bench z of the middle of the free region
+    mu_r: float = 1000.0
+    ms_A_per_m: float = MS_STEEL_A_PER_M
+
+    def force_law(self, params: HammerParams) -> BenchCoilForceLaw:
+        bench = Bench(gap=self.gap_m)
+        law = BenchForceLaw(
+            bench,
+            params.length,
+            position=self.position_m,
+            sphere_radius=params.sphere_radius,
+            mu_r=self.mu_r,
+            ms=self.ms_A_per_m,
+        )
+        return BenchCoilForceLaw(law, CoilParams.from_bench(bench), current_A=self.current_A)
+
+    def equivalent_params(self, params: HammerParams) -> HammerParams:
+        """params with F_mag = the posterior pull at the middle of the free region, the
+        constant force that best stands for this law (for default t_s and comparisons)."""
+        law = self.force_law(params).law
+        pull = abs(law.force_scalar(0.5 * params.length, 0.0, self.current_A))
+        return dataclasses.replace(params, force=pull)
+
+
+def run_bench_strategy(
+    params: HammerParams,
+    strategy: str,
+    n_impacts: int,
+    drive: BenchDrive,
+    *,
+    t_s: float | None = None,
+    freq: float = 7.5,
+    rtol: float = 1e-8,
+) -> Trajectory:
+    """One run from rest on the plate, numeric mode with the bench force law and coil
+    transients (rtol 1e-8 reproduces rtol 1e-10 to 2e-8 in impact speed, docs/magnetics.md)."""
+    if t_s is None:
+        t_s = default_t_s(drive.equivalent_params(params))
+    policy = make_strategy(strategy, t_s=t_s, freq=freq)
+    return simulate_numeric(
+        params, policy, n_impacts, force_law=drive.force_law(params), rtol=rtol, atol=rtol * 1e-3
     )
 
 

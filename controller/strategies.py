@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from firmware_sim._jit import float64, int64, jitclass
+from estimator._jit import float64, int64, jitclass
 from firmware_sim.policy import SwitchingPolicy
 
 POSTERIOR = -1.0

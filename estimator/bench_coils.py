@@ -92,7 +92,7 @@ class Bench:
         radius: float = 0.0025,
         mu_r: float = 1000.0,
         ms: float = MS_STEEL_A_PER_M,
-    ) -> tuple[Array, Array]:
+    ) -> tuple[Array, npt.NDArray[np.bool_]]:
         """Axial force (N, + toward the anterior coil) on the sphere at z, and saturation."""
         b, g = self.axis_field(i_ant, i_post, z)
         return axial_force_on_sphere(b, g, radius, mu_r, ms)

@@ -5,12 +5,13 @@ axial). The loop field avoids the cancellations of the Smythe form (thesis eqs. 
 garbled in print; ERRATA) near the axis and far away: with D₂ = (a+ρ)² + z²,
 D₁ = (a−ρ)² + z², m = 4aρ/D₂ and
 
-    g(m) = [m·K(m) − (2 − m)(K(m) − E(m))]/m²   (a power series below m = 0.3),
+    g(m) = [m·K(m) − (2 − m)(K(m) − E(m))]/m²   (from the AGM without cancellation),
 
     B_z = (μ0·I/π)·a²·(E − 4ρ²·g/D₂)/(D₁·√D₂),    B_ρ = (4μ0·I/π)·a²·ρ·z·g/(D₁·D₂^{3/2}),
 
 which equal the Smythe expressions identically and keep full precision on the axis
-(B_ρ ∝ ρ), in the far field (the dipole) and near the wire (K from ellipkm1(D₁/D₂)).
+(B_ρ ∝ ρ), in the far field (the dipole) and near the wire: K, E and K − E come from one
+arithmetic–geometric mean started at √(D₁/D₂), so 1 − m is never formed by subtraction.
 """
 
 from __future__ import annotations
@@ -23,10 +24,12 @@ import numpy.typing as npt
 from scipy.constants import mu_0
 from scipy.special import ellipe, ellipkm1, gammaln
 
+from estimator._jit import njit
+
 Array = npt.NDArray[np.float64]
 ArrayLike = npt.ArrayLike
 
-MU0 = mu_0  # vacuum permeability, CODATA 2018 (scipy.constants), H/m
+MU0 = float(mu_0)  # vacuum permeability, CODATA 2018 (scipy.constants), H/m
 
 
 def _series_coefficients(n_terms: int) -> tuple[Array, Array]:
@@ -41,7 +44,7 @@ def _series_coefficients(n_terms: int) -> tuple[Array, Array]:
     return g, f1
 
 
-_G_SERIES, _F1_SERIES = _series_coefficients(44)  # 0.3⁴⁴ ≈ 1e-23: series exhausted
+_G_SERIES, _F1_SERIES = _series_coefficients(30)  # beyond 28 terms nothing changes at m = 0.3
 _M_SERIES = 0.3
 
 
@@ -61,6 +64,43 @@ def _g_f1(m: Array) -> tuple[Array, Array]:
     return g, f1
 
 
+@njit
+def _loop_field_kernel(
+    a: Array, current: Array, rho: Array, z: Array, br: Array, bz: Array
+) -> None:
+    """The loop field on 2-D (possibly broadcast, strided) arrays; K, E and g from one
+    arithmetic–geometric mean."""
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            ai, ri, zi = a[i, j], rho[i, j], z[i, j]
+            d2 = (ai + ri) ** 2 + zi * zi
+            d1 = (ai - ri) ** 2 + zi * zi
+            if d1 == 0.0:  # on the wire
+                br[i, j] = np.nan
+                bz[i, j] = np.nan
+                continue
+            m = 4.0 * ai * ri / d2
+            # AGM(1, b0), b0 = √(1−m) with 1 − m = D₁/D₂ taken exact: K = π/(2·a_N) and
+            # K − E = K·(m/2 + m²·Q), Q = Σ 2^{n−1}(c_n/m)²; c_1 = m/(2(1+b0)) exactly, so
+            # g = K·(1/2 − (2−m)·Q) has no cancellation as m → 0 (and Q = 1/16 at m = 0)
+            b0 = math.sqrt(d1 / d2)
+            q = 0.5 / (1.0 + b0)
+            q_sum = q * q
+            x, y = 0.5 * (1.0 + b0), math.sqrt(b0)
+            weight = 1.0
+            while x - y > 1e-15 * x:
+                q = 0.5 * (x - y) / m
+                x, y = 0.5 * (x + y), math.sqrt(x * y)
+                weight *= 2.0
+                q_sum += weight * q * q
+            k = 0.5 * math.pi / x
+            e = k * (1.0 - 0.5 * m - m * m * q_sum)
+            g = k * (0.5 - (2.0 - m) * q_sum)
+            scale = MU0 * current[i, j] / math.pi * ai * ai / d1
+            bz[i, j] = scale * (e - 4.0 * ri * ri * g / d2) / math.sqrt(d2)
+            br[i, j] = 4.0 * scale * ri * zi * g / (d2 * math.sqrt(d2))
+
+
 def loop_field(
     a: ArrayLike, current: ArrayLike, rho: ArrayLike, z: ArrayLike
 ) -> tuple[Array, Array]:
@@ -68,20 +108,18 @@ def loop_field(
 
     On the wire itself the field is infinite; there (ρ = a, z = 0) NaN is returned.
     """
-    a, current, rho, z = np.broadcast_arrays(
-        *(np.asarray(v, dtype=np.float64) for v in (a, current, rho, z))
-    )
-    d2 = (a + rho) ** 2 + z * z
-    d1 = (a - rho) ** 2 + z * z
-    with np.errstate(divide="ignore", invalid="ignore"):
-        m = np.where(d2 > 0, 4.0 * a * rho / d2, 0.0)
-        g, _ = _g_f1(np.ravel(m))
-        g = g.reshape(m.shape)
-        e = ellipe(m)
-        bz = MU0 * current / np.pi * a * a * (e - 4.0 * rho * rho * g / d2) / (d1 * np.sqrt(d2))
-        br = 4.0 * MU0 * current / np.pi * a * a * rho * z * g / (d1 * d2**1.5)
-    on_wire = d1 == 0
-    return np.where(on_wire, np.nan, br), np.where(on_wire, np.nan, bz)
+    arrays = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (a, current, rho, z)))
+    shape = arrays[0].shape
+    if len(shape) <= 2:  # broadcast views go to the kernel as they are: no copies
+        planes = [v.reshape((1,) * (2 - len(shape)) + shape) for v in arrays]
+        for v in planes:
+            v.flags.writeable = False  # read-only views, said so (numba warns otherwise)
+    else:
+        planes = [np.ascontiguousarray(v).reshape(-1, shape[-1]) for v in arrays]
+    br = np.empty(planes[0].shape)
+    bz = np.empty(planes[0].shape)
+    _loop_field_kernel(planes[0], planes[1], planes[2], planes[3], br, bz)
+    return br.reshape(shape), bz.reshape(shape)
 
 
 def loop_axis_field(a: ArrayLike, current: ArrayLike, z: ArrayLike) -> tuple[Array, Array]:
@@ -191,7 +229,9 @@ def effective_susceptibility(mu_r: float) -> float:
     return 3.0 * (mu_r - 1.0) / (mu_r + 2.0)
 
 
-def sphere_moment(b_app: ArrayLike, radius: float, mu_r: float, ms: float) -> tuple[Array, Array]:
+def sphere_moment(
+    b_app: ArrayLike, radius: float, mu_r: float, ms: float
+) -> tuple[Array, npt.NDArray[np.bool_]]:
     """Moment along the applied field (A·m², signed like b_app) and whether it saturated."""
     b = np.asarray(b_app, dtype=np.float64)
     volume = 4.0 / 3.0 * math.pi * radius**3
@@ -203,7 +243,7 @@ def sphere_moment(b_app: ArrayLike, radius: float, mu_r: float, ms: float) -> tu
 
 def axial_force_on_sphere(
     bz: ArrayLike, dbz_dz: ArrayLike, radius: float, mu_r: float, ms: float
-) -> tuple[Array, Array]:
+) -> tuple[Array, npt.NDArray[np.bool_]]:
     """F_z (N) on the sphere on the axis, and whether it saturated.
 
     Induced (linear) moment: (m·∇)B = χ_eff·V/μ0·B_z·dB_z/dz — half of ∇(m·B) with m(B)

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from firmware_sim._jit import njit, njit_generic
+from estimator._jit import njit, njit_generic
 from firmware_sim.policy import SwitchingPolicy
 
 # Sensor/plant event codes written to the event log.

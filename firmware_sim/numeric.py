@@ -236,8 +236,12 @@ def simulate_numeric(
             events.append(_event(lambda tt, y: y[0], 1.0))
             kinds.append(EventKind.SPRING_RELEASE)
         else:
-            events.append(_event(lambda tt, y: y[0] - length, 1.0))
-            kinds.append(EventKind.IMPACT)
+            if not (x >= length and v <= 0.0 and sgn < 0.0):
+                # leaving the plate, the sphere cannot return before a reversal ends the span;
+                # a force that ramps up from zero would let x − L stay 0 to rounding and
+                # solve_ivp report that as a root at the start
+                events.append(_event(lambda tt, y: y[0] - length, 1.0))
+                kinds.append(EventKind.IMPACT)
             events.append(_event(lambda tt, y: y[0], -1.0))
             kinds.append(EventKind.SPRING_CONTACT)
         events.append(_event(lambda tt, y: y[1], -sgn))

@@ -139,3 +139,17 @@ def test_demo_prints_table_and_picture(tmp_path: Path, capsys: pytest.CaptureFix
         assert label in out
     png = Path(out.strip().splitlines()[-1].split("picture: ")[1])
     assert png.read_bytes()[:8] == PNG_MAGIC
+
+
+def test_force_law_figure_shows_the_pull_growing_toward_each_coil(figures: Path) -> None:
+    doc = _data(figures, "force_law")
+    ant, post = np.array(doc["force_anterior_15A"]), np.array(doc["force_posterior_15A"])
+    assert np.all(ant > 0) and np.all(np.diff(ant) > 0)  # toward the plate, growing
+    assert np.all(post < 0) and np.all(np.diff(post) > 0)  # toward the spring, growing there
+    bench = np.array(doc["impact_velocity_bench"])
+    const = np.array(doc["impact_velocity_constant"])
+    assert bench.size == const.size == 30
+    assert np.all(np.diff(bench) > 0)
+    # the stroke ends sit closer to the coils, where the pull is several times the mean
+    assert bench[-1] > const[-1]
+    assert (figures / "coil_axis.png").stat().st_size > 10_000

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from controller.strategies import IdealClosedLoop, OpenLoopSine, OpenLoopSquare, PartiallyClosedLoop
+from estimator._jit import float64, jitclass
 from estimator.params import HammerParams
-from firmware_sim._jit import float64, jitclass
 from firmware_sim.plant import EndReason, EventKind, Start, simulate_exact
 
 P = HammerParams()
