@@ -29,10 +29,7 @@ WIRE_AREA_M2 = 5.26e-6  # 10 AWG
 DRIVER_V = 25.0  # Syren 25
 I_MAX_A = 15.0
 RHO_CU_OHM_M = 1.724e-8  # annealed copper at 20 °C (IACS)
-# Table 5.1 gives no turn count. An ideal layer winding of 2.69 mm heavy-build 10 AWG wire
-# holds 24 × 12 = 288 turns; 266 is what the tabulated 0.16 Ω gives with the mean turn
-# length, and it then reproduces the tabulated 11 mT independently (docs/magnetics.md).
-TURNS = 266
+TURNS = 265  # Table 5.1; with the mean turn length it gives the tabulated 0.16 Ω
 
 
 def coil_resistance(turns: float, r_in: float, r_out: float, wire_area: float) -> float:

@@ -25,7 +25,7 @@ from estimator.magnetics import (
 )
 
 RNG = np.random.default_rng(5)
-COIL = ThickCoil(0.0127, 0.0458, 0.065, 266, z_center=0.01)
+COIL = ThickCoil(0.0127, 0.0458, 0.065, 265, z_center=0.01)
 
 
 def _cart(br: np.ndarray, bz: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -164,12 +164,13 @@ def test_saturated_sphere_force_and_mri() -> None:
 def test_bench_against_table_5_1() -> None:
     bench = Bench()
     b, _ = bench.axis_field(0.0, 15.0, 0.0)
-    assert float(b) == pytest.approx(11e-3, rel=0.01)  # Table 5.1: 11 mT (10.98 computed)
-    assert bench.resistance == pytest.approx(0.16, rel=0.01)
+    # Table 5.1 beside what we compute (docs/magnetics.md says why they differ)
+    assert float(b) == pytest.approx(11e-3, rel=0.01)  # 10.94 mT
+    assert bench.resistance == pytest.approx(0.16, rel=0.01)  # 0.1596 Ω
     ind = bench.self_inductance()
-    assert ind == pytest.approx(1.59e-3, rel=0.08)  # 1.683 mH computed: see docs
-    assert bench.self_inductance(64) == pytest.approx(ind, rel=2e-3)  # converged to 0.2 %
-    assert rise_time(bench.resistance, ind) == pytest.approx(1.05e-3, rel=0.01)
+    assert ind == pytest.approx(1.59e-3, rel=0.06)  # 1.670 mH: +5 %
+    assert bench.self_inductance(96) == pytest.approx(ind, rel=5e-4)  # n = 48 converged
+    assert rise_time(bench.resistance, ind) == pytest.approx(1.04e-3, rel=0.01)
 
 
 def test_coil_cli_contract(capsys: pytest.CaptureFixture[str], tmp_path: object) -> None:
