@@ -209,6 +209,97 @@ def force_law_evals_per_s() -> None:
     )
 
 
+def _estimator_inputs(n: int) -> tuple[Any, Any, Any, Plant]:
+    from estimator.partial_loop import delta_t as dt_of
+
+    p = Plant(50.0, 1.5e-3, 0.03, 5.58e-4)
+    rng = np.random.default_rng(3)
+    ts = rng.uniform(1e-3, 0.1, n)
+    v0 = rng.uniform(0.0, 2.0, n)
+    cyc = dt_of(ts, v0, p)
+    return cyc.dt, ts, np.where(cyc.case == 1, 0, 1), p
+
+
+def estimate_scalar_us() -> None:
+    """One `estimate_v0` call from Python (Δt, t_s, contact flag), thesis plant."""
+    from estimator.velocity import estimate_v0
+
+    dt, ts, contact, p = _estimator_inputs(2000)
+    pairs = [(float(a), float(b), bool(c)) for a, b, c in zip(dt, ts, contact, strict=True)]
+
+    def run() -> None:
+        for a, b, c in pairs:
+            estimate_v0(a, b, p, spring_contact=c)
+
+    per_call = _median_time(run, repeats=7) / len(pairs) * 1e6
+    _emit(
+        name="estimate_scalar_us",
+        value=per_call,
+        unit="µs per call (median of 7 runs of 2,000 calls)",
+        baseline=20.0,
+        ratio=per_call / 20.0,
+        goal="value <= 20 µs",
+    )
+
+
+def estimate_vector_per_s() -> None:
+    from estimator.velocity import estimate_v0_many
+
+    dt, ts, contact, p = _estimator_inputs(1_000_000)
+    wall = _median_time(lambda: estimate_v0_many(dt, ts, p, contact), repeats=5)
+    _emit(
+        name="estimate_vector_per_s",
+        value=dt.size / wall,
+        unit="estimates/s",
+        baseline=1e6,
+        ratio=dt.size / wall / 1e6,
+        detail="1e6 random (t_s, v0+) on the thesis plant, all cases, both cores (prange)",
+        goal="value >= 1e6",
+    )
+
+
+def estimate_noise_table() -> None:
+    """Bias and spread of v0+ estimates when Δt carries Gaussian timing noise σ."""
+    from estimator import closed_form as cf
+    from estimator.partial_loop import delta_t as dt_of
+    from estimator.partial_loop import thresholds as th_of
+    from estimator.velocity import estimate_v0_many
+
+    hp = HammerParams()
+    p = Plant(hp.k, hp.force, hp.length, hp.mass)
+    v_res = cf.v_res(hp.k, hp.e, hp.force, hp.length, hp.mass, 0.0)
+    rng = np.random.default_rng(4)
+    rows = []
+    for label, v0 in (("resonance", hp.e * v_res), ("build-up", 0.5 * hp.e * v_res)):
+        ts = float(th_of(np.array(v0), p).t_c3)  # the tuner's operating point
+        dt = float(dt_of(ts, v0, p).dt)
+        for sigma in (10e-6, 50e-6, 100e-6):
+            noisy = dt + rng.normal(0.0, sigma, 100_000)
+            est = estimate_v0_many(noisy, ts, p, 1)
+            rel = est.v0 / v0 - 1.0
+            rows.append(
+                {
+                    "point": label,
+                    "v0": v0,
+                    "t_s": ts,
+                    "sigma_us": sigma * 1e6,
+                    "bias_rel": float(np.mean(rel)),
+                    "spread_rel": float(np.std(rel)),
+                    "infeasible_share": float(np.mean(~est.feasible)),
+                }
+            )
+    worst = max(r["spread_rel"] for r in rows)
+    _emit(
+        name="estimate_noise_table",
+        value=worst,
+        unit="largest relative spread of v0+ (σ = 100 µs)",
+        baseline=None,
+        ratio=None,
+        rows=rows,
+        goal="report",
+    )
+
+
 BENCHMARKS = {
     "sim_ideal_1000": sim_ideal_1000,
     "sweep_fig43": sweep_fig43,
@@ -216,6 +307,9 @@ BENCHMARKS = {
     "model_accuracy": model_accuracy,
     "field_points_per_s": field_points_per_s,
     "force_law_evals_per_s": force_law_evals_per_s,
+    "estimate_scalar_us": estimate_scalar_us,
+    "estimate_vector_per_s": estimate_vector_per_s,
+    "estimate_noise_table": estimate_noise_table,
 }
 
 

@@ -310,22 +310,12 @@ def _null(x: float) -> float | None:
 
 def cmd_model(args: argparse.Namespace) -> int:
     robot = _robot(args)
-    if robot.friction_model != "coulomb":
-        raise UsageError(
-            "hammer model: error: --friction-model rolling: the closed forms cover Coulomb "
-            "friction only (use hammer sim)"
-        )
     if args.ts is not None and args.v0 is None:
         raise UsageError("hammer model: error: --ts needs --v0 (the post-impact speed)")
+    plant = _closed_form_plant(robot, "model")
     p = robot.params()
-    if p.friction >= p.force:
-        raise UsageError(
-            f"hammer model: error: --friction {p.friction}: must be below --force {p.force} "
-            "(the sphere never moves)"
-        )
     doc: dict[str, Any] = ideal_loop_summary(p)
     if args.v0 is not None:
-        plant = Plant(p.k, p.force, p.length, p.mass, p.friction)
         th = thresholds(np.array(args.v0), plant)
         doc["v0"] = args.v0
         doc["t_c"] = [_null(float(getattr(th, f"t_c{i}"))) for i in range(1, 6)]
@@ -352,6 +342,38 @@ def cmd_model(args: argparse.Namespace) -> int:
             d_txt = "-" if d is None else f"{d:.9g}"
             v_txt = "-" if v is None else f"{v:.9g}"
             print(f"  {t:>12.6g} {c:>4} {d_txt:>14} {v_txt:>15}")
+    return EXIT_OK
+
+
+# --- hammer estimate -----------------------------------------------------------------------
+
+
+def _closed_form_plant(robot: RobotConfig, command: str) -> Plant:
+    if robot.friction_model != "coulomb":
+        raise UsageError(
+            f"hammer {command}: error: --friction-model rolling: the closed forms cover "
+            "Coulomb friction only"
+        )
+    p = robot.params()
+    if p.friction >= p.force:
+        raise UsageError(
+            f"hammer {command}: error: --friction {p.friction}: must be below --force "
+            f"{p.force} (the sphere never moves)"
+        )
+    return Plant(p.k, p.force, p.length, p.mass, p.friction)
+
+
+def cmd_estimate(args: argparse.Namespace) -> int:
+    from estimator.velocity import estimate_v0
+
+    plant = _closed_form_plant(_robot(args), "estimate")
+    est = estimate_v0(args.dt, args.ts, plant, spring_contact=args.spring_contact)
+    doc = {"v0": est.v0, "case": est.case, "branch": est.branch, "feasible": est.feasible}
+    if args.json:
+        _emit_json(doc)
+        return EXIT_OK
+    print(f"v0+       {est.v0:.9g} m/s\ncase      {est.case}\nbranch    {est.branch}")
+    print(f"feasible  {est.feasible}" + ("" if est.feasible else " (nearest feasible estimate)"))
     return EXIT_OK
 
 
@@ -550,6 +572,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="JSON on stdout")
     _add_robot_flags(p)
     p.set_defaults(func=cmd_model)
+
+    p = sub.add_parser("estimate", help="post-impact speed v0+ from a measured Δt and t_s")
+    p.add_argument("--dt", type=POSITIVE, required=True, metavar="S", help="time between impacts")
+    p.add_argument("--ts", type=NONNEG, required=True, metavar="S", help="posterior switching time")
+    contact = p.add_mutually_exclusive_group()
+    contact.add_argument(
+        "--spring-contact",
+        dest="spring_contact",
+        action="store_true",
+        default=None,
+        help="the sphere touched the spring (region A: the high solution)",
+    )
+    contact.add_argument(
+        "--no-spring-contact",
+        dest="spring_contact",
+        action="store_false",
+        help="it turned back before the spring (region A: the low solution)",
+    )
+    p.add_argument("--json", action="store_true", help="JSON on stdout")
+    _add_robot_flags(p)
+    p.set_defaults(func=cmd_estimate)
 
     p = sub.add_parser("coil", help="the Table 5.1 bench coils: field, R, L, force at the centre")
     p.add_argument("--current", type=FINITE, default=15.0, metavar="A")

@@ -24,7 +24,7 @@ import numpy.typing as npt
 from scipy.constants import mu_0
 from scipy.special import ellipe, ellipkm1, gammaln
 
-from estimator._jit import njit
+from estimator._jit import as_plane, njit
 
 Array = npt.NDArray[np.float64]
 ArrayLike = npt.ArrayLike
@@ -108,14 +108,9 @@ def loop_field(
 
     On the wire itself the field is infinite; there (ρ = a, z = 0) NaN is returned.
     """
-    arrays = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (a, current, rho, z)))
-    shape = arrays[0].shape
-    if len(shape) <= 2:  # broadcast views go to the kernel as they are: no copies
-        planes = [v.reshape((1,) * (2 - len(shape)) + shape) for v in arrays]
-        for v in planes:
-            v.flags.writeable = False  # read-only views, said so (numba warns otherwise)
-    else:
-        planes = [np.ascontiguousarray(v).reshape(-1, shape[-1]) for v in arrays]
+    arrays = [np.asarray(v, dtype=np.float64) for v in (a, current, rho, z)]
+    shape = np.broadcast_shapes(*(v.shape for v in arrays))
+    planes = [as_plane(v, shape) for v in arrays]
     br = np.empty(planes[0].shape)
     bz = np.empty(planes[0].shape)
     _loop_field_kernel(planes[0], planes[1], planes[2], planes[3], br, bz)
