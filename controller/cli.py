@@ -377,6 +377,91 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# --- hammer tune-sim ------------------------------------------------------------------------
+
+
+def cmd_tune_sim(args: argparse.Namespace) -> int:
+    from controller import tune_sim as ts_mod
+
+    robot = _robot(args)
+    plant = robot.params()
+    _closed_form_plant(robot, "tune-sim")
+    if (args.force_step_at is None) != (args.force_step is None):
+        raise UsageError("hammer tune-sim: error: --force-step-at and --force-step go together")
+    if args.force_step_at is not None and args.force_step_at >= args.impacts:
+        raise UsageError(
+            f"hammer tune-sim: error: --force-step-at {args.force_step_at}: must be below "
+            f"--impacts {args.impacts}"
+        )
+    nominal = dataclasses.replace(plant, friction=args.nominal_friction)
+    t_s0 = args.ts0 if args.ts0 is not None else default_t_s(nominal)
+    cfg = ts_mod.TuneSimConfig(
+        plant=plant,
+        nominal=nominal,
+        t_s0=t_s0,
+        impacts=args.impacts,
+        timing_noise_s=args.timing_noise,
+        lost_rate=args.lost_rate,
+        miss_rate=args.miss_rate,
+        force_step_at=args.force_step_at,
+        force_step=1.0 if args.force_step is None else args.force_step,
+        laser=not args.no_laser,
+        seed=args.seed,
+    )
+    say = print if sys.stderr.isatty() else (lambda *a, **k: None)
+    say("v_best: brute force over fixed t_s …", file=sys.stderr)
+    v_best, ts_best = ts_mod.best_fixed_t_s(plant)
+    result = ts_mod.run_tune_sim(cfg, progress=_progress_bar("tune-sim"))
+    speeds = result.impact_velocities
+    doc: dict[str, Any] = {
+        "t_s": result.t_s,
+        "impact_velocities": speeds,
+        "v_best": v_best,
+        "ts_best": ts_best,
+        "impacts_to_99pct": ts_mod.impacts_to_fraction(speeds, v_best),
+        "ideal_impacts_to_99pct": ts_mod.ideal_impacts_to_99(plant, v_best),
+        "t_s0": t_s0,
+        "mean_50_300": float(np.mean(speeds[49:300])) if len(speeds) >= 50 else None,
+        "missed": result.missed,
+        "lost": result.lost,
+        "recovery": result.recovery,
+    }
+    if args.force_step_at is not None:
+        stepped = dataclasses.replace(plant, force=plant.force * args.force_step)
+        v_after, ts_after = ts_mod.best_fixed_t_s(stepped)
+        back = ts_mod.impacts_to_fraction(speeds, v_after, start=args.force_step_at + 1)
+        doc |= {
+            "v_best_after_step": v_after,
+            "ts_best_after_step": ts_after,
+            "impacts_to_99pct_after_step": None if back is None else back - args.force_step_at,
+        }
+    if args.plot is not None:
+        from controller import figures
+
+        doc["plot"] = str(figures.tune_sim_plot(doc, args.plot))
+    if args.json:
+        _emit_json(doc)
+        return EXIT_OK
+    n99, ni = doc["impacts_to_99pct"], doc["ideal_impacts_to_99pct"]
+    rows = [
+        ("impacts", f"{len(speeds)}"),
+        ("v_best (fixed t_s)", f"{v_best:.6f} m/s at t_s = {ts_best * 1e3:.4f} ms"),
+        ("last impact speed", f"{speeds[-1]:.6f} m/s ({speeds[-1] / v_best:.2%} of v_best)"),
+        ("last t_s", f"{result.t_s[-1] * 1e3:.4f} ms"),
+        ("at 99 % from impact", f"{n99} (ideal closed loop: {ni})"),
+    ]
+    if doc["mean_50_300"] is not None:
+        rows.append(("mean impacts 50-300", f"{doc['mean_50_300'] / v_best:.2%} of v_best"))
+    if result.missed:
+        rows.append(("missed impacts", f"{result.missed}, recovered in {result.recovery}"))
+    if "plot" in doc:
+        rows.append(("plot", doc["plot"]))
+    width = max(len(r[0]) for r in rows)
+    for key, value in rows:
+        print(f"{key:<{width}}  {value}")
+    return EXIT_OK
+
+
 # --- hammer coil / mri / buoyancy ------------------------------------------------------------
 
 
@@ -593,6 +678,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="JSON on stdout")
     _add_robot_flags(p)
     p.set_defaults(func=cmd_estimate)
+
+    rate = _number(float, lambda x: _finite(x) and 0 <= x < 1, "in [0, 1)")
+    p = sub.add_parser("tune-sim", help="the t_s tuner against the simulated plant")
+    p.add_argument("--ts0", type=POSITIVE, metavar="S", help="first t_s (ideal at resonance)")
+    p.add_argument("--impacts", type=COUNT, default=300, metavar="N")
+    p.add_argument(
+        "--timing-noise", type=NONNEG, default=0.0, metavar="S", help="σ on impact times"
+    )
+    p.add_argument("--lost-rate", type=rate, default=0.0, metavar="P", help="records lost")
+    p.add_argument("--miss-rate", type=rate, default=0.0, metavar="P", help="impacts missed")
+    p.add_argument("--force-step-at", type=COUNT, metavar="N", help="impact after which F steps")
+    p.add_argument("--force-step", type=POSITIVE, metavar="RATIO", help="F changes by this ratio")
+    p.add_argument("--no-laser", action="store_true", help="Δt and t_s only")
+    p.add_argument(
+        "--nominal-friction",
+        type=NONNEG,
+        default=0.0,
+        metavar="N",
+        help="the friction the controller is told (0: it must find it)",
+    )
+    p.add_argument("--seed", type=_number(int, lambda n: n >= 0, ">= 0"), default=0)
+    p.add_argument("--plot", type=Path, metavar="FILE.png", help="t_s and speed per impact")
+    p.add_argument("--json", action="store_true", help="JSON on stdout")
+    _add_robot_flags(p)
+    p.set_defaults(func=cmd_tune_sim)
 
     p = sub.add_parser("coil", help="the Table 5.1 bench coils: field, R, L, force at the centre")
     p.add_argument("--current", type=FINITE, default=15.0, metavar="A")

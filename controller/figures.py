@@ -426,3 +426,35 @@ def coil_axis_plot(bench: Bench, args: Any, path: Path) -> Path:
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def tune_sim_plot(doc: dict[str, Any], path: Path) -> Path:
+    """`hammer tune-sim --plot`: t_s and the impact speed per impact against v_best."""
+    speeds = np.asarray(doc["impact_velocities"])
+    n = np.arange(1, speeds.size + 1)
+    fig, (ax_t, ax_v) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+    ax_t.plot(n, np.asarray(doc["t_s"]) * 1e3, lw=0.9, label="t_s used")
+    ax_t.axhline(doc["ts_best"] * 1e3, color="k", ls=":", lw=0.8, label="ts_best (fixed)")
+    ax_t.set_ylabel("t_s (ms)")
+    ax_t.set_ylim(0, min(4 * doc["ts_best"], float(np.max(doc["t_s"]))) * 1.1e3)
+    ax_t.legend(fontsize=8)
+    ax_t.grid(alpha=0.3)
+    ax_v.plot(n, speeds, lw=0.9, label="impact speed")
+    ax_v.axhline(doc["v_best"], color="k", ls=":", lw=0.8, label="v_best")
+    ax_v.axhspan(0.99 * doc["v_best"], doc["v_best"], color="green", alpha=0.15, label="99 %")
+    for m in doc.get("missed", []):
+        ax_v.axvline(m, color="red", lw=0.6, alpha=0.6)
+    if doc.get("impacts_to_99pct"):
+        ax_v.axvline(doc["impacts_to_99pct"], color="green", ls="--", lw=0.8)
+    ax_v.set_xlabel("impact number (red: missed impacts; dashed: at 99 % from here on)")
+    ax_v.set_ylabel("impact velocity (m/s)")
+    ax_v.legend(fontsize=8, loc="lower right")
+    ax_v.grid(alpha=0.3)
+    ax_t.set_title(
+        f"t_s tuner: at 99 % of v_best from impact {doc['impacts_to_99pct']} "
+        f"(ideal closed loop {doc['ideal_impacts_to_99pct']})"
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path

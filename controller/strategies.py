@@ -118,6 +118,29 @@ class OpenLoopSine:
         pass
 
 
+@jitclass([("level", float64)])
+class ConstantLevel:
+    """A fixed drive level that ignores every event: a device whose reflex did not fire."""
+
+    def __init__(self, level: float) -> None:
+        self.level = level
+
+    def drive(self, t: float) -> tuple[float, float, float, float]:
+        return self.level, 0.0, 0.0, 0.0
+
+    def next_scheduled(self) -> float:
+        return math.inf
+
+    def on_impact(self, t: float, speed_before: float, speed_after: float) -> None:
+        pass
+
+    def on_reversal(self, t: float, x: float) -> None:
+        pass
+
+    def on_scheduled(self, t: float) -> None:
+        pass
+
+
 STRATEGIES = ("ideal", "partial", "open-square", "open-sine")
 
 

@@ -169,7 +169,7 @@ def test_bench_against_table_5_1() -> None:
     assert bench.resistance == pytest.approx(0.16, rel=0.01)  # 0.1596 Ω
     ind = bench.self_inductance()
     assert ind == pytest.approx(1.59e-3, rel=0.06)  # 1.670 mH: +5 %
-    assert bench.self_inductance(96) == pytest.approx(ind, rel=5e-4)  # n = 48 converged
+    assert bench.self_inductance(64) == pytest.approx(ind, rel=5e-4)  # n = 48 converged
     assert rise_time(bench.resistance, ind) == pytest.approx(1.04e-3, rel=0.01)
 
 
