@@ -12,8 +12,10 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+DEMO_SECONDS ?= 30
+
 demo: $(STAMP)
-	$(VENV)/bin/hammer demo --out demo-out
+	$(VENV)/bin/hammer run --clock real --strategy auto --duration $(DEMO_SECONDS) --status --summary-json -
 
 test: $(STAMP)
 	$(PY) -m pytest -n 2 -q

@@ -462,6 +462,32 @@ def cmd_tune_sim(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# --- hammer run ------------------------------------------------------------------------------
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from controller import daemon
+
+    overrides = {dest: getattr(args, dest) for dest in daemon.RUN_FLAGS}
+    cfg = daemon.load_config(args.config, overrides)
+    if args.summary_json not in (None, "-"):
+        target = Path(args.summary_json)
+        if not target.parent.exists():
+            raise UsageError(f"hammer run: error: --summary-json {target}: no such directory")
+    doc = asyncio.run(
+        daemon.run_daemon(
+            cfg, duration_s=args.duration, impacts=args.impacts, status_line=args.status
+        )
+    )
+    daemon.write_summary(doc, args.summary_json)
+    reason = str(doc["exit_reason"])
+    if reason.startswith("fault") or reason.startswith("exception"):
+        return 1
+    return EXIT_OK
+
+
 # --- hammer coil / mri / buoyancy ------------------------------------------------------------
 
 
@@ -737,6 +763,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="JSON on stdout")
     p.set_defaults(func=cmd_buoyancy)
 
+    p = sub.add_parser("run", help="the bench daemon (also installed as hammerd)")
+    p.add_argument("--config", type=Path, metavar="FILE", help="daemon TOML (deploy/hammerd.toml)")
+    p.add_argument("--hal", choices=("sim",), help="HAL backend ([hal] backend)")
+    p.add_argument("--clock", choices=("real", "virtual"), help="[loop] clock (real)")
+    p.add_argument("--strategy", choices=("ideal", "partial", "auto"), help="[loop] strategy")
+    p.add_argument("--ts", type=POSITIVE, metavar="S", help="partial: t_s; auto: the first t_s")
+    p.add_argument("--rate", type=POSITIVE, metavar="HZ", help="loop rate ([loop] rate_hz, 1000)")
+    p.add_argument("--seed", type=_number(int, lambda n: n >= 0, ">= 0"), help="[loop] seed")
+    p.add_argument("--duration", type=POSITIVE, metavar="S", help="stop after S s device time")
+    p.add_argument("--impacts", type=COUNT, metavar="N", help="stop after N impacts")
+    p.add_argument("--summary-json", metavar="PATH|-", help="write the run summary there at exit")
+    p.add_argument("--status", action="store_true", help="one live status line on stderr")
+    p.set_defaults(func=cmd_run)
+
     p = sub.add_parser("figures", help="write PNGs (and their data as JSON) of thesis figures")
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
     _add_robot_flags(p)
@@ -766,6 +806,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return EXIT_OK
+
+
+def daemon_main() -> int:
+    """`hammerd …` is `hammer run …`."""
+    return main(["run", *sys.argv[1:]])
 
 
 if __name__ == "__main__":

@@ -18,7 +18,8 @@ Per record:
 5. t_s is kept inside [t_c2 + ½(t_c3 − t_c2), t_c4] of the predicted v0+: never in the short-t_s
    region where friction collapses the velocity (Fig. 4.6), and back as soon as it is there.
 
-Missed impacts (no record and no reflex): `deadline_s` says when the next impact is overdue;
+Missed impacts (no record and no reflex): `deadline_s` says when the next impact is overdue
+(the predicted Δt · 1.5 + 20 ms);
 the host then restarts the cycle from wherever the sphere is with `on_missed()`'s t_s.
 """
 
@@ -61,7 +62,7 @@ class TunerSettings:
     es_amplitude: float = 0.004  # extremum-seeking dither, share of t_s (0: off)
     es_gain: float = 2.0  # offset change per unit of demodulated relative speed change
     es_settle: float = 0.003  # the build-up has settled below this relative change per impact
-    deadline_margin: float = 0.25  # share of the predicted Δt (plus 5 ms)
+    deadline_margin: float = 0.5  # share of the predicted Δt (plus 20 ms)
 
     def __post_init__(self) -> None:
         if self.window < 3:
@@ -88,6 +89,7 @@ class Tuner:
         self._e_pairs: deque[tuple[float, float]] = deque(maxlen=settings.window)
         self._speeds: deque[float] = deque(maxlen=8)
         self._fits = 0
+        self._predicted = True  # from the start (at rest, v0+ = 0) the model predicts
         self._es_offset = 0.0  # share of t_c3
         self._es_sign = 1.0
         self._es_trace: deque[tuple[float, float]] = deque(maxlen=8)
@@ -154,9 +156,11 @@ class Tuner:
         self._last = rec
         self._last_v_impact = v_imp_meas
         if v_impact is None:
+            self._predicted = False
             return self.t_s  # nothing to go on: keep the last command
         self._extremum_seeking(v_impact, consecutive)
         self._v0_now = self.params.e * v_impact
+        self._predicted = True
         self.t_s = self._step(self._v0_now)
         return self.t_s
 
@@ -216,8 +220,10 @@ class Tuner:
 
     def deadline_s(self) -> float:
         """Time after the last impact by which the next one is overdue, s."""
+        if not self._predicted:
+            return 1.0  # nothing predicted yet (no usable record since the start)
         d = self.expected_dt()
-        return d * (1.0 + self.settings.deadline_margin) + 5e-3
+        return d * (1.0 + self.settings.deadline_margin) + 20e-3
 
     def on_missed(self) -> float:
         """No impact by the deadline: the sphere sits (or bounces) at the plate under the

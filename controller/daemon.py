@@ -1,0 +1,212 @@
+"""`hammer run` / `hammerd`: the bench daemon on one machine (config, logs, signals, summary).
+
+One TOML file (`--config`), validated section by section; flags override it. Logs are
+structlog JSON lines on stderr (readable console lines on a terminal); stdout stays free for
+`--summary-json -`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import signal
+import sys
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import structlog
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from controller.config import ConfigError, RobotConfig, read_toml
+from controller.loop import AutoStrategy, BenchLoop, FixedReflex, SafetyLimits, Supervisor
+from controller.simulation import default_t_s
+from controller.tuner import Tuner, TunerSettings
+from firmware_sim.device import DeviceSettings
+from hal.base import open_backend
+from hal.clock import RealClock, VirtualClock
+
+_Strict = ConfigDict(extra="forbid", frozen=True)
+
+
+class CoilsConfig(BaseModel):
+    model_config = _Strict
+    current_A: Annotated[float, Field(gt=0, le=15.0, description="drive current, A")] = 15.0
+
+
+class SensorsConfig(BaseModel):
+    model_config = _Strict
+    laser: bool = True
+    timing_noise_s: Annotated[float, Field(ge=0, le=0.01)] = 0.0
+    lost_rate: Annotated[float, Field(ge=0, lt=1)] = 0.0
+    miss_rate: Annotated[float, Field(ge=0, lt=1)] = 0.0
+
+
+class LoopConfig(BaseModel):
+    model_config = _Strict
+    rate_hz: Annotated[float, Field(ge=1, le=20_000)] = 1000.0
+    clock: Literal["real", "virtual"] = "real"
+    strategy: Literal["ideal", "partial", "auto"] = "auto"
+    t_s: Annotated[float | None, Field(gt=0, le=10)] = None
+    seed: Annotated[int, Field(ge=0)] = 0
+
+
+class SafetyConfig(BaseModel):
+    model_config = _Strict
+    i_max_A: Annotated[float, Field(gt=0, le=15.0)] = 15.0
+    stall_s: Annotated[float, Field(gt=0, le=60)] = 2.0
+    watchdog_ms: Annotated[float, Field(gt=0, le=1000)] = 50.0
+
+
+class HalConfig(BaseModel):
+    model_config = _Strict
+    backend: Literal["sim"] = "sim"
+
+
+class TelemetryConfig(BaseModel):
+    model_config = _Strict
+    bench_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = "bench0"
+
+
+class DaemonConfig(BaseModel):
+    model_config = _Strict
+    robot: RobotConfig = RobotConfig()
+    coils: CoilsConfig = CoilsConfig()
+    sensors: SensorsConfig = SensorsConfig()
+    loop: LoopConfig = LoopConfig()
+    safety: SafetyConfig = SafetyConfig()
+    telemetry: TelemetryConfig = TelemetryConfig()
+    hal: HalConfig = HalConfig()
+
+
+# flag dest → (section, key)
+RUN_FLAGS = {
+    "clock": ("loop", "clock"),
+    "strategy": ("loop", "strategy"),
+    "ts": ("loop", "t_s"),
+    "rate": ("loop", "rate_hz"),
+    "seed": ("loop", "seed"),
+    "hal": ("hal", "backend"),
+}
+
+
+def load_config(path: Path | None, overrides: dict[str, Any]) -> DaemonConfig:
+    """The TOML file (if any) with the given flags on top; errors name the field."""
+    doc: dict[str, Any] = read_toml(path) if path is not None else {}
+    origin = {}
+    for dest, value in overrides.items():
+        if value is None:
+            continue
+        section, key = RUN_FLAGS[dest]
+        doc.setdefault(section, {})
+        if not isinstance(doc[section], dict):
+            raise ConfigError(f"{path}: [{section}] must be a table")
+        doc[section][key] = value
+        origin[(section, key)] = "--" + dest.replace("_", "-")
+    try:
+        return DaemonConfig(**doc)
+    except ValidationError as err:
+        first = err.errors()[0]
+        loc = tuple(str(p) for p in first["loc"])
+        where = origin.get((loc[0], loc[1])) if len(loc) >= 2 else None
+        name = where or f"{path or 'config'}: {'.'.join(loc)}"
+        if first["type"] == "extra_forbidden":
+            raise ConfigError(f"{name}: unknown key") from None
+        raise ConfigError(f"{name} = {first.get('input')!r}: {first['msg']}") from None
+
+
+def configure_logging() -> structlog.stdlib.BoundLogger:
+    renderer: Any = (
+        structlog.dev.ConsoleRenderer(colors=False)
+        if sys.stderr.isatty()
+        else structlog.processors.JSONRenderer()
+    )
+    structlog.configure(
+        processors=[
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso"),
+            renderer,
+        ],
+        logger_factory=structlog.PrintLoggerFactory(file=sys.stderr),
+        cache_logger_on_first_use=False,
+    )
+    log: structlog.stdlib.BoundLogger = structlog.get_logger("hammerd")
+    return log
+
+
+async def run_daemon(
+    cfg: DaemonConfig,
+    *,
+    duration_s: float | None,
+    impacts: int | None,
+    status_line: bool = False,
+) -> dict[str, Any]:
+    log = configure_logging()
+    params = cfg.robot.params()
+    clock = VirtualClock() if cfg.loop.clock == "virtual" else RealClock()
+    device = DeviceSettings(
+        timing_noise_s=cfg.sensors.timing_noise_s,
+        lost_rate=cfg.sensors.lost_rate,
+        miss_rate=cfg.sensors.miss_rate,
+        watchdog_ns=int(cfg.safety.watchdog_ms * 1e6),
+        seed=cfg.loop.seed,
+    )
+    hal = open_backend(cfg.hal.backend, params=params, clock=clock, settings=device)
+    t_s = cfg.loop.t_s if cfg.loop.t_s is not None else default_t_s(params)
+    strategy: Any
+    if cfg.loop.strategy == "auto":
+        beam = params.length - params.sphere_radius - 5e-4 if cfg.sensors.laser else None
+        nominal = params
+        strategy = AutoStrategy(
+            Tuner(nominal, t_s, TunerSettings(laser_x=beam)), cfg.coils.current_A
+        )
+    else:
+        strategy = FixedReflex(cfg.loop.strategy, t_s, cfg.coils.current_A)
+    supervisor = Supervisor(SafetyLimits(i_max_A=cfg.safety.i_max_A, stall_s=cfg.safety.stall_s))
+    loop = BenchLoop(clock, hal, strategy, supervisor, rate_hz=cfg.loop.rate_hz)
+    running = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        running.add_signal_handler(sig, loop.request_stop, f"signal {signal.Signals(sig).name}")
+
+    def show(lp: BenchLoop) -> None:
+        if status_line:
+            v = lp.speeds[-1] if lp.speeds else math.nan
+            t_s_ms = lp.strategy.t_s * 1e3
+            recent = lp.lateness[-1000:]
+            p99 = float(np.percentile(recent, 99)) / 1e3 if recent else 0.0
+            sys.stderr.write(
+                f"\rimpacts {lp.impacts:5d}  v_last {v:6.3f} m/s  t_s {t_s_ms:7.3f} ms  "
+                f"loop p99 {p99:7.1f} µs "
+            )
+            sys.stderr.flush()
+
+    log.info("start", strategy=strategy.name, clock=cfg.loop.clock, rate_hz=cfg.loop.rate_hz,
+             hal=cfg.hal.backend, t_s0=t_s)  # fmt: skip
+    try:
+        summary = await loop.run(
+            duration_s=duration_s, impacts=impacts, on_status=show,
+            on_ready=lambda: log.info("ready", device=cfg.hal.backend),
+        )  # fmt: skip
+    finally:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            running.remove_signal_handler(sig)
+    if status_line:
+        sys.stderr.write("\n")
+    for fault in summary.faults:
+        log.warning("fault", **fault)
+    doc = summary.as_json()
+    log.info("stop", exit_reason=doc["exit_reason"], impacts=doc["impacts"],
+             coils_off=doc["coils_off_at_exit"])  # fmt: skip
+    return doc
+
+
+def write_summary(doc: dict[str, Any], target: str | None) -> None:
+    if target is None:
+        return
+    text = json.dumps(doc, allow_nan=False) + "\n"
+    if target == "-":
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    else:
+        Path(target).write_text(text)

@@ -1,0 +1,282 @@
+"""The daemon's fixed-rate loop: drain the HAL, run the strategy, let the supervisor judge,
+command the device, measure every tick's lateness.
+
+Deadline-based: tick n is due at t0 + n/rate; a tick that starts later than its deadline is
+late by the difference; one that finds the next deadline already past is an overrun (the
+missed ticks are skipped, not bunched). Dependencies come in through the constructor.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import resource
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from controller.tuner import ImpactRecord, Tuner
+from hal.base import Hal
+from hal.clock import Clock
+from hal.types import CurrentSample, Event, FaultEvent, ImpactEvent, ReflexPolicy
+
+NS = 1_000_000_000
+
+
+class Strategy(Protocol):
+    name: str
+
+    async def start(self, hal: Hal) -> None: ...
+
+    async def on_impact(self, hal: Hal, event: ImpactEvent) -> None: ...
+
+    async def on_tick(self, hal: Hal, now_ns: int) -> None: ...
+
+    @property
+    def t_s(self) -> float: ...
+
+
+class FixedReflex:
+    """`partial` at a fixed t_s, or `ideal`: the device's reflex does all the switching."""
+
+    def __init__(self, mode: str, t_s: float = 0.0, current_A: float = 15.0) -> None:
+        self.name = mode
+        self._policy = ReflexPolicy(mode, t_s, current_A)  # type: ignore[arg-type]
+
+    @property
+    def t_s(self) -> float:
+        return self._policy.t_s
+
+    async def start(self, hal: Hal) -> None:
+        await hal.command(self._policy)
+
+    async def on_impact(self, hal: Hal, event: ImpactEvent) -> None:
+        pass
+
+    async def on_tick(self, hal: Hal, now_ns: int) -> None:
+        pass
+
+
+class AutoStrategy:
+    """The partial reflex with t_s from the tuner after every impact record; an impact
+    overdue by the tuner's deadline restarts the reflex (if the device saw none either).
+
+    offload: run the tuner (its identification is a least-squares fit) in a worker thread,
+    so that a slow fit never holds up a tick; the answer is sent when it is ready, well
+    before t_s. Off in virtual time, where the run must be deterministic."""
+
+    name = "auto"
+
+    def __init__(self, tuner: Tuner, current_A: float = 15.0, offload: bool = False) -> None:
+        self.tuner = tuner
+        self.current_A = current_A
+        self.offload = offload
+        self._last_ns = 0
+        self._last_seq = 0
+        self._pending: asyncio.Future[float] | None = None
+        self._queued: list[ImpactRecord] = []
+
+    @property
+    def t_s(self) -> float:
+        return self.tuner.t_s
+
+    async def start(self, hal: Hal) -> None:
+        self._last_ns = hal.now()
+        await hal.command(ReflexPolicy("partial", self.tuner.t_s, self.current_A))
+
+    async def on_impact(self, hal: Hal, event: ImpactEvent) -> None:
+        rec = ImpactRecord(
+            seq=event.seq,
+            dt=None if event.dt_ns is None else event.dt_ns / NS,
+            t_s=event.t_s,
+            v_pre=event.v_pre,
+            v_post_prev=event.v_post_prev,
+        )
+        self._last_ns, self._last_seq = event.t_ns, event.seq
+        if not self.offload:
+            await hal.command(ReflexPolicy("partial", self.tuner.on_impact(rec), self.current_A))
+            return
+        self._queued.append(rec)
+        await self._pump(hal)
+
+    async def _pump(self, hal: Hal) -> None:
+        if self._pending is not None and self._pending.done():
+            t_s = self._pending.result()
+            self._pending = None
+            await hal.command(ReflexPolicy("partial", t_s, self.current_A))
+        if self._pending is None and self._queued:
+            rec = self._queued.pop(0)
+            self._pending = asyncio.get_running_loop().run_in_executor(
+                None, self.tuner.on_impact, rec
+            )
+
+    async def on_tick(self, hal: Hal, now_ns: int) -> None:
+        if self.offload:
+            await self._pump(hal)
+        if self._pending is None and now_ns - self._last_ns > self.tuner.deadline_s() * NS:
+            t_s = self.tuner.on_missed()
+            await hal.command(ReflexPolicy("partial", t_s, self.current_A))
+            await hal.restart(self._last_seq)
+            self._last_ns = now_ns
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    i_max_A: float = 15.0
+    stall_s: float = 2.0  # no impact for this long while driving: stop
+    max_overrun_share: float = 0.05  # more late ticks than this over a second: stop
+
+
+@dataclass
+class Supervisor:
+    limits: SafetyLimits
+    faults: list[dict[str, Any]] = field(default_factory=list)
+    stopped_reason: str | None = None
+    _last_impact_ns: int = 0
+
+    def fault(self, t_ns: int, code: str, detail: str, stop: bool) -> None:
+        self.faults.append({"t": t_ns / NS, "code": code, "detail": detail})
+        if stop and self.stopped_reason is None:
+            self.stopped_reason = code
+
+    def on_event(self, event: Event) -> None:
+        if isinstance(event, ImpactEvent):
+            self._last_impact_ns = event.t_ns
+        elif isinstance(event, FaultEvent):
+            self.fault(event.t_ns, event.code, event.detail, stop=False)
+        elif isinstance(event, CurrentSample):
+            worst = max(abs(event.i_ant_A), abs(event.i_post_A))
+            if worst > 1.05 * self.limits.i_max_A:
+                self.fault(event.t_ns, "overcurrent", f"{worst:.3g} A", stop=True)
+
+    def check(self, now_ns: int) -> None:
+        if now_ns - self._last_impact_ns > self.limits.stall_s * NS:
+            self.fault(now_ns, "stall", f"no impact for {self.limits.stall_s:g} s", stop=True)
+
+
+@dataclass
+class RunSummary:
+    impacts: int
+    speeds: list[float]
+    t_s_final: float
+    lateness_ns: np.ndarray
+    overruns: int
+    cpu_percent: float
+    rate_hz: float
+    faults: list[dict[str, Any]]
+    coils_off_at_exit: bool
+    exit_reason: str
+
+    def as_json(self) -> dict[str, Any]:
+        lat = self.lateness_ns / 1e3 if self.lateness_ns.size else np.zeros(1)
+        last = self.speeds[-100:]
+        return {
+            "impacts": self.impacts,
+            "v_avg_last100": float(np.mean(last)) if last else None,
+            "t_s_final": self.t_s_final,
+            "loop": {
+                "rate_hz": self.rate_hz,
+                "lateness_us": {
+                    "p50": float(np.percentile(lat, 50)),
+                    "p99": float(np.percentile(lat, 99)),
+                    "p999": float(np.percentile(lat, 99.9)),
+                    "max": float(np.max(lat)),
+                },
+                "overruns": self.overruns,
+                "cpu_percent": self.cpu_percent,
+            },
+            "faults": self.faults,
+            "coils_off_at_exit": self.coils_off_at_exit,
+            "exit_reason": self.exit_reason,
+        }
+
+
+class BenchLoop:
+    def __init__(
+        self,
+        clock: Clock,
+        hal: Hal,
+        strategy: Strategy,
+        supervisor: Supervisor,
+        rate_hz: float = 1000.0,
+        speed_of: Any = None,
+    ) -> None:
+        if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 20_000.0):
+            raise ValueError(f"rate_hz = {rate_hz!r}: must be in [1, 20000]")
+        self.clock, self.hal, self.strategy = clock, hal, strategy
+        self.supervisor = supervisor
+        self.period_ns = round(NS / rate_hz)
+        self.rate_hz = rate_hz
+        self.stop_reason: str | None = None
+        self.impacts = 0
+        self.speeds: list[float] = []
+        self.lateness: list[int] = []
+
+    def request_stop(self, reason: str) -> None:
+        if self.stop_reason is None:
+            self.stop_reason = reason
+
+    async def run(
+        self, *, duration_s: float | None = None, impacts: int | None = None,
+        on_status: Any = None, on_ready: Any = None,
+    ) -> RunSummary:  # fmt: skip
+        hal, clock = self.hal, self.clock
+        await hal.open()
+        t0 = clock.now_ns()
+        self.supervisor._last_impact_ns = t0
+        await self.strategy.start(hal)
+        if on_ready is not None:
+            on_ready()
+        lateness: list[int] = []
+        self.lateness = lateness  # live, for status lines
+        overruns = 0
+        n = 0
+        wall0, cpu0 = time.monotonic(), _cpu_s()
+        try:
+            while self.stop_reason is None:
+                due = t0 + n * self.period_ns
+                await clock.sleep_until(due)
+                now = clock.now_ns()
+                lateness.append(now - due)
+                await hal.heartbeat()
+                for event in hal.drain():
+                    self.supervisor.on_event(event)
+                    if isinstance(event, ImpactEvent):
+                        self.impacts += 1
+                        if event.v_pre is not None:
+                            self.speeds.append(event.v_pre)
+                        await self.strategy.on_impact(hal, event)
+                await self.strategy.on_tick(hal, now)
+                self.supervisor.check(now)
+                if self.supervisor.stopped_reason is not None:
+                    self.request_stop(f"fault: {self.supervisor.stopped_reason}")
+                if impacts is not None and self.impacts >= impacts:
+                    self.request_stop("impacts")
+                if duration_s is not None and now - t0 >= duration_s * NS:
+                    self.request_stop("duration")
+                if on_status is not None and n % int(self.rate_hz) == 0:
+                    on_status(self)
+                n += 1
+                behind = (clock.now_ns() - (t0 + n * self.period_ns)) // self.period_ns
+                if behind > 0:  # skip the ticks already missed
+                    overruns += 1
+                    n += int(behind)
+        except BaseException as exc:  # any way out ends with the coils off
+            self.request_stop(f"exception: {type(exc).__name__}: {exc}")
+            raise
+        finally:
+            await hal.close()
+        wall = time.monotonic() - wall0
+        cpu = 100.0 * (_cpu_s() - cpu0) / wall if wall > 0 else 0.0
+        return RunSummary(
+            self.impacts, self.speeds, self.strategy.t_s, np.array(lateness, dtype=np.float64),
+            overruns, cpu, self.rate_hz, self.supervisor.faults,
+            bool(getattr(hal, "coils_off", True)), self.stop_reason or "done",
+        )  # fmt: skip
+
+
+def _cpu_s() -> float:
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime

@@ -1,0 +1,56 @@
+"""The HAL contract and the backend registry (backends picked by name, like python-can)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Protocol
+
+from hal.types import DeviceInfo, Event, ReflexPolicy
+
+
+class Hal(Protocol):
+    async def open(self) -> DeviceInfo:
+        """Connect; the device's version and capabilities."""
+        ...
+
+    def drain(self) -> list[Event]:
+        """Events since the last call, in device-time order."""
+        ...
+
+    async def command(self, policy: ReflexPolicy) -> None:
+        """Arm a reflex policy (or `off`) on the device."""
+        ...
+
+    async def restart(self, since_seq: int) -> bool:
+        """Start a cycle now if the device detected no impact since `since_seq`."""
+        ...
+
+    async def heartbeat(self) -> None: ...
+
+    def now(self) -> int:
+        """Best estimate of device time, ns."""
+        ...
+
+    async def close(self) -> None:
+        """Always leaves both coils de-energised."""
+        ...
+
+
+BACKENDS: dict[str, Callable[..., Hal]] = {}
+
+
+def register(name: str) -> Callable[[Callable[..., Hal]], Callable[..., Hal]]:
+    def add(factory: Callable[..., Hal]) -> Callable[..., Hal]:
+        BACKENDS[name] = factory
+        return factory
+
+    return add
+
+
+def open_backend(name: str, **kwargs: Any) -> Hal:
+    """A backend by its config name (`[hal] backend`, `--hal`)."""
+    import hal.sim  # noqa: F401  (registers "sim")
+
+    if name not in BACKENDS:
+        raise ValueError(f"hal backend = {name!r}: choose one of {', '.join(sorted(BACKENDS))}")
+    return BACKENDS[name](**kwargs)

@@ -1,0 +1,64 @@
+"""Backend `sim`: firmware_sim's device in this process, on the loop's clock."""
+
+from __future__ import annotations
+
+from estimator.params import HammerParams
+from firmware_sim.device import DeviceSettings, SimDevice
+from hal.base import register
+from hal.clock import Clock
+from hal.types import CurrentSample, DeviceInfo, Event, FaultEvent, ImpactEvent, ReflexPolicy
+
+PROTOCOL_VERSION = 1
+
+
+@register("sim")
+class SimHal:
+    """The device advances to the clock's time whenever the host looks at it."""
+
+    def __init__(self, params: HammerParams, clock: Clock, settings: DeviceSettings) -> None:
+        self.clock = clock
+        self.device = SimDevice(params, settings)
+
+    async def open(self) -> DeviceInfo:
+        self.device.warm_up()
+        self.device.power_on(self.clock.now_ns())
+        return DeviceInfo(
+            "firmware_sim", PROTOCOL_VERSION,
+            frozenset({"reflex_partial", "reflex_ideal", "laser", "current_samples"}), 15.0,
+        )  # fmt: skip
+
+    def now(self) -> int:
+        return self.clock.now_ns()
+
+    def drain(self) -> list[Event]:
+        self.device.advance_to(self.clock.now_ns())
+        impacts, faults, samples = self.device.drain()
+        events: list[Event] = [
+            ImpactEvent(i.t_ns, i.seq, i.dt_ns, i.t_s, i.v_pre, i.v_post_prev) for i in impacts
+        ]
+        events += [FaultEvent(f.t_ns, f.code, f.detail) for f in faults]
+        events += [CurrentSample(t, a, p) for t, a, p in samples]
+        return sorted(events, key=lambda e: e.t_ns)
+
+    async def command(self, policy: ReflexPolicy) -> None:
+        self.device.advance_to(self.clock.now_ns())
+        if policy.mode == "off":
+            self.device.coils_off()
+        else:
+            self.device.set_reflex(policy.mode, policy.t_s, policy.current_A)
+
+    async def restart(self, since_seq: int) -> bool:
+        self.device.advance_to(self.clock.now_ns())
+        return self.device.restart(since_seq)
+
+    async def heartbeat(self) -> None:
+        self.device.advance_to(self.clock.now_ns())
+        self.device.heartbeat()
+
+    async def close(self) -> None:
+        self.device.advance_to(self.clock.now_ns())
+        self.device.coils_off()
+
+    @property
+    def coils_off(self) -> bool:
+        return self.device.mode == "off"

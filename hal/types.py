@@ -1,0 +1,70 @@
+"""The HAL's boundary types: what a device reports and what the host commands.
+
+Times are device time in integer nanoseconds, stamped at the sensor edge; speeds m/s,
+currents A. Frozen dataclasses: events are records, never edited.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+ReflexMode = Literal["off", "partial", "ideal"]
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    name: str
+    protocol_version: int
+    capabilities: frozenset[str]  # "reflex_partial", "reflex_ideal", "laser", "current_samples"
+    i_max_A: float
+
+
+@dataclass(frozen=True)
+class ImpactEvent:
+    """A detected impact. dt_ns: since the previous detected one (None: first after a start);
+    t_s: the switching time the reflex used in the cycle that ended here."""
+
+    t_ns: int
+    seq: int
+    dt_ns: int | None
+    t_s: float
+    v_pre: float | None  # laser speed at the beam before the impact
+    v_post_prev: float | None  # laser speed at the beam after the previous impact
+
+
+@dataclass(frozen=True)
+class CurrentSample:
+    t_ns: int
+    i_ant_A: float
+    i_post_A: float
+
+
+@dataclass(frozen=True)
+class FaultEvent:
+    t_ns: int
+    code: str  # "watchdog_trip", "overcurrent", "link_lost", …
+    detail: str
+
+
+Event = ImpactEvent | CurrentSample | FaultEvent
+
+
+@dataclass(frozen=True)
+class ReflexPolicy:
+    """The device's own switching at its sensor edges: `partial` (posterior at the impact
+    edge, anterior t_s later), `ideal` (posterior at the impact edge, anterior at the velocity
+    reversal), or `off` (coils off)."""
+
+    mode: ReflexMode
+    t_s: float = 0.0
+    current_A: float = 15.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("off", "partial", "ideal"):
+            raise ValueError(f"mode = {self.mode!r}: choose off, partial or ideal")
+        if self.mode == "partial" and not (math.isfinite(self.t_s) and self.t_s > 0):
+            raise ValueError(f"t_s = {self.t_s!r}: must be > 0 s for the partial reflex")
+        if not (math.isfinite(self.current_A) and self.current_A >= 0):
+            raise ValueError(f"current_A = {self.current_A!r}: must be >= 0")
