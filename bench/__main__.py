@@ -300,6 +300,39 @@ def estimate_noise_table() -> None:
     )
 
 
+def virtual_1000_impacts_s() -> None:
+    """The daemon's loop in virtual time: auto tuner, sim backend, until 1,000 impacts."""
+    import asyncio
+
+    from controller.loop import AutoStrategy, BenchLoop, SafetyLimits, Supervisor
+    from controller.simulation import default_t_s
+    from controller.tuner import Tuner, TunerSettings
+    from firmware_sim.device import DeviceSettings
+    from hal.clock import VirtualClock
+    from hal.sim import SimHal
+
+    p = HammerParams()
+
+    def run() -> None:
+        clock = VirtualClock()
+        hal = SimHal(p, clock, DeviceSettings())
+        beam = p.length - p.sphere_radius - 5e-4
+        strategy = AutoStrategy(Tuner(p, default_t_s(p), TunerSettings(laser_x=beam)))
+        loop = BenchLoop(clock, hal, strategy, Supervisor(SafetyLimits()))
+        asyncio.run(loop.run(impacts=1000))
+
+    wall = _median_time(run, repeats=3)
+    _emit(
+        name="virtual_1000_impacts_s",
+        value=wall,
+        unit="s",
+        baseline=2.0,
+        ratio=wall / 2.0,
+        detail="1 kHz loop, ~57 s of device time",
+        goal="value <= 2 s",
+    )
+
+
 BENCHMARKS = {
     "sim_ideal_1000": sim_ideal_1000,
     "sweep_fig43": sweep_fig43,
@@ -310,6 +343,7 @@ BENCHMARKS = {
     "estimate_scalar_us": estimate_scalar_us,
     "estimate_vector_per_s": estimate_vector_per_s,
     "estimate_noise_table": estimate_noise_table,
+    "virtual_1000_impacts_s": virtual_1000_impacts_s,
 }
 
 

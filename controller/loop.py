@@ -240,8 +240,9 @@ class BenchLoop:
                 await clock.sleep_until(due)
                 now = clock.now_ns()
                 lateness.append(now - due)
+                events = hal.drain()
                 await hal.heartbeat()
-                for event in hal.drain():
+                for event in events:
                     self.supervisor.on_event(event)
                     if isinstance(event, ImpactEvent):
                         self.impacts += 1

@@ -90,6 +90,7 @@ class Tuner:
         self._speeds: deque[float] = deque(maxlen=8)
         self._fits = 0
         self._predicted = True  # from the start (at rest, v0+ = 0) the model predicts
+        self._deadline: float | None = None
         self._es_offset = 0.0  # share of t_c3
         self._es_sign = 1.0
         self._es_trace: deque[tuple[float, float]] = deque(maxlen=8)
@@ -162,6 +163,7 @@ class Tuner:
         self._v0_now = self.params.e * v_impact
         self._predicted = True
         self.t_s = self._step(self._v0_now)
+        self._deadline = None
         return self.t_s
 
     def _step(self, v0: float) -> float:
@@ -222,8 +224,10 @@ class Tuner:
         """Time after the last impact by which the next one is overdue, s."""
         if not self._predicted:
             return 1.0  # nothing predicted yet (no usable record since the start)
-        d = self.expected_dt()
-        return d * (1.0 + self.settings.deadline_margin) + 20e-3
+        if self._deadline is None:  # once per command, not per tick
+            d = self.expected_dt()
+            self._deadline = d * (1.0 + self.settings.deadline_margin) + 20e-3
+        return self._deadline
 
     def on_missed(self) -> float:
         """No impact by the deadline: the sphere sits (or bounces) at the plate under the
@@ -232,4 +236,5 @@ class Tuner:
         self._last_v_impact = None
         self._v0_now = 0.0
         self.t_s = self._step(0.0)
+        self._deadline = None
         return self.t_s

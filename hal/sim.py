@@ -52,7 +52,9 @@ class SimHal:
         return self.device.restart(since_seq)
 
     async def heartbeat(self) -> None:
-        self.device.advance_to(self.clock.now_ns())
+        now = self.clock.now_ns()
+        if self.device.now_ns != now:  # drain() has usually just brought it here
+            self.device.advance_to(now)
         self.device.heartbeat()
 
     async def close(self) -> None:
