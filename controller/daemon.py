@@ -55,7 +55,10 @@ class LoopConfig(BaseModel):
 class SafetyConfig(BaseModel):
     model_config = _Strict
     i_max_A: Annotated[float, Field(gt=0, le=15.0)] = 15.0
+    i2t_limit_A: Annotated[float, Field(gt=0, le=15.0)] = 15.0
+    thermal_tau_s: Annotated[float, Field(gt=0, le=3600)] = 60.0
     stall_s: Annotated[float, Field(gt=0, le=60)] = 2.0
+    max_overrun_share: Annotated[float, Field(gt=0, le=1)] = 0.2
     watchdog_ms: Annotated[float, Field(gt=0, le=1000)] = 50.0
 
 
@@ -163,7 +166,15 @@ async def run_daemon(
         )
     else:
         strategy = FixedReflex(cfg.loop.strategy, t_s, cfg.coils.current_A)
-    supervisor = Supervisor(SafetyLimits(i_max_A=cfg.safety.i_max_A, stall_s=cfg.safety.stall_s))
+    supervisor = Supervisor(
+        SafetyLimits(
+            i_max_A=cfg.safety.i_max_A,
+            i2t_limit_A=cfg.safety.i2t_limit_A,
+            thermal_tau_s=cfg.safety.thermal_tau_s,
+            stall_s=cfg.safety.stall_s,
+            max_overrun_share=cfg.safety.max_overrun_share,
+        )
+    )
     loop = BenchLoop(clock, hal, strategy, supervisor, rate_hz=cfg.loop.rate_hz)
     running = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):

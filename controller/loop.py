@@ -124,22 +124,42 @@ class AutoStrategy:
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    i_max_A: float = 15.0
+    """Defaults for the Table 5.1 coil: 15 A continuous; 0.16 Ω dissipates 36 W there."""
+
+    i_max_A: float = 15.0  # instantaneous clamp (a sample above 105 % of it is a fault)
+    i2t_limit_A: float = 15.0  # RMS current the winding may carry indefinitely
+    thermal_tau_s: float = 60.0  # the winding's thermal time constant (a 10 AWG, 0.4 kg coil)
     stall_s: float = 2.0  # no impact for this long while driving: stop
-    max_overrun_share: float = 0.05  # more late ticks than this over a second: stop
+    max_overrun_share: float = 0.2  # more skipped ticks than this share over a second: stop
 
 
 @dataclass
 class Supervisor:
+    """Judges every event and tick; a stop reason latches until `rearm()`.
+
+    I²t: per coil, θ = the exponentially weighted mean of i² over thermal_tau_s (the winding's
+    temperature rise is proportional to it); θ > i2t_limit² stops the run."""
+
     limits: SafetyLimits
     faults: list[dict[str, Any]] = field(default_factory=list)
     stopped_reason: str | None = None
+    heat_A2: list[float] = field(default_factory=lambda: [0.0, 0.0])
     _last_impact_ns: int = 0
+    _last_sample_ns: int | None = None
+    _overruns: list[int] = field(default_factory=list)
 
     def fault(self, t_ns: int, code: str, detail: str, stop: bool) -> None:
         self.faults.append({"t": t_ns / NS, "code": code, "detail": detail})
         if stop and self.stopped_reason is None:
             self.stopped_reason = code
+
+    def estop(self, t_ns: int, why: str = "operator") -> None:
+        self.fault(t_ns, "estop", why, stop=True)
+
+    def rearm(self) -> None:
+        """The explicit step back after an e-stop or a safety stop."""
+        self.stopped_reason = None
+        self._last_impact_ns = self._last_sample_ns or self._last_impact_ns
 
     def on_event(self, event: Event) -> None:
         if isinstance(event, ImpactEvent):
@@ -147,9 +167,29 @@ class Supervisor:
         elif isinstance(event, FaultEvent):
             self.fault(event.t_ns, event.code, event.detail, stop=False)
         elif isinstance(event, CurrentSample):
-            worst = max(abs(event.i_ant_A), abs(event.i_post_A))
+            currents = (event.i_ant_A, event.i_post_A)
+            worst = max(abs(c) for c in currents)
             if worst > 1.05 * self.limits.i_max_A:
                 self.fault(event.t_ns, "overcurrent", f"{worst:.3g} A", stop=True)
+            if self._last_sample_ns is not None:
+                dt = (event.t_ns - self._last_sample_ns) / NS
+                w = 1.0 - math.exp(-dt / self.limits.thermal_tau_s)
+                for c in (0, 1):
+                    self.heat_A2[c] += w * (currents[c] ** 2 - self.heat_A2[c])
+                limit = self.limits.i2t_limit_A**2
+                for c, coil in ((0, "anterior"), (1, "posterior")):
+                    if self.heat_A2[c] > limit:
+                        rms = math.sqrt(self.heat_A2[c])
+                        self.fault(event.t_ns, "i2t", f"{coil} coil at {rms:.3g} A rms", stop=True)
+            self._last_sample_ns = event.t_ns
+
+    def on_overrun(self, t_ns: int, skipped: int) -> None:
+        self._overruns.append(t_ns)
+        self._overruns = [t for t in self._overruns if t_ns - t <= NS]
+        if len(self._overruns) > 0 and skipped > 0:
+            share = len(self._overruns) / 1000.0
+            if share > self.limits.max_overrun_share:
+                self.fault(t_ns, "overrun", f"{len(self._overruns)} late ticks in 1 s", stop=True)
 
     def check(self, now_ns: int) -> None:
         if now_ns - self._last_impact_ns > self.limits.stall_s * NS:
@@ -264,6 +304,7 @@ class BenchLoop:
                 if behind > 0:  # skip the ticks already missed
                     overruns += 1
                     n += int(behind)
+                    self.supervisor.on_overrun(clock.now_ns(), int(behind))
         except BaseException as exc:  # any way out ends with the coils off
             self.request_stop(f"exception: {type(exc).__name__}: {exc}")
             raise

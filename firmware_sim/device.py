@@ -20,7 +20,7 @@ import numpy as np
 
 from estimator.bench_coils import DRIVER_V, Bench
 from estimator.params import HammerParams
-from firmware_sim.plant import EventKind, Start, Trajectory, simulate_exact
+from firmware_sim.plant import EndReason, EventKind, Start, Trajectory, simulate_exact
 from firmware_sim.policies import ConstantLevel, IdealClosedLoop, PartiallyClosedLoop
 
 NS = 1_000_000_000
@@ -220,7 +220,9 @@ class SimDevice:
             plan = self._planned()
             if plan.impact_times.size == 0:
                 end_ns = self._cycle_start_ns + round(plan.final_time * NS)
-                if end_ns > t_ns or self.mode == "off":
+                # stalled, or no progress at all: nothing moves until a new drive
+                stuck = plan.end_reason is EndReason.STALLED or end_ns <= self._cycle_start_ns
+                if end_ns > t_ns or self.mode == "off" or stuck:
                     self._coils_to(t_ns)
                     self.now_ns = max(self.now_ns, t_ns)
                     return

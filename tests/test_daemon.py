@@ -204,3 +204,58 @@ def test_sigterm_mid_run_exits_0_with_coils_off(tmp_path: Path) -> None:
     assert doc["coils_off_at_exit"] is True
     assert doc["impacts"] >= 5
     assert '"event": "stop"' in err
+
+
+# --- the supervisor ----------------------------------------------------------------------------
+
+
+def test_i2t_trips_when_the_winding_would_overheat() -> None:
+    """15 A on one coil against a 12 A rms limit, τ = 1 s: θ = 225·(1 − e^{−t}) passes 144
+    at t = −ln(1 − 144/225) = 1.0217 s."""
+    sup = Supervisor(SafetyLimits(i2t_limit_A=12.0, thermal_tau_s=1.0))
+    for k in range(3000):  # 1 kHz samples
+        sup.on_event(CurrentSample(k * 1_000_000, 15.0, 0.0))
+        if sup.stopped_reason:
+            break
+    assert sup.stopped_reason == "i2t"
+    t_trip = sup.faults[0]["t"]
+    assert t_trip == pytest.approx(-np.log(1 - 144 / 225), abs=2e-3)
+    assert "anterior" in sup.faults[0]["detail"]
+    # 10.6 A rms (15 A at half duty, as the reflex drives each coil) never trips a 15 A limit
+    ok = Supervisor(SafetyLimits(thermal_tau_s=1.0))
+    for k in range(20_000):
+        on = (k // 30) % 2 == 0
+        ok.on_event(CurrentSample(k * 1_000_000, 15.0 if on else 0.0, 0.0 if on else 15.0))
+    assert ok.stopped_reason is None
+    assert np.sqrt(ok.heat_A2[0]) == pytest.approx(15 / np.sqrt(2), rel=0.05)
+
+
+def test_overcurrent_stall_and_estop_latch_until_rearm() -> None:
+    sup = Supervisor(SafetyLimits())
+    sup.on_event(CurrentSample(0, 0.0, 16.0))
+    assert sup.stopped_reason == "overcurrent"
+    sup.rearm()
+    assert sup.stopped_reason is None
+    sup.estop(1_000_000)
+    sup.check(2_000_000)
+    assert sup.stopped_reason == "estop"  # latched: a later fault does not replace it
+    sup.rearm()
+    sup.on_event(ImpactEvent(3_000_000, 1, None, 0.03, None, None))
+    sup.check(3_000_000 + 1_900_000_000)
+    assert sup.stopped_reason is None
+    sup.check(3_000_000 + 2_100_000_000)
+    assert sup.stopped_reason == "stall"
+
+
+def test_a_stalled_bench_is_stopped_with_the_coils_off(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Friction above the coil force: the sphere never leaves the plate."""
+    cfg = tmp_path / "stuck.toml"
+    cfg.write_text("[robot]\nfriction = 2e-3\n[loop]\nstrategy = 'ideal'\nclock = 'virtual'\n")
+    args = ["run", "--config", str(cfg), "--duration", "10", "--summary-json", "-"]
+    assert main(args) == 1
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["exit_reason"] == "fault: stall"
+    assert doc["coils_off_at_exit"] is True and doc["impacts"] == 0
+    assert doc["faults"][0]["t"] == pytest.approx(2.0, abs=2e-3)
