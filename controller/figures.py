@@ -44,11 +44,15 @@ def _params_note(p: HammerParams) -> str:
     )
 
 
-def _save(fig: Any, out: Path, name: str, data: dict[str, Any]) -> Path:
-    out.mkdir(parents=True, exist_ok=True)
-    png = out / f"{name}.png"
-    fig.savefig(png, dpi=120, bbox_inches="tight")
+def _save_png(fig: Any, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
+    return path
+
+
+def _save(fig: Any, out: Path, name: str, data: dict[str, Any]) -> Path:
+    png = _save_png(fig, out / f"{name}.png")
     (out / f"{name}.json").write_text(json.dumps(data, indent=1, allow_nan=False) + "\n")
     return png
 
@@ -422,10 +426,7 @@ def coil_axis_plot(bench: Bench, args: Any, path: Path) -> Path:
         f"Bench coils ({args.energised}, {args.current:g} A, gap {bench.gap * 1e3:g} mm, "
         f"{bench.turns:g} turns); sphere r = {args.sphere_radius * 1e3:g} mm"
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save_png(fig, path)
 
 
 def tune_sim_plot(doc: dict[str, Any], path: Path) -> Path:
@@ -454,7 +455,4 @@ def tune_sim_plot(doc: dict[str, Any], path: Path) -> Path:
         f"t_s tuner: at 99 % of v_best from impact {doc['impacts_to_99pct']} "
         f"(ideal closed loop {doc['ideal_impacts_to_99pct']})"
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save_png(fig, path)
