@@ -183,13 +183,12 @@ class Supervisor:
                         self.fault(event.t_ns, "i2t", f"{coil} coil at {rms:.3g} A rms", stop=True)
             self._last_sample_ns = event.t_ns
 
-    def on_overrun(self, t_ns: int, skipped: int) -> None:
-        self._overruns.append(t_ns)
+    def on_overrun(self, t_ns: int, rate_hz: float) -> None:
+        """One more late tick; too many of them within a second stops the run."""
         self._overruns = [t for t in self._overruns if t_ns - t <= NS]
-        if len(self._overruns) > 0 and skipped > 0:
-            share = len(self._overruns) / 1000.0
-            if share > self.limits.max_overrun_share:
-                self.fault(t_ns, "overrun", f"{len(self._overruns)} late ticks in 1 s", stop=True)
+        self._overruns.append(t_ns)
+        if len(self._overruns) > self.limits.max_overrun_share * rate_hz:
+            self.fault(t_ns, "overrun", f"{len(self._overruns)} late ticks in 1 s", stop=True)
 
     def check(self, now_ns: int) -> None:
         if now_ns - self._last_impact_ns > self.limits.stall_s * NS:
@@ -304,7 +303,7 @@ class BenchLoop:
                 if behind > 0:  # skip the ticks already missed
                     overruns += 1
                     n += int(behind)
-                    self.supervisor.on_overrun(clock.now_ns(), int(behind))
+                    self.supervisor.on_overrun(clock.now_ns(), self.rate_hz)
         except BaseException as exc:  # any way out ends with the coils off
             self.request_stop(f"exception: {type(exc).__name__}: {exc}")
             raise

@@ -259,3 +259,12 @@ def test_a_stalled_bench_is_stopped_with_the_coils_off(
     assert doc["exit_reason"] == "fault: stall"
     assert doc["coils_off_at_exit"] is True and doc["impacts"] == 0
     assert doc["faults"][0]["t"] == pytest.approx(2.0, abs=2e-3)
+
+
+def test_too_many_late_ticks_stop_the_run() -> None:
+    sup = Supervisor(SafetyLimits(max_overrun_share=0.2))
+    for k in range(200):  # 200 late ticks within 0.2 s at 1 kHz: at the limit, not past it
+        sup.on_overrun(k * 1_000_000, 1000.0)
+    assert sup.stopped_reason is None
+    sup.on_overrun(200 * 1_000_000, 1000.0)
+    assert sup.stopped_reason == "overrun"
