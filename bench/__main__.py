@@ -308,6 +308,7 @@ def virtual_1000_impacts_s() -> None:
     from controller.simulation import default_t_s
     from controller.tuner import Tuner, TunerSettings
     from firmware_sim.device import DeviceSettings
+    from firmware_sim.plant import laser_beam_x
     from hal.clock import VirtualClock
     from hal.sim import SimHal
 
@@ -316,7 +317,7 @@ def virtual_1000_impacts_s() -> None:
     def run() -> None:
         clock = VirtualClock()
         hal = SimHal(p, clock, DeviceSettings())
-        beam = p.length - p.sphere_radius - 5e-4
+        beam = laser_beam_x(p)
         strategy = AutoStrategy(Tuner(p, default_t_s(p), TunerSettings(laser_x=beam)))
         loop = BenchLoop(clock, hal, strategy, Supervisor(SafetyLimits()))
         asyncio.run(loop.run(impacts=1000))

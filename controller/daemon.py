@@ -24,6 +24,7 @@ from controller.loop import AutoStrategy, BenchLoop, FixedReflex, SafetyLimits, 
 from controller.simulation import default_t_s
 from controller.tuner import Tuner, TunerSettings
 from firmware_sim.device import DeviceSettings
+from firmware_sim.plant import laser_beam_x
 from hal.base import open_backend
 from hal.clock import RealClock, VirtualClock
 
@@ -159,7 +160,7 @@ async def run_daemon(
     t_s = cfg.loop.t_s if cfg.loop.t_s is not None else default_t_s(params)
     strategy: Any
     if cfg.loop.strategy == "auto":
-        beam = params.length - params.sphere_radius - 5e-4 if cfg.sensors.laser else None
+        beam = laser_beam_x(params) if cfg.sensors.laser else None
         nominal = params
         strategy = AutoStrategy(
             Tuner(nominal, t_s, TunerSettings(laser_x=beam)), cfg.coils.current_A

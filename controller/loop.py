@@ -314,7 +314,7 @@ class BenchLoop:
         return RunSummary(
             self.impacts, self.speeds, self.strategy.t_s, np.array(lateness, dtype=np.float64),
             overruns, cpu, self.rate_hz, self.supervisor.faults,
-            bool(getattr(hal, "coils_off", True)), self.stop_reason or "done",
+            hal.coils_off, self.stop_reason or "done",
         )  # fmt: skip
 
 

@@ -25,7 +25,7 @@ from controller.tuner import ImpactRecord, Tuner, TunerSettings
 from estimator import closed_form as cf
 from estimator.params import HammerParams
 from estimator.partial_loop import Plant, thresholds
-from firmware_sim.plant import EventKind, Start, Trajectory, simulate_exact
+from firmware_sim.plant import Start, beam_speeds, laser_beam_x, simulate_exact
 
 STEADY_FROM, STEADY_TO = 201, 250  # v_best: mean of these impacts of a run from rest
 
@@ -59,7 +59,7 @@ class TuneSimConfig:
 
     @property
     def beam_x(self) -> float:
-        return self.plant.length - self.plant.sphere_radius - 5e-4
+        return laser_beam_x(self.plant)
 
 
 @dataclass(frozen=True)
@@ -69,26 +69,6 @@ class TuneSimResult:
     missed: list[int]  # impact numbers (1-based) the device did not detect
     lost: list[int]  # impact numbers whose record was lost
     recovery: list[int | None]  # per miss: impacts until back at 99 % of the speed before it
-
-
-def _beam_speeds(traj: Trajectory, radius: float) -> tuple[float | None, float | None]:
-    """(outbound, inbound) laser speeds of one cycle: its first and last blocked interval."""
-    blocks = traj.event_times[traj.event_kinds == EventKind.BEAM_BLOCK]
-    clears = traj.event_times[traj.event_kinds == EventKind.BEAM_CLEAR]
-    n = min(blocks.size, clears.size)
-    if n < 2:
-        return None, None
-    spans = clears[:n] - blocks[:n]
-    out = 2.0 * radius / spans[0] if spans[0] > 0 else None
-    inb = 2.0 * radius / spans[-1] if spans[-1] > 0 else None
-    return out, inb
-
-
-def _restart_state(traj: Trajectory, params: HammerParams) -> Start:
-    at_rest = traj.final_v == 0.0 and traj.final_x >= params.length
-    if at_rest:
-        return Start.rest_on_plate(params)
-    return Start(traj.final_x, traj.final_v, False)
 
 
 def run_tune_sim(
@@ -119,14 +99,14 @@ def run_tune_sim(
             # stalled before any impact: the host's deadline restarts the cycle
             t_now += traj.final_time
             t_s_device = tuner.on_missed()
-            start = _restart_state(traj, plant)
+            start = Start.where_ended(traj, plant)
             t_last_reported = t_now
             continue
         t_impact = t_now + float(traj.impact_times[0])
         v_imp = float(traj.impact_speeds[0])
         speeds.append(v_imp)
         used.append(t_s_device)
-        v_out, v_in = _beam_speeds(traj, plant.sphere_radius)
+        v_out, v_in = beam_speeds(traj, plant.sphere_radius)
         after = Start.after_impact(plant, plant.e * v_imp)
         if rng.random() < cfg.miss_rate:
             missed.append(n)
@@ -135,7 +115,7 @@ def run_tune_sim(
             hold = max(deadline - t_impact, 1e-4)
             held = simulate_exact(plant, ConstantLevel(1.0), 10_000, start=after, t_max=hold)
             t_now = t_impact + held.final_time
-            start = _restart_state(held, plant)
+            start = Start.where_ended(held, plant)
             t_s_device = tuner.on_missed()
             t_last_reported = t_now  # the restart: a cycle start the host knows the time of
             continue

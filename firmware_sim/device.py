@@ -18,9 +18,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimator.bench_coils import DRIVER_V, Bench
+from estimator.bench_coils import DRIVER_V, I_MAX_A, Bench
 from estimator.params import HammerParams
-from firmware_sim.plant import EndReason, EventKind, Start, Trajectory, simulate_exact
+from firmware_sim.plant import (
+    EndReason,
+    EventKind,
+    Start,
+    Trajectory,
+    beam_speeds,
+    laser_beam_x,
+    simulate_exact,
+)
 from firmware_sim.policies import ConstantLevel, IdealClosedLoop, PartiallyClosedLoop
 
 NS = 1_000_000_000
@@ -61,7 +69,7 @@ class SimDevice:
         self.params = params
         self.settings = settings
         self.rng = np.random.default_rng(settings.seed)
-        self.beam_x = params.length - params.sphere_radius - 5e-4
+        self.beam_x = laser_beam_x(params)
         self.now_ns = 0
         self.mode = "off"
         self.t_s = 0.0
@@ -159,9 +167,6 @@ class SimDevice:
 
     # --- the plant ------------------------------------------------------------------------
 
-    def _level(self) -> float:
-        return 0.0 if self.mode == "off" else (self.current_A / 15.0) ** 2
-
     def _policy(self) -> object:
         if self._hold:
             return ConstantLevel(1.0)
@@ -172,8 +177,10 @@ class SimDevice:
         return ConstantLevel(0.0)
 
     def _params(self) -> HammerParams:
-        scale = self._level() if self.mode != "off" else 1.0
-        return dataclasses.replace(self.params, force=self.params.force * max(scale, 1e-12))
+        """F_mag at the reflex current: (I/I_max)² for the induced moment (the off policy
+        drives level 0, so the force then does not matter)."""
+        scale = max((self.current_A / I_MAX_A) ** 2, 1e-12)
+        return dataclasses.replace(self.params, force=self.params.force * scale)
 
     def _planned(self) -> Trajectory:
         if self._plan is None:
@@ -200,8 +207,7 @@ class SimDevice:
         )  # fmt: skip
         if traj.impact_times.size and not self._hold:  # an impact inside: the cycle logic's
             return self._cycle_state
-        resting = traj.final_v == 0.0 and traj.final_x >= self.params.length
-        return Start(traj.final_x, traj.final_v, resting)
+        return Start.where_ended(traj, self.params)
 
     def _start_cycle(self, t_ns: int, state: Start) -> None:
         self._cycle_start_ns = t_ns
@@ -229,8 +235,7 @@ class SimDevice:
                 # nothing happened for the whole horizon: continue from where it ended
                 self._coils_to(end_ns)
                 self.now_ns = end_ns
-                resting = plan.final_v == 0.0 and plan.final_x >= self.params.length
-                self._start_cycle(end_ns, Start(plan.final_x, plan.final_v, resting))
+                self._start_cycle(end_ns, Start.where_ended(plan, self.params))
                 continue
             t_imp_ns = self._cycle_start_ns + round(float(plan.impact_times[0]) * NS)
             if t_imp_ns > t_ns:
@@ -250,12 +255,7 @@ class SimDevice:
             self._hold = True
             self._start_cycle(t_imp_ns, after)
             return
-        blocks = plan.event_times[plan.event_kinds == EventKind.BEAM_BLOCK]
-        clears = plan.event_times[plan.event_kinds == EventKind.BEAM_CLEAR]
-        n = min(blocks.size, clears.size)
-        r = self.params.sphere_radius
-        v_out = 2 * r / float(clears[0] - blocks[0]) if n >= 2 else None
-        v_in = 2 * r / float(clears[n - 1] - blocks[n - 1]) if n >= 2 else None
+        v_out, v_in = beam_speeds(plan, self.params.sphere_radius)
         noise = self.settings.timing_noise_s
         t_rep = t_imp_ns + (round(self.rng.normal(0.0, noise) * NS) if noise else 0)
         dt = None if self._last_detected_ns is None else t_rep - self._last_detected_ns
@@ -278,7 +278,7 @@ class SimDevice:
         decay = math.exp(-r * (_SAMPLE_NS / NS) / ind)
         while self._next_sample_ns <= t_ns:
             level = self._level_at(self._next_sample_ns)
-            i_set = self.current_A * abs(level) ** 0.5 if level else 0.0
+            i_set = self.current_A if level else 0.0  # the level is −1, 0 or +1
             setpoints = (i_set if level > 0 else 0.0, i_set if level < 0 else 0.0)
             for c in (0, 1):
                 i, sp = self._i[c], setpoints[c]

@@ -68,6 +68,32 @@ class Start:
         """Leaving the plate at speed v0_post (m/s) just after an impact."""
         return Start(params.length, -abs(v0_post), False)
 
+    @staticmethod
+    def where_ended(traj: Trajectory, params: HammerParams) -> Start:
+        """The state a run ended in, to go on from there."""
+        resting = traj.final_v == 0.0 and traj.final_x >= params.length
+        return Start(traj.final_x, traj.final_v, resting)
+
+
+def laser_beam_x(params: HammerParams) -> float:
+    """The bench's laser beam, m: 0.5 mm clear of the sphere touching the plate, so that it
+    sees the last approach and the first departure of every impact."""
+    return params.length - params.sphere_radius - 5e-4
+
+
+def beam_speeds(traj: Trajectory, radius: float) -> tuple[float | None, float | None]:
+    """(outbound, inbound) laser speeds 2·r_s/t_i of a cycle between two impacts: its first
+    and last blocked interval (None without two complete ones)."""
+    blocks = traj.event_times[traj.event_kinds == EventKind.BEAM_BLOCK]
+    clears = traj.event_times[traj.event_kinds == EventKind.BEAM_CLEAR]
+    n = min(blocks.size, clears.size)
+    if n < 2:
+        return None, None
+    spans = clears[:n] - blocks[:n]
+    out = 2.0 * radius / float(spans[0]) if spans[0] > 0 else None
+    inb = 2.0 * radius / float(spans[-1]) if spans[-1] > 0 else None
+    return out, inb
+
 
 @dataclass(frozen=True)
 class Trajectory:

@@ -35,6 +35,11 @@ class Hal(Protocol):
         """Always leaves both coils de-energised."""
         ...
 
+    @property
+    def coils_off(self) -> bool:
+        """The device reports both coil commands at zero."""
+        ...
+
 
 BACKENDS: dict[str, Callable[..., Hal]] = {}
 
