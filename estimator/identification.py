@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import least_squares
 
-from estimator.partial_loop import Plant, delta_t
+from estimator._jit import njit
+from estimator.partial_loop import cycle_scalar
 
 Array = npt.NDArray[np.float64]
 
@@ -48,6 +48,96 @@ class ForceFit:
     n: int
 
 
+@njit
+def _forces(theta: Array, fit_friction: bool, friction_fixed: float) -> tuple[float, float]:
+    """θ = (F − f, F + f), the forces of the two phases (along and against the motion): the
+    observables see them nearly separately, F and f only in combination; or θ = (F,)."""
+    if not fit_friction:
+        return theta[0], friction_fixed
+    minus, plus = theta[0], max(theta[1], theta[0])
+    return 0.5 * (minus + plus), 0.5 * (plus - minus)
+
+
+@njit
+def _residual(
+    theta: Array, fit_friction: bool, friction_fixed: float, ts: Array, v0: Array, dt: Array,
+    vi: Array, scale_v: float, k: float, length: float, mass: float, out: Array,
+) -> float:  # fmt: skip
+    """Δt and (weighted) impact-speed residuals of every cycle into out; the cost ½·|r|²."""
+    force, friction = _forces(theta, fit_friction, friction_fixed)
+    friction = min(friction, 0.95 * force)
+    n = ts.size
+    cost = 0.0
+    for j in range(n):
+        d, v, _ = cycle_scalar(ts[j], v0[j], k, force, friction, length, mass)
+        out[j] = d - dt[j] if math.isfinite(d) else 1.0
+        out[n + j] = scale_v * (v - vi[j] if math.isfinite(v) else 1.0)
+        cost += out[j] * out[j] + out[n + j] * out[n + j]
+    return 0.5 * cost
+
+
+@njit
+def _levenberg_marquardt(
+    x0: Array, lower: Array, upper: Array, max_nfev: int, fit_friction: bool,
+    friction_fixed: float, ts: Array, v0: Array, dt: Array, vi: Array, scale_v: float,
+    k: float, length: float, mass: float,
+) -> tuple[Array, float]:  # fmt: skip
+    """Bounded Levenberg–Marquardt (Marquardt's diagonal scaling, steps projected onto the
+    bounds, forward-difference Jacobian); stops at a relative cost or step change of 1e-8,
+    as scipy's least_squares does by default. (x, cost)."""
+    n_par, n_res = x0.size, 2 * ts.size
+    x = np.minimum(np.maximum(x0.copy(), lower), upper)
+    r = np.empty(n_res)
+    r_try = np.empty(n_res)
+    jac = np.empty((n_res, n_par))
+    cost = _residual(x, fit_friction, friction_fixed, ts, v0, dt, vi, scale_v, k, length, mass, r)
+    lam = 1e-3
+    nfev = 1
+    eps = math.sqrt(2.2e-16)
+    while nfev < max_nfev:
+        for i in range(n_par):
+            h = eps * max(abs(x[i]), 1e-12)
+            if x[i] + h > upper[i]:
+                h = -h
+            xh = x.copy()
+            xh[i] += h
+            _residual(xh, fit_friction, friction_fixed, ts, v0, dt, vi, scale_v, k, length,
+                      mass, r_try)  # fmt: skip
+            jac[:, i] = (r_try - r) / h
+        a = jac.T @ jac
+        g = jac.T @ r
+        if cost == 0.0 or np.max(np.abs(g)) == 0.0:  # exact fit, or nowhere to go
+            break
+        improved = False
+        step_small = False
+        while nfev < max_nfev:
+            m = a.copy()
+            for i in range(n_par):
+                m[i, i] += lam * max(a[i, i], 1e-300)
+            step = np.linalg.solve(m, -g)
+            x_try = np.minimum(np.maximum(x + step, lower), upper)
+            cost_try = _residual(x_try, fit_friction, friction_fixed, ts, v0, dt, vi, scale_v,
+                                 k, length, mass, r_try)  # fmt: skip
+            nfev += 1
+            moved = np.max(np.abs(x_try - x) / (1e-8 + np.abs(x)))
+            if cost_try < cost:
+                gain = (cost - cost_try) / max(cost, 1e-300)
+                x[:] = x_try
+                r[:] = r_try
+                cost = cost_try
+                lam = max(lam / 3.0, 1e-12)
+                improved = True
+                step_small = gain < 1e-8 or moved < 1e-8
+                break
+            lam *= 4.0
+            if moved < 1e-8 or lam > 1e12:
+                step_small = True
+                break
+        if step_small or not improved:
+            break
+    return x, cost
+
+
 def fit_force_friction(
     ts: npt.ArrayLike,
     v0: npt.ArrayLike,
@@ -66,56 +156,41 @@ def fit_force_friction(
 
     The speed residual is weighted by the cycle time over the speed, so that both observables
     count alike; f is bounded to [0, 0.9·F]. restarts: also start from two friction shares
-    besides the guess (the cost has long valleys); off, one start from the guess.
+    besides the guess (the cost has long valleys); off, one start from the guess. The fit is
+    compiled whole (the tuner runs one after every impact).
     """
-    ts_a, v0_a = np.asarray(ts, float), np.asarray(v0, float)
-    dt_a, vi_a = np.asarray(dt, float), np.asarray(v_impact, float)
+    ts_a, v0_a = np.ascontiguousarray(ts, float), np.ascontiguousarray(v0, float)
+    dt_a, vi_a = np.ascontiguousarray(dt, float), np.ascontiguousarray(v_impact, float)
     n = ts_a.size
     if n < (2 if fit_friction else 1):
         return None
     scale_v = float(np.mean(dt_a)) / max(float(np.mean(vi_a)), 1e-9)
-
-    # parametrised by F − f and F + f, the forces of the two phases (along and against the
-    # motion): the observables see them nearly separately, F and f only in combination
-    def forces(theta: Array) -> tuple[float, float]:
-        if not fit_friction:
-            return float(theta[0]), guess[1]
-        minus, plus = float(theta[0]), max(float(theta[1]), float(theta[0]))
-        return 0.5 * (minus + plus), 0.5 * (plus - minus)
-
-    def residual(theta: Array) -> Array:
-        force, friction = forces(theta)
-        cyc = delta_t(ts_a, v0_a, Plant(k, force, length, mass, min(friction, 0.95 * force)))
-        r_dt = np.where(np.isfinite(cyc.dt), cyc.dt - dt_a, 1.0)
-        r_v = np.where(np.isfinite(cyc.v_impact), cyc.v_impact - vi_a, 1.0)
-        return np.concatenate([r_dt, scale_v * r_v])
-
     f0 = max(guess[0], 1e-9)
     fr0 = min(max(guess[1], 0.0), 0.9 * f0)
     if fit_friction:
         # the cost has long valleys: start from the guess and from two friction shares
         starts = [(f0 - fr0, f0 + fr0), (0.9 * f0, 1.1 * f0), (0.7 * f0, 1.3 * f0)]
         starts = starts if restarts else starts[:1]
-        lower, upper = [1e-3 * f0, 1e-3 * f0], [1e3 * f0, 1e3 * f0]
+        lower, upper = np.array([1e-3 * f0] * 2), np.array([1e3 * f0] * 2)
     else:
-        starts, lower, upper = [(f0, f0)], [1e-3 * f0], [1e3 * f0]
-    best = None
+        starts, lower, upper = [(f0, f0)], np.array([1e-3 * f0]), np.array([1e3 * f0])
+    best: tuple[Array, float] | None = None
     good = (1e-6 * float(np.mean(dt_a))) ** 2 * n  # cost of a 1 ppm fit: no more starts
     for start in starts:
-        x0 = np.array(start[: len(lower)])
-        try:
-            sol = least_squares(
-                residual, x0, bounds=(lower, upper), x_scale="jac", max_nfev=max_nfev
-            )
-        except ValueError:
+        x, cost = _levenberg_marquardt(
+            np.array(start[: lower.size]), lower, upper, max_nfev, fit_friction, fr0,
+            ts_a, v0_a, dt_a, vi_a, scale_v, float(k), float(length), float(mass),
+        )  # fmt: skip
+        if not math.isfinite(cost):
             continue
-        if best is None or sol.cost < best.cost:
-            best = sol
-        if best.cost <= good:
+        if best is None or cost < best[1]:
+            best = (x, cost)
+        if best[1] <= good:
             break
     if best is None:
         return None
-    sol = best
-    force, friction = forces(sol.x)
-    r = residual(sol.x)[:n]
-    return ForceFit(force, friction, float(np.sqrt(np.mean(r * r))), n)
+    force, friction = _forces(best[0], fit_friction, fr0)
+    r = np.empty(2 * n)
+    _residual(best[0], fit_friction, fr0, ts_a, v0_a, dt_a, vi_a, scale_v, float(k),
+              float(length), float(mass), r)  # fmt: skip
+    return ForceFit(force, friction, float(np.sqrt(np.mean(r[:n] ** 2))), n)

@@ -162,3 +162,39 @@ def test_tune_sim_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert "--force-step-at" in capsys.readouterr().err
     assert main(["tune-sim", "--lost-rate", "1.5"]) == 2
     assert "--lost-rate" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_compiled_force_fit_finds_scipys_least_squares_minimum(seed: int) -> None:
+    """The identification's own Levenberg–Marquardt against scipy's trust-region solver on
+    the same residual (noisy cycles of a plant with 20 % friction): the same minimum."""
+    from scipy.optimize import least_squares
+
+    from estimator.identification import fit_force_friction
+    from estimator.partial_loop import Plant, delta_t
+
+    p = NOMINAL
+    rng = np.random.default_rng(seed)
+    true = Plant(p.k, p.force, p.length, p.mass, 0.2 * p.force)
+    ts, v0 = rng.uniform(0.02, 0.04, 10), rng.uniform(0.5, 1.2, 10)
+    cyc = delta_t(ts, v0, true)
+    dt = cyc.dt + rng.normal(0.0, 20e-6, 10)
+    vi = cyc.v_impact * (1.0 + rng.normal(0.0, 1e-3, 10))
+    fit = fit_force_friction(
+        ts, v0, dt, vi, k=p.k, length=p.length, mass=p.mass, guess=(p.force, 0.0)
+    )
+    assert fit is not None
+    scale_v = float(np.mean(dt) / np.mean(vi))
+
+    def residual(theta: np.ndarray) -> np.ndarray:
+        force, friction = 0.5 * (theta[0] + theta[1]), 0.5 * (theta[1] - theta[0])
+        c = delta_t(ts, v0, Plant(p.k, force, p.length, p.mass, max(friction, 0.0)))
+        return np.concatenate([c.dt - dt, scale_v * (c.v_impact - vi)])
+
+    ref = least_squares(
+        residual, [0.8 * p.force, 1.2 * p.force], xtol=1e-14, ftol=1e-14, gtol=1e-14
+    )
+    f_ref, fr_ref = 0.5 * (ref.x[0] + ref.x[1]), 0.5 * (ref.x[1] - ref.x[0])
+    assert fit.force == pytest.approx(f_ref, rel=1e-6)
+    assert fit.friction == pytest.approx(fr_ref, rel=1e-5)
+    assert abs(fit.force / p.force - 1.0) < 0.05  # and it is near the truth, as data allow
