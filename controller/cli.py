@@ -767,8 +767,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, metavar="FILE", help="daemon TOML (deploy/hammerd.toml)")
     p.add_argument("--hal", choices=("sim",), help="HAL backend ([hal] backend)")
     p.add_argument("--clock", choices=("real", "virtual"), help="[loop] clock (real)")
-    p.add_argument("--strategy", choices=("ideal", "partial", "auto"), help="[loop] strategy")
+    p.add_argument(
+        "--strategy", choices=("ideal", "partial", "auto", "open-square", "open-sine"),
+        help="[loop] strategy",
+    )  # fmt: skip
     p.add_argument("--ts", type=POSITIVE, metavar="S", help="partial: t_s; auto: the first t_s")
+    p.add_argument("--freq", type=POSITIVE, metavar="HZ", help="open loop: f ([loop] freq_hz, 7.8)")
     p.add_argument("--rate", type=POSITIVE, metavar="HZ", help="loop rate ([loop] rate_hz, 1000)")
     p.add_argument("--seed", type=_number(int, lambda n: n >= 0, ">= 0"), help="[loop] seed")
     p.add_argument("--duration", type=POSITIVE, metavar="S", help="stop after S s device time")

@@ -20,7 +20,14 @@ import structlog
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from controller.config import ConfigError, RobotConfig, read_toml
-from controller.loop import AutoStrategy, BenchLoop, FixedReflex, SafetyLimits, Supervisor
+from controller.loop import (
+    AutoStrategy,
+    BenchLoop,
+    FixedReflex,
+    OpenLoop,
+    SafetyLimits,
+    Supervisor,
+)
 from controller.simulation import default_t_s
 from controller.tuner import Tuner, TunerSettings
 from firmware_sim.device import DeviceSettings
@@ -48,8 +55,11 @@ class LoopConfig(BaseModel):
     model_config = _Strict
     rate_hz: Annotated[float, Field(ge=1, le=20_000)] = 1000.0
     clock: Literal["real", "virtual"] = "real"
-    strategy: Literal["ideal", "partial", "auto"] = "auto"
+    wake: Literal["timerfd", "asyncio"] = "timerfd"  # real clock: how the loop is woken
+    spin_us: Annotated[float, Field(ge=0, le=1000)] = 0.0  # real clock: spin before a tick
+    strategy: Literal["ideal", "partial", "auto", "open-square", "open-sine"] = "auto"
     t_s: Annotated[float | None, Field(gt=0, le=10)] = None
+    freq_hz: Annotated[float, Field(gt=0, le=100, description="open loop: drive frequency")] = 7.8
     seed: Annotated[int, Field(ge=0)] = 0
 
 
@@ -89,6 +99,7 @@ RUN_FLAGS = {
     "clock": ("loop", "clock"),
     "strategy": ("loop", "strategy"),
     "ts": ("loop", "t_s"),
+    "freq": ("loop", "freq_hz"),
     "rate": ("loop", "rate_hz"),
     "seed": ("loop", "seed"),
     "hal": ("hal", "backend"),
@@ -148,7 +159,13 @@ async def run_daemon(
 ) -> dict[str, Any]:
     log = configure_logging()
     params = cfg.robot.params()
-    clock = VirtualClock() if cfg.loop.clock == "virtual" else RealClock()
+    clock: VirtualClock | RealClock = (
+        VirtualClock()
+        if cfg.loop.clock == "virtual"
+        else RealClock(
+            spin_ns=round(cfg.loop.spin_us * 1e3), use_timerfd=cfg.loop.wake == "timerfd"
+        )
+    )
     device = DeviceSettings(
         timing_noise_s=cfg.sensors.timing_noise_s,
         lost_rate=cfg.sensors.lost_rate,
@@ -165,6 +182,11 @@ async def run_daemon(
         strategy = AutoStrategy(
             Tuner(nominal, t_s, TunerSettings(laser_x=beam)), cfg.coils.current_A
         )
+    elif cfg.loop.strategy.startswith("open-"):
+        strategy = OpenLoop(
+            cfg.loop.strategy.removeprefix("open-"), cfg.loop.freq_hz, cfg.coils.current_A,
+            period_ns=round(1e9 / cfg.loop.rate_hz),
+        )  # fmt: skip
     else:
         strategy = FixedReflex(cfg.loop.strategy, t_s, cfg.coils.current_A)
     supervisor = Supervisor(
@@ -184,7 +206,7 @@ async def run_daemon(
     def show(lp: BenchLoop) -> None:
         if status_line:
             v = lp.speeds[-1] if lp.speeds else math.nan
-            t_s_ms = lp.strategy.t_s * 1e3
+            t_s_ms = math.nan if lp.strategy.t_s is None else lp.strategy.t_s * 1e3
             recent = lp.lateness[-1000:]
             p99 = float(np.percentile(recent, 99)) / 1e3 if recent else 0.0
             sys.stderr.write(
@@ -193,8 +215,9 @@ async def run_daemon(
             )
             sys.stderr.flush()
 
-    log.info("start", strategy=strategy.name, clock=cfg.loop.clock, rate_hz=cfg.loop.rate_hz,
-             hal=cfg.hal.backend, t_s0=t_s)  # fmt: skip
+    wake = clock.wake if isinstance(clock, RealClock) else "virtual"
+    log.info("start", strategy=strategy.name, clock=cfg.loop.clock, wake=wake,
+             rate_hz=cfg.loop.rate_hz, hal=cfg.hal.backend, t_s0=t_s)  # fmt: skip
     try:
         summary = await loop.run(
             duration_s=duration_s, impacts=impacts, on_status=show,
@@ -203,6 +226,7 @@ async def run_daemon(
     finally:
         for sig in (signal.SIGTERM, signal.SIGINT):
             running.remove_signal_handler(sig)
+        clock.close()
     if status_line:
         sys.stderr.write("\n")
     for fault in summary.faults:

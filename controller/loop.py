@@ -20,9 +20,10 @@ import numpy as np
 from controller.tuner import ImpactRecord, Tuner
 from hal.base import Hal
 from hal.clock import Clock
-from hal.types import CurrentSample, Event, FaultEvent, ImpactEvent, ReflexPolicy
+from hal.types import CoilCommand, CurrentSamples, Event, FaultEvent, ImpactEvent, ReflexPolicy
 
 NS = 1_000_000_000
+HEARTBEAT_NS = 10_000_000  # the device's watchdog trips after 50 ms without one
 
 
 class Strategy(Protocol):
@@ -35,7 +36,9 @@ class Strategy(Protocol):
     async def on_tick(self, hal: Hal, now_ns: int) -> None: ...
 
     @property
-    def t_s(self) -> float: ...
+    def t_s(self) -> float | None:
+        """The switching time in force, s (None: an open-loop drive has none)."""
+        ...
 
 
 class FixedReflex:
@@ -57,6 +60,59 @@ class FixedReflex:
 
     async def on_tick(self, hal: Hal, now_ns: int) -> None:
         pass
+
+
+class OpenLoop:
+    """`open-square` / `open-sine` at freq_hz (thesis §4.3): the host drives the coils,
+    time-tagged up to `lookahead_ns` ahead so that the waveform carries none of the loop's
+    jitter. Square: posterior for the first half period, then anterior. Sine: F = −F_mag·
+    sin(2πft), held over each loop period at its value in the middle of the period (a
+    zero-order hold without the half-period delay); each coil's current is I·√|F/F_mag|."""
+
+    def __init__(
+        self, kind: str, freq_hz: float, current_A: float = 15.0, period_ns: int = 1_000_000,
+        lookahead_ns: int = 10_000_000,
+    ) -> None:  # fmt: skip
+        if kind not in ("square", "sine"):
+            raise ValueError(f"open loop kind = {kind!r}: choose square or sine")
+        if not (math.isfinite(freq_hz) and 0 < freq_hz <= 1000):
+            raise ValueError(f"freq_hz = {freq_hz!r}: must be in (0, 1000] Hz")
+        self.name = f"open-{kind}"
+        self.kind, self.freq_hz, self.current_A = kind, freq_hz, current_A
+        self.period_ns, self.lookahead_ns = period_ns, lookahead_ns
+        self._t0 = 0
+        self._k = 0  # the next edge (square) or hold (sine) to send
+
+    @property
+    def t_s(self) -> float | None:
+        return None
+
+    def _command(self, k: int) -> CoilCommand:
+        i = self.current_A
+        if self.kind == "square":
+            at = self._t0 + round(k * NS / (2.0 * self.freq_hz))
+            return CoilCommand(i, 0.0, at) if k % 2 else CoilCommand(0.0, i, at)
+        at = self._t0 + k * self.period_ns
+        level = -math.sin(2.0 * math.pi * self.freq_hz * (k + 0.5) * self.period_ns / NS)
+        return CoilCommand(i * math.sqrt(max(level, 0.0)), i * math.sqrt(max(-level, 0.0)), at)
+
+    async def _send_ahead(self, hal: Hal, now_ns: int) -> None:
+        while True:
+            cmd = self._command(self._k)
+            if cmd.at_ns is None or cmd.at_ns > now_ns + self.lookahead_ns:
+                return
+            await hal.command(cmd)
+            self._k += 1
+
+    async def start(self, hal: Hal) -> None:
+        self._t0, self._k = hal.now(), 0
+        await self._send_ahead(hal, self._t0)
+
+    async def on_impact(self, hal: Hal, event: ImpactEvent) -> None:
+        pass
+
+    async def on_tick(self, hal: Hal, now_ns: int) -> None:
+        await self._send_ahead(hal, now_ns)
 
 
 class AutoStrategy:
@@ -166,22 +222,32 @@ class Supervisor:
             self._last_impact_ns = event.t_ns
         elif isinstance(event, FaultEvent):
             self.fault(event.t_ns, event.code, event.detail, stop=False)
-        elif isinstance(event, CurrentSample):
-            currents = (event.i_ant_A, event.i_post_A)
-            worst = max(abs(c) for c in currents)
-            if worst > 1.05 * self.limits.i_max_A:
-                self.fault(event.t_ns, "overcurrent", f"{worst:.3g} A", stop=True)
-            if self._last_sample_ns is not None:
-                dt = (event.t_ns - self._last_sample_ns) / NS
-                w = 1.0 - math.exp(-dt / self.limits.thermal_tau_s)
-                for c in (0, 1):
-                    self.heat_A2[c] += w * (currents[c] ** 2 - self.heat_A2[c])
-                limit = self.limits.i2t_limit_A**2
-                for c, coil in ((0, "anterior"), (1, "posterior")):
-                    if self.heat_A2[c] > limit:
-                        rms = math.sqrt(self.heat_A2[c])
-                        self.fault(event.t_ns, "i2t", f"{coil} coil at {rms:.3g} A rms", stop=True)
-            self._last_sample_ns = event.t_ns
+        elif isinstance(event, CurrentSamples):
+            self._on_samples(event)
+
+    def _on_samples(self, batch: CurrentSamples) -> None:
+        times = batch.times_ns.tolist()  # ten samples: plain floats beat numpy's call overhead
+        coils = (("anterior", batch.i_ant_A.tolist()), ("posterior", batch.i_post_A.tolist()))
+        tau, limit = self.limits.thermal_tau_s, self.limits.i2t_limit_A**2
+        prev = times[0] if self._last_sample_ns is None else self._last_sample_ns
+        weights = []
+        for t in times:
+            weights.append(-math.expm1(-(t - prev) / NS / tau))
+            prev = t
+        for c, (coil, currents) in enumerate(coils):
+            worst = max(currents, key=abs)
+            if abs(worst) > 1.05 * self.limits.i_max_A:
+                self.fault(times[0], "overcurrent", f"{coil} coil at {worst:.3g} A", stop=True)
+            heat, hot_at = self.heat_A2[c], None
+            for t, w, i in zip(times, weights, currents, strict=True):
+                heat += w * (i * i - heat)  # θ ← θ + w·(i² − θ), w = 1 − e^(−Δt/τ)
+                if hot_at is None and heat > limit:
+                    hot_at = t
+            self.heat_A2[c] = heat
+            if hot_at is not None:
+                rms = math.sqrt(heat)
+                self.fault(hot_at, "i2t", f"{coil} coil at {rms:.3g} A rms", stop=True)
+        self._last_sample_ns = times[-1]
 
     def on_overrun(self, t_ns: int, rate_hz: float) -> None:
         """One more late tick; too many of them within a second stops the run."""
@@ -199,7 +265,7 @@ class Supervisor:
 class RunSummary:
     impacts: int
     speeds: list[float]
-    t_s_final: float
+    t_s_final: float | None
     lateness_ns: np.ndarray
     overruns: int
     cpu_percent: float
@@ -240,7 +306,6 @@ class BenchLoop:
         strategy: Strategy,
         supervisor: Supervisor,
         rate_hz: float = 1000.0,
-        speed_of: Any = None,
     ) -> None:
         if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 20_000.0):
             raise ValueError(f"rate_hz = {rate_hz!r}: must be in [1, 20000]")
@@ -272,38 +337,45 @@ class BenchLoop:
         self.lateness = lateness  # live, for status lines
         overruns = 0
         n = 0
+        next_heartbeat = t0
         wall0, cpu0 = time.monotonic(), _cpu_s()
+        period, supervisor, strategy = self.period_ns, self.supervisor, self.strategy
+        end_ns = t0 + round(duration_s * NS) if duration_s is not None else None
+        status_every = max(int(self.rate_hz), 1)
         try:
             while self.stop_reason is None:
-                due = t0 + n * self.period_ns
+                due = t0 + n * period
                 await clock.sleep_until(due)
                 now = clock.now_ns()
                 lateness.append(now - due)
                 events = hal.drain()
-                await hal.heartbeat()
+                if now >= next_heartbeat:
+                    await hal.heartbeat()
+                    next_heartbeat = now + HEARTBEAT_NS
                 for event in events:
-                    self.supervisor.on_event(event)
+                    supervisor.on_event(event)
                     if isinstance(event, ImpactEvent):
                         self.impacts += 1
                         if event.v_pre is not None:
                             self.speeds.append(event.v_pre)
-                        await self.strategy.on_impact(hal, event)
-                await self.strategy.on_tick(hal, now)
-                self.supervisor.check(now)
-                if self.supervisor.stopped_reason is not None:
-                    self.request_stop(f"fault: {self.supervisor.stopped_reason}")
+                        await strategy.on_impact(hal, event)
+                await strategy.on_tick(hal, now)
+                supervisor.check(now)
+                if supervisor.stopped_reason is not None:
+                    self.request_stop(f"fault: {supervisor.stopped_reason}")
                 if impacts is not None and self.impacts >= impacts:
                     self.request_stop("impacts")
-                if duration_s is not None and now - t0 >= duration_s * NS:
+                if end_ns is not None and now >= end_ns:
                     self.request_stop("duration")
-                if on_status is not None and n % int(self.rate_hz) == 0:
+                if on_status is not None and n % status_every == 0:
                     on_status(self)
                 n += 1
-                behind = (clock.now_ns() - (t0 + n * self.period_ns)) // self.period_ns
+                late = clock.now_ns()
+                behind = (late - (t0 + n * period)) // period
                 if behind > 0:  # skip the ticks already missed
                     overruns += 1
                     n += int(behind)
-                    self.supervisor.on_overrun(clock.now_ns(), self.rate_hz)
+                    supervisor.on_overrun(late, self.rate_hz)
         except BaseException as exc:  # any way out ends with the coils off
             self.request_stop(f"exception: {type(exc).__name__}: {exc}")
             raise

@@ -176,6 +176,26 @@ def coil_derivatives(
     return _coil_rates_kernel(p.packed(), np.asarray(state, dtype=np.float64), *setpoints)
 
 
+@njit
+def saturated_response(
+    i0: float, before: float, after: float, split: int, n: int, decay: float, i_drive: float
+) -> FloatArray:
+    """n samples (one every Δt, decay = e^(−Δt·R/L)) of a coil whose loop slews at the
+    full driver voltage (i_drive = V/R) toward its setpoint and holds it once there: the
+    closed-form response of a saturated current loop. The setpoint is `before` for the
+    first `split` samples, `after` from then on."""
+    out = np.empty(n)
+    i = i0
+    for k in range(n):
+        sp = before if k < split else after
+        if sp > i:
+            i = min(i_drive + (i - i_drive) * decay, sp)
+        else:
+            i = max(-i_drive + (i + i_drive) * decay, sp)
+        out[k] = i
+    return out
+
+
 @dataclass
 class CoilDriver:
     """The board's two current loops in discrete time, with Hall-sensor noise.

@@ -2,39 +2,53 @@
 beam, the coil current loops and the heartbeat watchdog, on device time in integer ns.
 
 The host advances it (`advance_to`) and reads what happened. The plant runs cycle by cycle
-on the exact simulator: a cycle starts at a detected impact (or a restart) with the reflex
-in force then; a new t_s that arrives before the cycle's switch re-plans the cycle (the
-trajectory up to the arrival is the same either way: posterior until the switch). The force
-follows the reflex level at once (the exact plant); the coil currents reported in the
-samples come from the discrete current loop (firmware_sim.coils), driven by the same levels.
-Watchdog: 50 ms of device time without a heartbeat zeroes the coil commands.
+on the exact simulator: a cycle starts at a detected impact (or a restart, or a coil
+command) with the drive in force then; a new t_s that arrives before the cycle's switch
+re-plans the cycle (the trajectory up to the arrival is the same either way: posterior until
+the switch). The force follows the drive level at once (the exact plant); the coil currents
+reported in the samples follow the closed-form response of the saturated current loop (see
+`_coils_to`), 1 kHz, sent in batches every 10 ms. Coil commands set the currents now or at
+a device time (the open-loop drive). Watchdog: 50 ms of device time without a heartbeat
+zeroes the coil commands.
+
+Between events the device has nothing to do: `advance_to` returns at once until the next
+impact, sample batch, scheduled command or watchdog deadline (`_quiet_until_ns`); every host
+command first brings the samples up to now, so the lazily computed ones see the drive that
+was in force when they were taken.
 """
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from estimator.bench_coils import DRIVER_V, I_MAX_A, Bench
 from estimator.params import HammerParams
+from firmware_sim.coils import saturated_response
 from firmware_sim.plant import (
     EndReason,
     EventKind,
     Start,
     Trajectory,
-    beam_speeds,
     laser_beam_x,
     simulate_exact,
 )
 from firmware_sim.policies import ConstantLevel, IdealClosedLoop, PartiallyClosedLoop
 
+Ints = npt.NDArray[np.int64]
+Floats = npt.NDArray[np.float64]
 NS = 1_000_000_000
 WATCHDOG_NS = 50_000_000
 _PLAN_HORIZON_S = 2.0
 _SAMPLE_NS = 1_000_000  # one current sample per ms
+_BATCH_NS = 10_000_000  # sent ten at a time
+_NEVER = 2**62
+_NO_SAMPLES = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
 
 
 @dataclass(frozen=True)
@@ -81,14 +95,26 @@ class SimDevice:
         self._cycle_start_ns = 0
         self._cycle_state = Start.rest_on_plate(params)
         self._plan: Trajectory | None = None
-        self._plan_level = 0.0
+        self._beam_log: list[tuple[float, bool]] = []  # laser edges since the last impact
+        self._edges: list[tuple[float, bool]] = []  # (time s, blocked) of the plan in force
+        self._edges_of: Trajectory | None = None
+        self._edges_next = 0
+        self._edges_logged_s = -math.inf
+        self._reversal_of: Trajectory | None = None
+        self._reversal_s = math.inf
         self._impacts: list[DeviceImpact] = []
         self._faults: list[DeviceFault] = []
-        self._samples: list[tuple[int, float, float]] = []
+        self._samples: list[tuple[Ints, Floats, Floats]] = []  # computed, not yet sent
+        self._sent_until_ns = 0  # samples before this batch boundary may go out
+        self._batch_ready = False
         bench = Bench()
         self._rl = (bench.resistance, bench.self_inductance(16), DRIVER_V)
         self._i = [0.0, 0.0]
         self._next_sample_ns = 0
+        self._next_batch_ns = 0
+        self._quiet_until_ns = 0
+        self._direct = (0.0, 0.0)  # coil currents of the open-loop drive, A
+        self._pending: list[tuple[int, float, float]] = []  # time-tagged coil commands
         self._hold = False  # an undetected impact: the force stays anterior, no reflex
         self.true_speeds: list[float] = []
 
@@ -104,6 +130,8 @@ class SimDevice:
     def power_on(self, t_ns: int) -> None:
         """The board comes up at device time t_ns: at rest, coils off, watchdog fed."""
         self.now_ns = self.last_heartbeat_ns = self._cycle_start_ns = self._next_sample_ns = t_ns
+        self._next_batch_ns = t_ns + _BATCH_NS
+        self._quiet_until_ns = 0
 
     def heartbeat(self) -> None:
         self.last_heartbeat_ns = self.now_ns
@@ -113,27 +141,48 @@ class SimDevice:
         """A new reflex from now on; a new t_s re-plans the cycle if its switch is ahead."""
         if self.tripped:
             return
+        self._commit()
         elapsed = (self.now_ns - self._cycle_start_ns) / NS
         replan = mode != self.mode or (
             mode == "partial" and t_s != self.t_s and elapsed < min(t_s, self.t_s)
         )
-        restart = self.mode == "off" and mode != "off"
-        self.mode, self.t_s, self.current_A = mode, t_s, current_A
-        if restart:  # armed: the cycle starts now, as after an impact, and Δt counts from here
-            self._start_cycle(self.now_ns, self._state_now())
+        restart = self.mode in ("off", "direct") and mode != "off"
+        state = self._state_now() if restart else None  # where the old drive left the sphere
+        self.mode, self.t_s, self.current_A = mode, t_s, min(current_A, I_MAX_A)
+        if state is not None:  # armed: the cycle starts now, as after an impact, and Δt
+            self._start_cycle(self.now_ns, state)  # counts from here
             self._last_detected_ns = self.now_ns
         elif replan:
             self._plan = None
 
+    def set_currents(self, i_ant_A: float, i_post_A: float, at_ns: int | None = None) -> None:
+        """Coil currents from device time at_ns (now if None or past), limited to I_max."""
+        if self.tripped:
+            return
+        if at_ns is not None and at_ns > self.now_ns:
+            bisect.insort(self._pending, (at_ns, i_ant_A, i_post_A))
+            self._quiet_until_ns = min(self._quiet_until_ns, at_ns)
+            return
+        self._commit()
+        state = self._state_now()
+        if self.mode == "off":
+            self._last_detected_ns = self.now_ns
+        self.mode, self._hold = "direct", False
+        self._direct = (min(i_ant_A, I_MAX_A), min(i_post_A, I_MAX_A))
+        self._start_cycle(self.now_ns, state)
+
     def coils_off(self) -> None:
+        self._commit()
+        self._pending.clear()
         self._set_off()
 
     def restart(self, since_seq: int) -> bool:
         """Start a cycle now (posterior first, as after an impact) if no impact was detected
         since `since_seq`: the host's answer to an overdue impact. A record lost on the way
         leaves seq ahead, and the reflex is then left alone."""
-        if self.seq != since_seq or self.mode == "off":
+        if self.seq != since_seq or self.mode in ("off", "direct"):
             return False
+        self._commit()
         state = self._state_now()
         self._hold = False
         self._start_cycle(self.now_ns, state)
@@ -143,9 +192,13 @@ class SimDevice:
     # --- device time ------------------------------------------------------------------------
 
     def advance_to(self, t_ns: int) -> None:
+        if t_ns < self._quiet_until_ns:  # nothing happens before then
+            self.now_ns = max(self.now_ns, t_ns)
+            return
         while True:
-            if not self.tripped and t_ns - self.last_heartbeat_ns > self.settings.watchdog_ns:
-                trip_ns = self.last_heartbeat_ns + self.settings.watchdog_ns
+            trip_ns = self.last_heartbeat_ns + self.settings.watchdog_ns
+            due_ns = self._pending[0][0] if self._pending else _NEVER
+            if not self.tripped and t_ns > trip_ns and trip_ns <= due_ns:
                 self._run_plant_to(trip_ns)
                 self._faults.append(
                     DeviceFault(
@@ -154,20 +207,110 @@ class SimDevice:
                         f"{self.settings.watchdog_ns / 1e6:g} ms without a heartbeat",
                     )
                 )
+                self._pending.clear()
                 self._set_off(at_ns=trip_ns)
                 self.tripped = True
                 continue
+            if due_ns <= t_ns:
+                _, i_ant, i_post = self._pending.pop(0)
+                self._run_plant_to(due_ns)
+                self.set_currents(i_ant, i_post)
+                continue
             self._run_plant_to(t_ns)
-            return
+            break
+        while self._next_batch_ns <= t_ns:
+            self._sent_until_ns = self._next_batch_ns
+            self._batch_ready = True
+            self._next_batch_ns += _BATCH_NS
+        self._quiet_until_ns = min(
+            self._next_plant_event_ns(),
+            _NEVER if self.tripped else self.last_heartbeat_ns + self.settings.watchdog_ns + 1,
+            self._pending[0][0] if self._pending else _NEVER,
+            self._next_batch_ns,
+        )
 
-    def drain(self) -> tuple[list[DeviceImpact], list[DeviceFault], list[tuple[int, float, float]]]:
-        out = self._impacts, self._faults, self._samples
-        self._impacts, self._faults, self._samples = [], [], []
-        return out
+    def drain(self) -> tuple[list[DeviceImpact], list[DeviceFault], tuple[Ints, Floats, Floats]]:
+        """Impacts and faults so far; the current samples of the batches completed so far, as
+        (times_ns, i_ant_A, i_post_A)."""
+        if not (self._impacts or self._faults or self._batch_ready):
+            return [], [], _NO_SAMPLES
+        impacts, faults = self._impacts, self._faults
+        self._impacts, self._faults = [], []
+        return impacts, faults, self._drain_samples()
+
+    def _drain_samples(self) -> tuple[Ints, Floats, Floats]:
+        self._batch_ready = False
+        if not self._samples or self._samples[0][0][0] >= self._sent_until_ns:
+            return _NO_SAMPLES
+        t, a, p = (np.concatenate(c) for c in zip(*self._samples, strict=True))
+        k = int(np.searchsorted(t, self._sent_until_ns))
+        self._samples = [(t[k:], a[k:], p[k:])] if k < t.size else []
+        return t[:k], a[:k], p[:k]
 
     # --- the plant ------------------------------------------------------------------------
 
+    def _commit(self) -> None:
+        """Before the drive changes: the samples and beam edges up to now, and no shortcut
+        past it."""
+        self._coils_to(self.now_ns)
+        self._beam_to(self.now_ns)
+        self._quiet_until_ns = 0
+
+    def _beam_to(self, t_ns: int) -> None:
+        """Log the laser's edges of the plan in force up to t_ns (device time, s): the board
+        timestamps them as they happen, whatever drive or plan they came from."""
+        plan = self._plan
+        if plan is None:
+            return
+        if self._edges_of is not plan:  # once per plan
+            kinds = plan.event_kinds
+            beam = (kinds == EventKind.BEAM_BLOCK) | (kinds == EventKind.BEAM_CLEAR)
+            start_s = self._cycle_start_ns / NS
+            self._edges = [
+                (start_s + t, k == EventKind.BEAM_BLOCK)
+                for t, k in zip(plan.event_times[beam].tolist(), kinds[beam].tolist(), strict=True)
+            ]
+            self._edges_of, self._edges_next = plan, 0
+        upto_s = t_ns / NS
+        while self._edges_next < len(self._edges) and self._edges[self._edges_next][0] <= upto_s:
+            edge = self._edges[self._edges_next]
+            if edge[0] > self._edges_logged_s:  # a re-plan repeats the edges before it
+                self._beam_log.append(edge)
+                self._edges_logged_s = edge[0]
+            self._edges_next += 1
+
+    def _laser_speeds(self) -> tuple[float | None, float | None]:
+        """(outbound after the previous impact, inbound before this one): 2·r_s over the
+        first and the last blocked interval since the previous impact (None without two)."""
+        spans = []
+        block: float | None = None
+        for t, is_block in self._beam_log:
+            if is_block:
+                block = t
+            elif block is not None:
+                spans.append(t - block)
+                block = None
+        self._beam_log.clear()
+        if len(spans) < 2:
+            return None, None
+        d = 2.0 * self.params.sphere_radius
+        return (d / spans[0] if spans[0] > 0 else None), (d / spans[-1] if spans[-1] > 0 else None)
+
+    def _next_plant_event_ns(self) -> int:
+        plan = self._plan
+        if plan is None:
+            return 0
+        if plan.impact_times.size:
+            return self._cycle_start_ns + round(float(plan.impact_times[0]) * NS)
+        end_ns = self._cycle_start_ns + round(plan.final_time * NS)
+        if self.mode == "off" or plan.end_reason is EndReason.STALLED:
+            return _NEVER
+        return end_ns if end_ns > self._cycle_start_ns else _NEVER
+
     def _policy(self) -> object:
+        if self.mode == "direct":
+            i_ant, i_post = self._direct
+            return ConstantLevel((i_ant * i_ant - i_post * i_post) / (I_MAX_A * I_MAX_A))
         if self._hold:
             return ConstantLevel(1.0)
         if self.mode == "partial":
@@ -178,7 +321,10 @@ class SimDevice:
 
     def _params(self) -> HammerParams:
         """F_mag at the reflex current: (I/I_max)² for the induced moment (the off policy
-        drives level 0, so the force then does not matter)."""
+        drives level 0, so the force then does not matter; the direct drive carries its own
+        scale in its level)."""
+        if self.mode == "direct":
+            return self.params
         scale = max((self.current_A / I_MAX_A) ** 2, 1e-12)
         return dataclasses.replace(self.params, force=self.params.force * scale)
 
@@ -217,6 +363,7 @@ class SimDevice:
     def _set_off(self, at_ns: int | None = None) -> None:
         if at_ns is not None and at_ns > self.now_ns:
             self._run_plant_to(at_ns)
+        self._commit()
         state = self._state_now()
         self.mode = "off"
         self._start_cycle(self.now_ns, state)
@@ -230,19 +377,23 @@ class SimDevice:
                 stuck = plan.end_reason is EndReason.STALLED or end_ns <= self._cycle_start_ns
                 if end_ns > t_ns or self.mode == "off" or stuck:
                     self._coils_to(t_ns)
+                    self._beam_to(t_ns)
                     self.now_ns = max(self.now_ns, t_ns)
                     return
                 # nothing happened for the whole horizon: continue from where it ended
                 self._coils_to(end_ns)
+                self._beam_to(end_ns)
                 self.now_ns = end_ns
                 self._start_cycle(end_ns, Start.where_ended(plan, self.params))
                 continue
             t_imp_ns = self._cycle_start_ns + round(float(plan.impact_times[0]) * NS)
             if t_imp_ns > t_ns:
                 self._coils_to(t_ns)
+                self._beam_to(t_ns)
                 self.now_ns = max(self.now_ns, t_ns)
                 return
             self._coils_to(t_imp_ns)
+            self._beam_to(t_imp_ns)
             self.now_ns = t_imp_ns
             self._impact(plan, t_imp_ns)
 
@@ -251,11 +402,13 @@ class SimDevice:
         self.true_speeds.append(v)
         after = Start.after_impact(self.params, self.params.e * v)
         if self.rng.random() < self.settings.miss_rate:
-            # undetected: no reflex, the force stays anterior until the host restarts
-            self._hold = True
+            self._beam_log.clear()
+            # undetected: no reflex, the force stays anterior until the host restarts (the
+            # host's own drive goes on regardless)
+            self._hold = self.mode != "direct"
             self._start_cycle(t_imp_ns, after)
             return
-        v_out, v_in = beam_speeds(plan, self.params.sphere_radius)
+        v_out, v_in = self._laser_speeds()
         noise = self.settings.timing_noise_s
         t_rep = t_imp_ns + (round(self.rng.normal(0.0, noise) * NS) if noise else 0)
         dt = None if self._last_detected_ns is None else t_rep - self._last_detected_ns
@@ -274,33 +427,37 @@ class SimDevice:
         until it reaches the setpoint, then holds it (the regulated loop's closed-form,
         saturated response; the mutual coupling and the PID's 0.2 ms tail are left out:
         firmware_sim.coils has them)."""
+        if t_ns < self._next_sample_ns:
+            return
+        n = (t_ns - self._next_sample_ns) // _SAMPLE_NS + 1
+        times = self._next_sample_ns + _SAMPLE_NS * np.arange(n, dtype=np.int64)
+        before, after, switch_s = self._setpoints()
+        split = int(np.searchsorted((times - self._cycle_start_ns) / NS, switch_s))
         r, ind, v = self._rl
         decay = math.exp(-r * (_SAMPLE_NS / NS) / ind)
-        while self._next_sample_ns <= t_ns:
-            level = self._level_at(self._next_sample_ns)
-            i_set = self.current_A if level else 0.0  # the level is −1, 0 or +1
-            setpoints = (i_set if level > 0 else 0.0, i_set if level < 0 else 0.0)
-            for c in (0, 1):
-                i, sp = self._i[c], setpoints[c]
-                drive = v / r if sp > i else -v / r
-                nxt = drive + (i - drive) * decay
-                self._i[c] = min(nxt, sp) if sp > i else max(nxt, sp)
-            self._samples.append((self._next_sample_ns, self._i[0], self._i[1]))
-            self._next_sample_ns += _SAMPLE_NS
+        ant = saturated_response(self._i[0], before[0], after[0], split, n, decay, v / r)
+        post = saturated_response(self._i[1], before[1], after[1], split, n, decay, v / r)
+        self._i = [float(ant[-1]), float(post[-1])]
+        self._samples.append((times, ant, post))
+        self._next_sample_ns += n * _SAMPLE_NS
 
-    def _level_at(self, t_ns: int) -> float:
+    def _setpoints(self) -> tuple[tuple[float, float], tuple[float, float], float]:
+        """(anterior, posterior) current setpoints, A, before and after the switch at
+        switch_s of this cycle (inf: none)."""
         if self.mode == "off":
-            return 0.0
+            return (0.0, 0.0), (0.0, 0.0), math.inf
+        if self.mode == "direct":
+            return self._direct, self._direct, math.inf
+        on = self.current_A
         if self._hold:
-            return 1.0
-        elapsed = (t_ns - self._cycle_start_ns) / NS
-        if self.mode == "partial":
-            return -1.0 if elapsed < self.t_s else 1.0
-        return -1.0 if elapsed < self._ideal_reversal_s() else 1.0
+            return (on, 0.0), (on, 0.0), math.inf
+        switch = self.t_s if self.mode == "partial" else self._ideal_reversal_s()
+        return (0.0, on), (on, 0.0), switch
 
     def _ideal_reversal_s(self) -> float:
-        plan = self._plan
-        if plan is None:
-            return math.inf
-        rev = plan.event_times[plan.event_kinds == EventKind.REVERSAL]
-        return float(rev[0]) if rev.size else math.inf
+        plan = self._planned()
+        if self._reversal_of is not plan:  # once per plan
+            rev = plan.event_times[plan.event_kinds == EventKind.REVERSAL]
+            self._reversal_s = float(rev[0]) if rev.size else math.inf
+            self._reversal_of = plan
+        return self._reversal_s

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from hal.types import DeviceInfo, Event, ReflexPolicy
+from hal.types import Command, DeviceInfo, Event
 
 
 class Hal(Protocol):
@@ -14,18 +14,23 @@ class Hal(Protocol):
         ...
 
     def drain(self) -> list[Event]:
-        """Events since the last call, in device-time order."""
+        """Events since the last call, sorted by device time; across calls each kind comes in
+        device-time order (current samples come in batches, so a batch may hold samples
+        older than an impact of the previous call)."""
         ...
 
-    async def command(self, policy: ReflexPolicy) -> None:
-        """Arm a reflex policy (or `off`) on the device."""
+    async def command(self, command: Command) -> None:
+        """Arm a reflex policy (or `off`) on the device, or set the coil currents now or at a
+        device time."""
         ...
 
     async def restart(self, since_seq: int) -> bool:
         """Start a cycle now if the device detected no impact since `since_seq`."""
         ...
 
-    async def heartbeat(self) -> None: ...
+    async def heartbeat(self) -> None:
+        """The host is alive (every 10 ms; the device's watchdog zeroes the coils after 50)."""
+        ...
 
     def now(self) -> int:
         """Best estimate of device time, ns."""

@@ -6,41 +6,107 @@ import asyncio
 import time
 from typing import Protocol
 
+from hal.timerfd import Timerfd, set_timer_slack
+from hal.timerfd import available as timerfd_available
+
 
 class Clock(Protocol):
     def now_ns(self) -> int: ...
 
     async def sleep_until(self, t_ns: int) -> None: ...
 
+    def close(self) -> None: ...
+
 
 class VirtualClock:
-    """Time moves only when the loop sleeps: deterministic, no waiting."""
+    """Time moves only when the loop sleeps: deterministic, no waiting. Every `yield_every`
+    sleeps it lets the other tasks (signal handlers among them) run, as a real sleep would;
+    a pass through the event loop costs more than a whole tick."""
 
-    def __init__(self, start_ns: int = 0) -> None:
+    def __init__(self, start_ns: int = 0, yield_every: int = 16) -> None:
         self._now = start_ns
+        self.yield_every = yield_every
+        self._sleeps = 0
 
     def now_ns(self) -> int:
         return self._now
 
     async def sleep_until(self, t_ns: int) -> None:
         self._now = max(self._now, t_ns)
-        await asyncio.sleep(0)  # let other tasks run, as a real sleep would
+        self._sleeps += 1
+        if self._sleeps % self.yield_every == 0:
+            await asyncio.sleep(0)
+
+    def close(self) -> None:
+        pass
 
 
 class RealClock:
-    """time.monotonic_ns; sleeps coarse with asyncio, then spins the last stretch (asyncio's
-    timer is 0.5–1 ms late at 1 kHz on these machines)."""
+    """time.monotonic_ns, with the loop woken at each deadline by a timerfd (Linux): asyncio's
+    own timers round epoll's timeout up to whole ms, and are 0.5–1 ms late at 1 kHz on these
+    machines (the study: bench/wakeup.py, docs/loop.md). The process's timer slack is taken
+    down to `slack_ns` while the clock is in use. `spin_ns` spins the last stretch before
+    each deadline (costs that share of a core). Off Linux: asyncio.sleep, then the spin."""
 
-    def __init__(self, spin_ns: int = 300_000) -> None:
+    def __init__(self, spin_ns: int = 0, slack_ns: int = 1000, use_timerfd: bool = True) -> None:
         self._t0 = time.monotonic_ns()
         self.spin_ns = spin_ns
+        self._timer = Timerfd() if use_timerfd and timerfd_available() else None
+        self._slack_before = set_timer_slack(slack_ns) if self._timer is not None else -1
+        self._waiter: asyncio.Future[None] | None = None
+        self._reader_on: asyncio.AbstractEventLoop | None = None
+        self._last_target = 0  # monotonic ns
+        self._interval = 0  # ns between expiries of the armed timer (0: one-shot)
+
+    @property
+    def wake(self) -> str:
+        return "timerfd" if self._timer is not None else "asyncio"
 
     def now_ns(self) -> int:
         return time.monotonic_ns() - self._t0
 
+    def _fired(self) -> None:
+        assert self._timer is not None
+        self._timer.clear()
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_result(None)
+
     async def sleep_until(self, t_ns: int) -> None:
-        ahead = t_ns - self.now_ns() - self.spin_ns
-        if ahead > 0:
-            await asyncio.sleep(ahead / 1e9)
-        while self.now_ns() < t_ns:
+        target = self._t0 + t_ns - self.spin_ns  # monotonic ns
+        if target > time.monotonic_ns():
+            if self._timer is None:
+                await asyncio.sleep((target - time.monotonic_ns()) / 1e9)
+            else:
+                await self._timerfd_wait(target)
+        deadline = self._t0 + t_ns
+        while time.monotonic_ns() < deadline:
             pass
+
+    async def _timerfd_wait(self, target: int) -> None:
+        """The timer runs periodically at the step between the last two deadlines, so that a
+        fixed-rate loop arms it once (a settime call costs more than the rest of a wake-up);
+        a deadline off that grid re-arms it. Expiries before the target are slept through."""
+        assert self._timer is not None
+        loop = asyncio.get_running_loop()
+        if self._reader_on is not loop:
+            loop.add_reader(self._timer.fd, self._fired)
+            self._reader_on = loop
+        step = target - self._last_target
+        on_grid = self._interval > 0 and step > 0 and step % self._interval == 0
+        if not on_grid:
+            self._interval = step if 0 < step <= 1_000_000_000 else 0
+            self._timer.arm_at(target, self._interval)
+        self._last_target = target
+        while time.monotonic_ns() < target:
+            self._waiter = loop.create_future()
+            await self._waiter
+
+    def close(self) -> None:
+        """Give back the timer and the timer slack."""
+        if self._timer is not None:
+            if self._reader_on is not None and not self._reader_on.is_closed():
+                self._reader_on.remove_reader(self._timer.fd)
+            self._timer.close()
+            self._timer = None
+            if self._slack_before > 0:
+                set_timer_slack(self._slack_before)

@@ -6,9 +6,20 @@ from estimator.params import HammerParams
 from firmware_sim.device import DeviceSettings, SimDevice
 from hal.base import register
 from hal.clock import Clock
-from hal.types import CurrentSample, DeviceInfo, Event, FaultEvent, ImpactEvent, ReflexPolicy
+from hal.types import (
+    CoilCommand,
+    Command,
+    CurrentSamples,
+    DeviceInfo,
+    Event,
+    FaultEvent,
+    ImpactEvent,
+)
 
 PROTOCOL_VERSION = 1
+CAPABILITIES = frozenset(
+    {"reflex_partial", "reflex_ideal", "coil_command", "timed_command", "laser", "current_samples"}
+)
 
 
 @register("sim")
@@ -22,39 +33,39 @@ class SimHal:
     async def open(self) -> DeviceInfo:
         self.device.warm_up()
         self.device.power_on(self.clock.now_ns())
-        return DeviceInfo(
-            "firmware_sim", PROTOCOL_VERSION,
-            frozenset({"reflex_partial", "reflex_ideal", "laser", "current_samples"}), 15.0,
-        )  # fmt: skip
+        return DeviceInfo("firmware_sim", PROTOCOL_VERSION, CAPABILITIES, 15.0)
 
     def now(self) -> int:
         return self.clock.now_ns()
 
     def drain(self) -> list[Event]:
         self.device.advance_to(self.clock.now_ns())
-        impacts, faults, samples = self.device.drain()
+        impacts, faults, (t, i_ant, i_post) = self.device.drain()
+        if not (impacts or faults or t.size):
+            return []
         events: list[Event] = [
             ImpactEvent(i.t_ns, i.seq, i.dt_ns, i.t_s, i.v_pre, i.v_post_prev) for i in impacts
         ]
         events += [FaultEvent(f.t_ns, f.code, f.detail) for f in faults]
-        events += [CurrentSample(t, a, p) for t, a, p in samples]
+        if t.size:
+            events.append(CurrentSamples(t, i_ant, i_post))
         return sorted(events, key=lambda e: e.t_ns)
 
-    async def command(self, policy: ReflexPolicy) -> None:
+    async def command(self, command: Command) -> None:
         self.device.advance_to(self.clock.now_ns())
-        if policy.mode == "off":
+        if isinstance(command, CoilCommand):
+            self.device.set_currents(command.i_ant_A, command.i_post_A, command.at_ns)
+        elif command.mode == "off":
             self.device.coils_off()
         else:
-            self.device.set_reflex(policy.mode, policy.t_s, policy.current_A)
+            self.device.set_reflex(command.mode, command.t_s, command.current_A)
 
     async def restart(self, since_seq: int) -> bool:
         self.device.advance_to(self.clock.now_ns())
         return self.device.restart(since_seq)
 
     async def heartbeat(self) -> None:
-        now = self.clock.now_ns()
-        if self.device.now_ns != now:  # drain() has usually just brought it here
-            self.device.advance_to(now)
+        self.device.advance_to(self.clock.now_ns())
         self.device.heartbeat()
 
     async def close(self) -> None:

@@ -10,6 +10,9 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
+import numpy.typing as npt
+
 ReflexMode = Literal["off", "partial", "ideal"]
 
 
@@ -34,11 +37,18 @@ class ImpactEvent:
     v_post_prev: float | None  # laser speed at the beam after the previous impact
 
 
-@dataclass(frozen=True)
-class CurrentSample:
-    t_ns: int
-    i_ant_A: float
-    i_post_A: float
+@dataclass(frozen=True, eq=False)
+class CurrentSamples:
+    """A batch of Hall-sensor readings of both coil currents (the board sends them in
+    batches, every 10 ms at 1 kHz); times in device ns, oldest first."""
+
+    times_ns: npt.NDArray[np.int64]
+    i_ant_A: npt.NDArray[np.float64]
+    i_post_A: npt.NDArray[np.float64]
+
+    @property
+    def t_ns(self) -> int:
+        return int(self.times_ns[0])
 
 
 @dataclass(frozen=True)
@@ -48,7 +58,7 @@ class FaultEvent:
     detail: str
 
 
-Event = ImpactEvent | CurrentSample | FaultEvent
+Event = ImpactEvent | CurrentSamples | FaultEvent
 
 
 @dataclass(frozen=True)
@@ -68,3 +78,25 @@ class ReflexPolicy:
             raise ValueError(f"t_s = {self.t_s!r}: must be > 0 s for the partial reflex")
         if not (math.isfinite(self.current_A) and self.current_A >= 0):
             raise ValueError(f"current_A = {self.current_A!r}: must be >= 0")
+
+
+@dataclass(frozen=True)
+class CoilCommand:
+    """Coil currents set by the host (the open-loop strategies): now (at_ns None) or at a
+    device time, so that a waveform's edges do not carry the host's latency. Each coil pulls
+    the sphere toward itself with F_mag·(i/I_max)² (the induced moment of the thesis model)."""
+
+    i_ant_A: float
+    i_post_A: float
+    at_ns: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("i_ant_A", "i_post_A"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} = {value!r}: must be a finite current >= 0 A")
+        if self.at_ns is not None and self.at_ns < 0:
+            raise ValueError(f"at_ns = {self.at_ns!r}: must be a device time >= 0")
+
+
+Command = ReflexPolicy | CoilCommand

@@ -17,19 +17,34 @@ import pytest
 
 from controller.cli import main
 from controller.daemon import DaemonConfig, load_config
-from controller.loop import AutoStrategy, BenchLoop, FixedReflex, SafetyLimits, Supervisor
+from controller.loop import (
+    AutoStrategy,
+    BenchLoop,
+    FixedReflex,
+    OpenLoop,
+    SafetyLimits,
+    Supervisor,
+)
 from controller.simulation import default_t_s
 from controller.tune_sim import impacts_to_fraction
 from controller.tuner import Tuner, TunerSettings
 from estimator.params import HammerParams
 from firmware_sim.device import DeviceSettings, SimDevice
+from firmware_sim.plant import Start, simulate_exact
+from firmware_sim.policies import OpenLoopSine, OpenLoopSquare
 from hal.base import open_backend
 from hal.clock import VirtualClock
-from hal.types import CurrentSample, ImpactEvent, ReflexPolicy
+from hal.types import CoilCommand, CurrentSamples, ImpactEvent, ReflexPolicy
 
 REPO = Path(__file__).resolve().parents[1]
 PARAMS = HammerParams()
 BACKENDS = ["sim"]
+
+
+def _samples(t0_ms: int, i_ant: list[float], i_post: list[float]) -> CurrentSamples:
+    """A batch of 1 kHz samples from t0_ms."""
+    times = (t0_ms + np.arange(len(i_ant), dtype=np.int64)) * 1_000_000
+    return CurrentSamples(times, np.array(i_ant, dtype=float), np.array(i_post, dtype=float))
 
 
 def _hal(name: str, clock: VirtualClock, **settings: object) -> object:
@@ -52,13 +67,17 @@ def test_hal_contract(backend: str) -> None:
             await clock.sleep_until(k * 1_000_000)
             await hal.heartbeat()  # type: ignore[attr-defined]
             events += hal.drain()  # type: ignore[attr-defined]
-        times = [e.t_ns for e in events]
-        assert times == sorted(times)  # device-time order
+        for kind in (ImpactEvent, CurrentSamples):  # each kind in device-time order
+            times = [e.t_ns for e in events if isinstance(e, kind)]
+            assert times == sorted(times)
         impacts = [e for e in events if isinstance(e, ImpactEvent)]
         assert len(impacts) >= 4 and [e.seq for e in impacts] == list(range(1, len(impacts) + 1))
         assert all(e.dt_ns is not None and e.dt_ns > 0 for e in impacts)
-        samples = [e for e in events if isinstance(e, CurrentSample)]
-        assert max(abs(s.i_post_A) for s in samples) == pytest.approx(15.0, rel=1e-6)
+        batches = [e for e in events if isinstance(e, CurrentSamples)]
+        i_post = np.concatenate([b.i_post_A for b in batches])
+        assert np.max(np.abs(i_post)) == pytest.approx(15.0, rel=1e-6)
+        sample_times = np.concatenate([b.times_ns for b in batches])
+        assert np.all(np.diff(sample_times) == 1_000_000)  # 1 kHz, none lost or repeated
         assert hal.now() == clock.now_ns()  # type: ignore[attr-defined]
         await hal.close()  # type: ignore[attr-defined]
         assert hal.coils_off  # type: ignore[attr-defined]
@@ -69,8 +88,9 @@ def test_hal_contract(backend: str) -> None:
             await clock.sleep_until(k * 1_000_000)
             await hal.heartbeat()  # type: ignore[attr-defined]
             later += hal.drain()  # type: ignore[attr-defined]
-        tail = [e for e in later if isinstance(e, CurrentSample)][-100:]
-        assert all(abs(s.i_ant_A) < 0.1 and abs(s.i_post_A) < 0.1 for s in tail)
+        tail = [e for e in later if isinstance(e, CurrentSamples)][-10:]
+        for batch in tail:
+            assert np.all(np.abs(batch.i_ant_A) < 0.1) and np.all(np.abs(batch.i_post_A) < 0.1)
         coasting = hal.device.true_speeds[n_before - 1 :]  # type: ignore[attr-defined]
         assert np.all(np.diff(coasting) < 0)  # each bounce slower by e: nothing drives it
 
@@ -91,13 +111,14 @@ def test_device_watchdog_zeroes_the_coils_within_55_ms() -> None:
         device.heartbeat()
         last_hb = k * 10_000_000
     device.advance_to(last_hb + 300_000_000)  # the host falls silent
-    _, faults, samples = device.drain()
+    _, faults, (times, i_ant, i_post) = device.drain()
     trip = [f for f in faults if f.code == "watchdog_trip"]
     assert len(trip) == 1
     assert trip[0].t_ns - last_hb <= 55_000_000
     assert device.mode == "off"
-    after = [s for s in samples if s[0] >= trip[0].t_ns]
-    below = next(t for t, a, p in after if abs(a) < 0.1 and abs(p) < 0.1)
+    after = times >= trip[0].t_ns
+    assert np.max(np.abs(i_post[~after])) > 1.0  # it was driving before the trip
+    below = times[after & (np.abs(i_ant) < 0.1) & (np.abs(i_post) < 0.1)][0]
     assert below - trip[0].t_ns <= 5_000_000  # the driver pulls the current down at −25 V
     device.set_reflex("partial", 0.03, 15.0)  # ignored until the heartbeats resume
     assert device.mode == "off"
@@ -131,6 +152,63 @@ def test_auto_keeps_up_with_the_ideal_reflex() -> None:
     for doc in (ideal_doc, auto_doc):
         assert doc["coils_off_at_exit"] is True and doc["exit_reason"] == "impacts"
         assert doc["faults"] == []
+
+
+# --- the open loop online, with time-tagged coil commands --------------------------------------
+
+
+def _online_speeds(strategy: object, duration_s: float) -> np.ndarray:
+    async def go() -> np.ndarray:
+        clock = VirtualClock()
+        hal = _hal("sim", clock)
+        sup = Supervisor(SafetyLimits(stall_s=60.0))  # the open loop may sit out a while
+        loop = BenchLoop(clock, hal, strategy, sup)  # type: ignore[arg-type]
+        summary = await loop.run(duration_s=duration_s)
+        assert summary.coils_off_at_exit and summary.t_s_final is None
+        return np.array(hal.device.true_speeds)  # type: ignore[attr-defined]
+
+    return asyncio.run(go())
+
+
+def test_open_square_online_is_the_offline_square() -> None:
+    """Edges sent ahead, time-tagged: the device switches at the waveform's own instants, not
+    the loop's. At 7.8125 Hz every edge is a whole number of ns, so the first impact is the
+    offline one to rounding; later ones drift from the 0.5 ns rounding of each impact time,
+    amplified ~20× per impact (the open loop is chaotic)."""
+    freq = 7.8125
+    online = _online_speeds(OpenLoop("square", freq), 6.0)
+    start = Start.rest_on_plate(PARAMS)
+    ref = simulate_exact(PARAMS, OpenLoopSquare(freq), online.size, start=start)
+    assert online.size >= 12
+    rel = np.abs(online / ref.impact_speeds[: online.size] - 1.0)
+    assert rel[0] < 1e-12 and rel[1] < 1e-7 and rel[2] < 1e-6
+
+
+def test_open_sine_online_is_the_sampled_sine() -> None:
+    """Held over each 1 ms tick at its mid-tick value: the first impacts are those of the
+    continuous sine to the hold's error, (ωT)²/24 of the drive."""
+    online = _online_speeds(OpenLoop("sine", 6.8), 3.0)
+    ref = simulate_exact(PARAMS, OpenLoopSine(6.8), 2, start=Start.rest_on_plate(PARAMS))
+    assert online.size >= 5
+    assert np.abs(online[:2] / ref.impact_speeds - 1.0).max() < 2e-3
+
+
+def test_a_time_tagged_coil_command_applies_at_its_device_time() -> None:
+    device = SimDevice(PARAMS, DeviceSettings())
+    device.power_on(0)
+    device.set_currents(0.0, 15.0, at_ns=20_500_000)  # posterior on at 20.5 ms
+    device.set_currents(15.0, 0.0, at_ns=40_000_000)  # then anterior from 40 ms
+    device.advance_to(45_000_000)
+    device.heartbeat()
+    device.advance_to(60_000_000)
+    _, _, (times, i_ant, i_post) = device.drain()
+    assert np.all(i_post[times <= 20_000_000] == 0.0)
+    assert 0.0 < i_post[times == 21_000_000][0] < 15.0  # rising along R/L from 20.5 ms
+    assert np.all(i_post[(times >= 23_000_000) & (times < 40_000_000)] == 15.0)
+    assert np.all(i_ant[times < 40_000_000] == 0.0) and i_ant[times == 50_000_000][0] == 15.0
+    assert device.mode == "direct"
+    with pytest.raises(ValueError, match="i_ant_A"):
+        CoilCommand(-1.0, 0.0)
 
 
 # --- config and flags ------------------------------------------------------------------------
@@ -213,8 +291,8 @@ def test_i2t_trips_when_the_winding_would_overheat() -> None:
     """15 A on one coil against a 12 A rms limit, τ = 1 s: θ = 225·(1 − e^{−t}) passes 144
     at t = −ln(1 − 144/225) = 1.0217 s."""
     sup = Supervisor(SafetyLimits(i2t_limit_A=12.0, thermal_tau_s=1.0))
-    for k in range(3000):  # 1 kHz samples
-        sup.on_event(CurrentSample(k * 1_000_000, 15.0, 0.0))
+    for k in range(300):  # 1 kHz samples, ten to a batch
+        sup.on_event(_samples(10 * k, [15.0] * 10, [0.0] * 10))
         if sup.stopped_reason:
             break
     assert sup.stopped_reason == "i2t"
@@ -223,16 +301,17 @@ def test_i2t_trips_when_the_winding_would_overheat() -> None:
     assert "anterior" in sup.faults[0]["detail"]
     # 10.6 A rms (15 A at half duty, as the reflex drives each coil) never trips a 15 A limit
     ok = Supervisor(SafetyLimits(thermal_tau_s=1.0))
-    for k in range(20_000):
-        on = (k // 30) % 2 == 0
-        ok.on_event(CurrentSample(k * 1_000_000, 15.0 if on else 0.0, 0.0 if on else 15.0))
+    on = (np.arange(20_000) // 30) % 2 == 0
+    for k in range(0, 20_000, 10):
+        ant = np.where(on[k : k + 10], 15.0, 0.0)
+        ok.on_event(_samples(k, list(ant), list(15.0 - ant)))
     assert ok.stopped_reason is None
     assert np.sqrt(ok.heat_A2[0]) == pytest.approx(15 / np.sqrt(2), rel=0.05)
 
 
 def test_overcurrent_stall_and_estop_latch_until_rearm() -> None:
     sup = Supervisor(SafetyLimits())
-    sup.on_event(CurrentSample(0, 0.0, 16.0))
+    sup.on_event(_samples(0, [0.0] * 10, [15.0] * 5 + [16.0] + [15.0] * 4))
     assert sup.stopped_reason == "overcurrent"
     sup.rearm()
     assert sup.stopped_reason is None
@@ -268,3 +347,62 @@ def test_too_many_late_ticks_stop_the_run() -> None:
     assert sup.stopped_reason is None
     sup.on_overrun(200 * 1_000_000, 1000.0)
     assert sup.stopped_reason == "overrun"
+
+
+# --- the real clock and the logs ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("use_timerfd", [True, False])
+def test_real_clock_never_wakes_early_on_or_off_its_grid(use_timerfd: bool) -> None:
+    """Deadlines on a 1 ms grid (the timer is armed once, periodic), then off it, then a jump
+    over skipped ticks: every wake-up is at or after its deadline."""
+    from hal.clock import RealClock
+
+    async def go() -> list[int]:
+        clock = RealClock(use_timerfd=use_timerfd)
+        try:
+            base = clock.now_ns() + 2_000_000
+            deadlines = [base + k * 1_000_000 for k in range(50)]
+            deadlines += [deadlines[-1] + 1_333_333, deadlines[-1] + 2_000_000]
+            deadlines += [deadlines[-1] + 7_000_000, deadlines[-1] + 8_000_000]
+            early = []
+            for due in deadlines:
+                await clock.sleep_until(due)
+                early.append(due - clock.now_ns())
+            return early
+        finally:
+            clock.close()
+
+    early = asyncio.run(asyncio.wait_for(go(), timeout=10))
+    assert max(early) <= 0
+
+
+def test_logs_are_readable_lines_on_a_terminal_and_json_otherwise() -> None:
+    import pty
+
+    args = [sys.executable, "-m", "controller.cli", "run", "--clock", "virtual",
+            "--strategy", "ideal", "--impacts", "3"]  # fmt: skip
+    piped = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert piped.returncode == 0
+    first = json.loads(piped.stderr.splitlines()[0])
+    assert first["event"] == "start" and first["strategy"] == "ideal"
+    leader, follower = pty.openpty()
+    try:
+        proc = subprocess.run(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=follower,
+                              timeout=120)  # fmt: skip
+        os.close(follower)
+        chunks = []
+        while True:  # bounded: the child has exited, the pty holds what it wrote
+            try:
+                chunk = os.read(leader, 65536)
+            except OSError:
+                break
+            if not chunk:
+                break
+            chunks.append(chunk)
+    finally:
+        os.close(leader)
+    assert proc.returncode == 0
+    text = b"".join(chunks).decode()
+    assert "start" in text and "ready" in text and "strategy=ideal" in text
+    assert not text.lstrip().startswith("{")
