@@ -334,6 +334,45 @@ def virtual_1000_impacts_s() -> None:
     )
 
 
+def loop_1khz() -> None:
+    """A 20 s real-time run of the daemon with the auto tuner (its own summary: lateness and
+    whole-process CPU), beside a plain C clock_nanosleep loop measured right after it."""
+    import subprocess
+
+    from bench.wakeup import floor
+
+    seconds = 20.0
+    out = subprocess.run(
+        [sys.executable, "-m", "controller.cli", "run", "--clock", "real", "--strategy", "auto",
+         "--duration", str(seconds), "--summary-json", "-"],
+        check=True, capture_output=True, text=True,
+    )  # fmt: skip
+    loop = json.loads(out.stdout)["loop"]
+    c = floor(seconds)
+    lat = loop["lateness_us"]
+    _emit(
+        name="loop_1khz",
+        value=lat["p99"],
+        unit="us",
+        baseline=c.get("p99"),
+        ratio=lat["p99"] / c["p99"] if c.get("p99") else None,
+        lateness_us=lat,
+        overruns=loop["overruns"],
+        cpu_percent=loop["cpu_percent"],
+        c_floor_us={k: c.get(k) for k in ("p50", "p99", "p999", "max")},
+        c_floor_cpu_percent=c.get("cpu_percent"),
+        goal="p99 <= 100 us and cpu_percent <= 15",
+    )
+
+
+def wakeup_study() -> None:
+    """Each way of waking the loop (bench/wakeup.py), 5 s each, and the C floor."""
+    from bench.wakeup import study
+
+    for row in study(5.0):
+        _emit(name="wakeup_study", **row)
+
+
 BENCHMARKS = {
     "sim_ideal_1000": sim_ideal_1000,
     "sweep_fig43": sweep_fig43,
@@ -345,6 +384,8 @@ BENCHMARKS = {
     "estimate_vector_per_s": estimate_vector_per_s,
     "estimate_noise_table": estimate_noise_table,
     "virtual_1000_impacts_s": virtual_1000_impacts_s,
+    "loop_1khz": loop_1khz,
+    "wakeup_study": wakeup_study,
 }
 
 

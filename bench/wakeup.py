@@ -1,0 +1,207 @@
+"""How to wake an asyncio loop at 1 kHz on time: the study behind hal.clock.RealClock.
+
+Each variant runs a bare fixed-rate loop (sleep until the deadline, note the lateness) for a
+few seconds in a fresh process, and reports lateness percentiles (µs) and the process's CPU
+share; `floor` is the same loop in C on clock_nanosleep(TIMER_ABSTIME), the best this machine
+can do. `python -m bench.wakeup [SECONDS]` prints one JSON line per variant.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hal.timerfd import Timerfd, set_timer_slack
+
+HERE = Path(__file__).resolve().parent
+RATE_HZ = 1000.0
+
+
+def _stats(lateness_ns: list[int], cpu_s: float, wall_s: float) -> dict[str, float]:
+    lat = np.array(lateness_ns, dtype=np.float64) / 1e3
+    return {
+        "ticks": float(lat.size),
+        "p50": float(np.percentile(lat, 50)),
+        "p99": float(np.percentile(lat, 99)),
+        "p999": float(np.percentile(lat, 99.9)),
+        "max": float(np.max(lat)),
+        "cpu_percent": 100.0 * cpu_s / wall_s,
+    }
+
+
+def _cpu_s() -> float:
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
+async def _fixed_rate(
+    sleep_until: Callable[[int], Awaitable[None]], seconds: float
+) -> dict[str, float]:
+    period = round(1e9 / RATE_HZ)
+    n_ticks = int(seconds * RATE_HZ)
+    t0 = time.monotonic_ns() + period
+    lateness = []
+    wall0, cpu0 = time.monotonic(), _cpu_s()
+    for n in range(n_ticks):
+        due = t0 + n * period
+        await sleep_until(due)
+        lateness.append(time.monotonic_ns() - due)
+    return _stats(lateness, _cpu_s() - cpu0, time.monotonic() - wall0)
+
+
+def _spin_until(t_ns: int) -> None:
+    while time.monotonic_ns() < t_ns:
+        pass
+
+
+def variant_asyncio_sleep(spin_ns: int = 0) -> Callable[[int], Awaitable[None]]:
+    async def sleep_until(t_ns: int) -> None:
+        ahead = t_ns - spin_ns - time.monotonic_ns()
+        if ahead > 0:
+            await asyncio.sleep(ahead / 1e9)
+        _spin_until(t_ns)
+
+    return sleep_until
+
+
+def variant_timerfd(spin_ns: int = 0) -> Callable[[int], Awaitable[None]]:
+    timer = Timerfd()
+    waiter: list[asyncio.Future[None] | None] = [None]
+
+    def fired() -> None:
+        timer.clear()
+        fut = waiter[0]
+        if fut is not None and not fut.done():
+            fut.set_result(None)
+
+    registered = [False]
+
+    async def sleep_until(t_ns: int) -> None:
+        loop = asyncio.get_running_loop()
+        if not registered[0]:
+            loop.add_reader(timer.fd, fired)
+            registered[0] = True
+        target = t_ns - spin_ns
+        if target > time.monotonic_ns():
+            fut: asyncio.Future[None] = loop.create_future()
+            waiter[0] = fut
+            timer.arm_at(target)
+            await fut
+        _spin_until(t_ns)
+
+    return sleep_until
+
+
+def _resolve(fut: asyncio.Future[None]) -> None:
+    if not fut.done():
+        fut.set_result(None)
+
+
+def variant_thread_timer() -> Callable[[int], Awaitable[None]]:
+    """A helper thread sleeps (clock_nanosleep, relative) and wakes the loop through its
+    self-pipe."""
+
+    async def sleep_until(t_ns: int) -> None:
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[None] = loop.create_future()
+
+        def wait() -> None:
+            ahead = t_ns - time.monotonic_ns()
+            if ahead > 0:
+                time.sleep(ahead / 1e9)
+            loop.call_soon_threadsafe(_resolve, fut)
+
+        threading.Thread(target=wait, daemon=True).start()
+        await fut
+
+    return sleep_until
+
+
+VARIANTS: dict[str, tuple[Callable[[], Callable[[int], Awaitable[None]]], int, bool]] = {
+    # name: (factory, timer slack ns (0: leave the default), needs uvloop)
+    "asyncio_sleep": (variant_asyncio_sleep, 0, False),
+    "asyncio_sleep_spin300us": (lambda: variant_asyncio_sleep(300_000), 0, False),
+    "thread_timer": (variant_thread_timer, 0, False),
+    "timerfd": (variant_timerfd, 0, False),
+    "timerfd_slack1us": (variant_timerfd, 1000, False),
+    "timerfd_slack1us_spin50us": (lambda: variant_timerfd(50_000), 1000, False),
+    "uvloop_sleep": (variant_asyncio_sleep, 0, True),
+    "uvloop_timerfd_slack1us": (variant_timerfd, 1000, True),
+}
+
+
+def run_variant(name: str, seconds: float) -> dict[str, Any]:
+    """One variant in this process."""
+    factory, slack_ns, wants_uvloop = VARIANTS[name]
+    if slack_ns:
+        set_timer_slack(slack_ns)
+    if wants_uvloop:
+        import uvloop
+
+        row: dict[str, Any] = uvloop.run(_fixed_rate(factory(), seconds))
+    else:
+        row = asyncio.run(_fixed_rate(factory(), seconds))
+    return {"variant": name, **row}
+
+
+def floor(seconds: float, slack_ns: int = 1000) -> dict[str, Any]:
+    """The C loop; None-valued if no C compiler is found."""
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        return {"variant": "c_clock_nanosleep", "error": "no C compiler"}
+    with tempfile.TemporaryDirectory() as tmp:
+        exe = Path(tmp) / "floor"
+        subprocess.run([cc, "-O2", "-o", str(exe), str(HERE / "floor.c")], check=True)
+        out = subprocess.run(
+            [str(exe), str(RATE_HZ), str(seconds), str(slack_ns)],
+            check=True, capture_output=True, text=True,
+        )  # fmt: skip
+    return {"variant": "c_clock_nanosleep", "slack_ns": slack_ns, **json.loads(out.stdout)}
+
+
+def study(seconds: float) -> list[dict[str, Any]]:
+    """Every variant in its own process (timer slack and event-loop policy are per process),
+    then the C floor."""
+    rows = []
+    for name, (_, _, wants_uvloop) in VARIANTS.items():
+        if wants_uvloop:
+            try:
+                import uvloop  # noqa: F401
+            except ImportError:
+                rows.append({"variant": name, "error": "uvloop not installed"})
+                continue
+        out = subprocess.run(
+            [sys.executable, "-m", "bench.wakeup", "--one", name, str(seconds)],
+            check=True, capture_output=True, text=True, cwd=HERE.parent,
+            env={**os.environ, "PYTHONPATH": str(HERE.parent)},
+        )  # fmt: skip
+        rows.append(json.loads(out.stdout))
+    rows.append(floor(seconds))
+    return rows
+
+
+def main(argv: list[str]) -> int:
+    if argv[:1] == ["--one"]:
+        print(json.dumps(run_variant(argv[1], float(argv[2]))))
+        return 0
+    seconds = float(argv[0]) if argv else 5.0
+    for row in study(seconds):
+        print(json.dumps(row), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
