@@ -20,7 +20,16 @@ import numpy as np
 from controller.tuner import ImpactRecord, Tuner
 from hal.base import Hal
 from hal.clock import Clock
-from hal.types import CoilCommand, CurrentSamples, Event, FaultEvent, ImpactEvent, ReflexPolicy
+from hal.types import (
+    CoilCommand,
+    Command,
+    CurrentSamples,
+    DeviceInfo,
+    Event,
+    FaultEvent,
+    ImpactEvent,
+    ReflexPolicy,
+)
 
 NS = 1_000_000_000
 HEARTBEAT_NS = 10_000_000  # the device's watchdog trips after 50 ms without one
@@ -261,6 +270,66 @@ class Supervisor:
             self.fault(now_ns, "stall", f"no impact for {self.limits.stall_s:g} s", stop=True)
 
 
+class GuardedHal:
+    """The HAL as the strategies see it: every command passes the supervisor first. Currents
+    are clamped to i_max_A (the first clamp is logged as a fault that does not stop the
+    run); while the supervisor holds a stop, only `off` gets through, until `rearm()`."""
+
+    def __init__(self, hal: Hal, supervisor: Supervisor) -> None:
+        self.hal, self.supervisor = hal, supervisor
+        self.refused = 0
+        self._clamped = False
+
+    def _clamp(self, current_A: float) -> float:
+        limit = self.supervisor.limits.i_max_A
+        if current_A > limit and not self._clamped:
+            self._clamped = True
+            self.supervisor.fault(
+                self.hal.now(), "clamp", f"{current_A:.3g} A asked, {limit:.3g} A sent", stop=False
+            )
+        return min(current_A, limit)
+
+    async def command(self, command: Command) -> None:
+        if isinstance(command, ReflexPolicy) and command.mode == "off":
+            await self.hal.command(command)
+            return
+        if self.supervisor.stopped_reason is not None:
+            self.refused += 1
+            return
+        if isinstance(command, CoilCommand):
+            command = CoilCommand(
+                self._clamp(command.i_ant_A), self._clamp(command.i_post_A), command.at_ns
+            )
+        else:
+            command = ReflexPolicy(command.mode, command.t_s, self._clamp(command.current_A))
+        await self.hal.command(command)
+
+    async def restart(self, since_seq: int) -> bool:
+        if self.supervisor.stopped_reason is not None:
+            self.refused += 1
+            return False
+        return await self.hal.restart(since_seq)
+
+    async def open(self) -> DeviceInfo:
+        return await self.hal.open()
+
+    def drain(self) -> list[Event]:
+        return self.hal.drain()
+
+    async def heartbeat(self) -> None:
+        await self.hal.heartbeat()
+
+    def now(self) -> int:
+        return self.hal.now()
+
+    async def close(self) -> None:
+        await self.hal.close()
+
+    @property
+    def coils_off(self) -> bool:
+        return self.hal.coils_off
+
+
 @dataclass
 class RunSummary:
     impacts: int
@@ -309,8 +378,8 @@ class BenchLoop:
     ) -> None:
         if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 20_000.0):
             raise ValueError(f"rate_hz = {rate_hz!r}: must be in [1, 20000]")
-        self.clock, self.hal, self.strategy = clock, hal, strategy
-        self.supervisor = supervisor
+        self.clock, self.strategy, self.supervisor = clock, strategy, supervisor
+        self.hal = GuardedHal(hal, supervisor)
         self.period_ns = round(NS / rate_hz)
         self.rate_hz = rate_hz
         self.stop_reason: str | None = None

@@ -406,3 +406,47 @@ def test_logs_are_readable_lines_on_a_terminal_and_json_otherwise() -> None:
     text = b"".join(chunks).decode()
     assert "start" in text and "ready" in text and "strategy=ideal" in text
     assert not text.lstrip().startswith("{")
+
+
+def test_commands_pass_the_supervisor_clamped_and_refused_while_stopped() -> None:
+    from controller.loop import GuardedHal
+
+    async def go() -> None:
+        clock = VirtualClock()
+        hal = _hal("sim", clock)
+        sup = Supervisor(SafetyLimits(i_max_A=10.0))
+        guarded = GuardedHal(hal, sup)  # type: ignore[arg-type]
+        await guarded.open()
+        await guarded.command(ReflexPolicy("partial", 0.03, 15.0))
+        assert hal.device.current_A == 10.0  # type: ignore[attr-defined]
+        assert [f["code"] for f in sup.faults] == ["clamp"] and sup.stopped_reason is None
+        await guarded.command(CoilCommand(12.0, 0.0))
+        assert hal.device._direct == (10.0, 0.0)  # type: ignore[attr-defined]
+        sup.estop(clock.now_ns())
+        await guarded.command(ReflexPolicy("off"))
+        await guarded.command(ReflexPolicy("ideal"))  # refused: the e-stop holds
+        assert not await guarded.restart(0)
+        assert guarded.coils_off and guarded.refused == 2
+        sup.rearm()
+        await guarded.command(ReflexPolicy("ideal"))
+        assert not guarded.coils_off
+
+    asyncio.run(go())
+
+
+def test_a_virtual_run_is_the_same_run_for_the_same_seed() -> None:
+    def once(seed: int) -> tuple[list[float], list[float]]:
+        async def go() -> tuple[list[float], list[float]]:
+            clock = VirtualClock()
+            hal = _hal("sim", clock, seed=seed, timing_noise_s=50e-6, lost_rate=0.05)
+            beam = PARAMS.length - PARAMS.sphere_radius - 5e-4
+            tuner = Tuner(PARAMS, default_t_s(PARAMS), TunerSettings(laser_x=beam))
+            loop = BenchLoop(clock, hal, AutoStrategy(tuner), Supervisor(SafetyLimits()))  # type: ignore[arg-type]
+            summary = await loop.run(impacts=60)
+            return summary.speeds, list(hal.device.true_speeds)  # type: ignore[attr-defined]
+
+        return asyncio.run(go())
+
+    a, b, c = once(3), once(3), once(4)
+    assert a == b
+    assert a != c
