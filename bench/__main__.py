@@ -373,6 +373,74 @@ def wakeup_study() -> None:
         _emit(name="wakeup_study", **row)
 
 
+def telemetry_records_per_s() -> None:
+    """Impact records through Telemetry (queue, writer thread, Zenoh) to a subscriber session
+    over loopback: records/s received, and enqueue → receipt latency."""
+    import socket
+    import threading
+
+    from controller.telemetry import Telemetry, open_session
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ep = f"tcp/127.0.0.1:{port}"
+    sub_session = open_session([ep], [])
+    pub_session = open_session([], [ep])
+    n = 20_000
+    got: list[int] = []
+    done = threading.Event()
+
+    def on_sample(sample: Any) -> None:
+        got.append(time.monotonic_ns() - json.loads(sample.payload.to_bytes())["sent_ns"])
+        if len(got) >= n:
+            done.set()
+
+    sub = sub_session.declare_subscriber("hammer/bench/impact", on_sample)
+    tel = Telemetry(pub_session, "bench")
+    time.sleep(1.0)  # the sessions find each other
+    t0 = time.perf_counter()
+    for k in range(n):
+        tel.impact({"seq": k, "sent_ns": time.monotonic_ns(), "t": k * 0.057, "v_pre": 1.39})
+        if k % 100 == 99:
+            time.sleep(0.001)  # bursts of 100, as a loop would not send faster
+    done.wait(60)
+    wall = time.perf_counter() - t0
+    received = len(got)
+    tel.close()
+    # latency of an isolated record (not queued behind a burst)
+    got.clear()
+    tel = Telemetry(pub_session, "bench")
+    for k in range(300):
+        before = len(got)
+        tel.impact({"seq": k, "sent_ns": time.monotonic_ns()})
+        deadline = time.monotonic() + 1.0
+        while len(got) == before and time.monotonic() < deadline:
+            time.sleep(0.0002)
+    single = list(got)
+    tel.close()
+    sub.undeclare()
+    pub_session.close()
+    sub_session.close()
+    lat = np.array(single, dtype=np.float64) / 1e3
+    _emit(
+        name="telemetry_records_per_s",
+        value=n / wall,
+        unit="records/s",
+        baseline=None,
+        ratio=None,
+        sent=n,
+        received=received,
+        isolated_latency_us={
+            "p50": float(np.percentile(lat, 50)),
+            "p99": float(np.percentile(lat, 99)),
+        }
+        if lat.size
+        else None,
+        goal="report",
+    )
+
+
 BENCHMARKS = {
     "sim_ideal_1000": sim_ideal_1000,
     "sweep_fig43": sweep_fig43,
@@ -386,6 +454,7 @@ BENCHMARKS = {
     "virtual_1000_impacts_s": virtual_1000_impacts_s,
     "loop_1khz": loop_1khz,
     "wakeup_study": wakeup_study,
+    "telemetry_records_per_s": telemetry_records_per_s,
 }
 
 

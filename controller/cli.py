@@ -476,16 +476,92 @@ def cmd_run(args: argparse.Namespace) -> int:
         target = Path(args.summary_json)
         if not target.parent.exists():
             raise UsageError(f"hammer run: error: --summary-json {target}: no such directory")
-    doc = asyncio.run(
-        daemon.run_daemon(
-            cfg, duration_s=args.duration, impacts=args.impacts, status_line=args.status
+    try:
+        doc = asyncio.run(
+            daemon.run_daemon(
+                cfg, duration_s=args.duration, impacts=args.impacts, status_line=args.status
+            )
         )
-    )
+    except OSError as exc:  # the Zenoh session could not open (a port taken, …)
+        raise UsageError(f"hammer run: error: {exc}") from None
     daemon.write_summary(doc, args.summary_json)
     reason = str(doc["exit_reason"])
     if reason.startswith("fault") or reason.startswith("exception"):
         return 1
     return EXIT_OK
+
+
+# --- hammer status / cmd ---------------------------------------------------------------------
+
+COMMANDS = ("start", "stop", "estop", "rearm", "mode", "t_s", "status", "config")
+EXIT_REFUSED, EXIT_NO_DAEMON = 1, 3
+
+
+def _add_client_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--connect", metavar="EP", default="tcp/127.0.0.1:7448",
+        help="the daemon's (or a router's) endpoint (tcp/127.0.0.1:7448)",
+    )  # fmt: skip
+    p.add_argument("--bench-id", default="bench0", metavar="ID", help="bench id (bench0)")
+    p.add_argument("--timeout", type=POSITIVE, default=3.0, metavar="S", help="wait (3 s)")
+
+
+def _ask(args: argparse.Namespace, name: str, value: object) -> dict[str, object] | None:
+    from controller import telemetry
+
+    if not telemetry.ENDPOINT.match(args.connect):
+        raise UsageError(
+            f"hammer {args.command}: error: --connect {args.connect!r}: not an endpoint"
+        )
+    session = telemetry.open_client(args.connect)
+    try:
+        return telemetry.query(session, args.bench_id, name, value, timeout_s=args.timeout)
+    finally:
+        session.close()  # type: ignore[no-untyped-call]
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    reply = _ask(args, "status", None)
+    if reply is None:
+        print(f"hammer status: no daemon answered on {args.connect} (bench {args.bench_id})",
+              file=sys.stderr)  # fmt: skip
+        return EXIT_NO_DAEMON
+    if args.json:
+        print(json.dumps(reply))
+        return EXIT_OK if reply.get("ok") else EXIT_REFUSED
+    if not reply.get("ok"):
+        print(f"hammer status: {reply.get('error')}", file=sys.stderr)
+        return EXIT_REFUSED
+    loop = reply.get("loop") or {}
+    lat = loop.get("lateness_us") or {} if isinstance(loop, dict) else {}
+    rows = [
+        ("bench", args.bench_id), ("mode", reply.get("mode")), ("driving", reply.get("driving")),
+        ("stopped", reply.get("stopped_reason") or "-"), ("impacts", reply.get("impacts")),
+        ("t_s [s]", reply.get("t_s")), ("v_last [m/s]", reply.get("v_last")),
+        ("coils off", reply.get("coils_off")), ("uptime [s]", reply.get("uptime_s")),
+        ("lateness p50/p99 [us]", f"{lat.get('p50', 0):.0f} / {lat.get('p99', 0):.0f}"),
+        ("overruns", loop.get("overruns") if isinstance(loop, dict) else None),
+    ]  # fmt: skip
+    width = max(len(k) for k, _ in rows)
+    for key, value in rows:
+        print(f"{key:<{width}}  {value}")
+    return EXIT_OK
+
+
+def cmd_cmd(args: argparse.Namespace) -> int:
+    value: object = None
+    if args.value is not None:
+        try:
+            value = json.loads(args.value)
+        except json.JSONDecodeError:
+            value = args.value  # a bare word: a mode name
+    reply = _ask(args, args.name, value)
+    if reply is None:
+        print(f"hammer cmd: no daemon answered on {args.connect} (bench {args.bench_id})",
+              file=sys.stderr)  # fmt: skip
+        return EXIT_NO_DAEMON
+    print(json.dumps(reply))
+    return EXIT_OK if reply.get("ok") else EXIT_REFUSED
 
 
 # --- hammer coil / mri / buoyancy ------------------------------------------------------------
@@ -779,7 +855,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--impacts", type=COUNT, metavar="N", help="stop after N impacts")
     p.add_argument("--summary-json", metavar="PATH|-", help="write the run summary there at exit")
     p.add_argument("--status", action="store_true", help="one live status line on stderr")
+    p.add_argument("--bench-id", metavar="ID", help="[telemetry] bench_id: keys hammer/ID/…")
+    p.add_argument(
+        "--zenoh-listen", action="append", metavar="EP",
+        help="[telemetry] listen endpoint (repeat; default tcp/127.0.0.1:7448)",
+    )  # fmt: skip
+    p.add_argument(
+        "--zenoh-connect", action="append", metavar="EP",
+        help="[telemetry] connect endpoint, e.g. a zenohd router (repeat)",
+    )  # fmt: skip
+    p.add_argument(
+        "--no-telemetry", dest="telemetry", action="store_const", const=False,
+        help="no Zenoh session: no telemetry, no commands",
+    )  # fmt: skip
+    p.add_argument(
+        "--wait-start", dest="autostart", action="store_const", const=False,
+        help="coils off until cmd/start ([loop] autostart = false)",
+    )  # fmt: skip
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("status", help="a running daemon's status, over Zenoh")
+    _add_client_flags(p)
+    p.add_argument("--json", action="store_true", help="the JSON reply on stdout")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("cmd", help="send one command to a running daemon, over Zenoh")
+    p.add_argument("name", choices=COMMANDS, help="the command")
+    p.add_argument("value", nargs="?", help="its value (JSON: a number, a string, …)")
+    _add_client_flags(p)
+    p.set_defaults(func=cmd_cmd)
 
     p = sub.add_parser("figures", help="write PNGs (and their data as JSON) of thesis figures")
     p.add_argument("--out", type=Path, required=True, metavar="DIR")

@@ -26,10 +26,14 @@ from controller.loop import (
     FixedReflex,
     OpenLoop,
     SafetyLimits,
+    Strategy,
     Supervisor,
 )
+from controller.sdnotify import Notifier
 from controller.simulation import default_t_s
+from controller.telemetry import DEFAULT_LISTEN, CommandServer, Telemetry, open_session
 from controller.tuner import Tuner, TunerSettings
+from estimator.partial_loop import Plant
 from firmware_sim.device import DeviceSettings
 from firmware_sim.plant import laser_beam_x
 from hal.base import open_backend
@@ -61,6 +65,7 @@ class LoopConfig(BaseModel):
     t_s: Annotated[float | None, Field(gt=0, le=10)] = None
     freq_hz: Annotated[float, Field(gt=0, le=100, description="open loop: drive frequency")] = 7.8
     seed: Annotated[int, Field(ge=0)] = 0
+    autostart: bool = True  # drive from the start (False: wait for cmd/start)
 
 
 class SafetyConfig(BaseModel):
@@ -78,9 +83,15 @@ class HalConfig(BaseModel):
     backend: Literal["sim"] = "sim"
 
 
+Endpoint = Annotated[str, Field(pattern=r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+$")]
+
+
 class TelemetryConfig(BaseModel):
     model_config = _Strict
+    enabled: bool = True
     bench_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = "bench0"
+    listen: list[Endpoint] = [DEFAULT_LISTEN]
+    connect: list[Endpoint] = []
 
 
 class DaemonConfig(BaseModel):
@@ -103,6 +114,11 @@ RUN_FLAGS = {
     "rate": ("loop", "rate_hz"),
     "seed": ("loop", "seed"),
     "hal": ("hal", "backend"),
+    "bench_id": ("telemetry", "bench_id"),
+    "zenoh_listen": ("telemetry", "listen"),
+    "zenoh_connect": ("telemetry", "connect"),
+    "telemetry": ("telemetry", "enabled"),
+    "autostart": ("loop", "autostart"),
 }
 
 
@@ -174,21 +190,7 @@ async def run_daemon(
         seed=cfg.loop.seed,
     )
     hal = open_backend(cfg.hal.backend, params=params, clock=clock, settings=device)
-    t_s = cfg.loop.t_s if cfg.loop.t_s is not None else default_t_s(params)
-    strategy: Any
-    if cfg.loop.strategy == "auto":
-        beam = laser_beam_x(params) if cfg.sensors.laser else None
-        nominal = params
-        strategy = AutoStrategy(
-            Tuner(nominal, t_s, TunerSettings(laser_x=beam)), cfg.coils.current_A
-        )
-    elif cfg.loop.strategy.startswith("open-"):
-        strategy = OpenLoop(
-            cfg.loop.strategy.removeprefix("open-"), cfg.loop.freq_hz, cfg.coils.current_A,
-            period_ns=round(1e9 / cfg.loop.rate_hz),
-        )  # fmt: skip
-    else:
-        strategy = FixedReflex(cfg.loop.strategy, t_s, cfg.coils.current_A)
+    strategy = make_strategy(cfg, cfg.loop.strategy, cfg.loop.t_s)
     supervisor = Supervisor(
         SafetyLimits(
             i_max_A=cfg.safety.i_max_A,
@@ -198,12 +200,49 @@ async def run_daemon(
             max_overrun_share=cfg.safety.max_overrun_share,
         )
     )
-    loop = BenchLoop(clock, hal, strategy, supervisor, rate_hz=cfg.loop.rate_hz)
+    telemetry: Telemetry | None = None
+    server: CommandServer | None = None
+    session = None
     running = asyncio.get_running_loop()
+    if cfg.telemetry.enabled:
+        session = open_session(cfg.telemetry.listen, cfg.telemetry.connect)
+        telemetry = Telemetry(session, cfg.telemetry.bench_id)
+    p = params
+    loop = BenchLoop(
+        clock, hal, strategy, supervisor, rate_hz=cfg.loop.rate_hz, sink=telemetry,
+        plant=Plant(p.k, p.force, p.length, p.mass, min(p.friction, 0.9 * p.force)),
+        make_strategy=lambda name, t_s: make_strategy(cfg, name, t_s),
+        autostart=cfg.loop.autostart,
+    )  # fmt: skip
+    if session is not None:
+
+        def handle(name: str, value: Any) -> dict[str, Any]:
+            if name == "config":
+                return {"ok": True, "config": cfg.model_dump(mode="json")}
+            if not loop.running:
+                return {
+                    "ok": False,
+                    "error": f"{name}: the loop is not running (starting or stopped)",
+                }
+            log.info("command", name=name, value=value)
+            future = asyncio.run_coroutine_threadsafe(loop.execute(name, value), running)
+            reply = future.result(timeout=2.0)
+            if not reply["ok"]:
+                log.warning("command refused", name=name, error=reply["error"])
+            return reply
+
+        server = CommandServer(session, cfg.telemetry.bench_id, handle)
+    notifier = Notifier()
+
+    def ready() -> None:
+        log.info("ready", device=cfg.hal.backend)
+        notifier.ready("loop running")
+
     for sig in (signal.SIGTERM, signal.SIGINT):
         running.add_signal_handler(sig, loop.request_stop, f"signal {signal.Signals(sig).name}")
 
     def show(lp: BenchLoop) -> None:
+        notifier.watchdog()  # once a second, from the loop itself
         if status_line:
             v = lp.speeds[-1] if lp.speeds else math.nan
             t_s_ms = math.nan if lp.strategy.t_s is None else lp.strategy.t_s * 1e3
@@ -217,16 +256,25 @@ async def run_daemon(
 
     wake = clock.wake if isinstance(clock, RealClock) else "virtual"
     log.info("start", strategy=strategy.name, clock=cfg.loop.clock, wake=wake,
-             rate_hz=cfg.loop.rate_hz, hal=cfg.hal.backend, t_s0=t_s)  # fmt: skip
+             rate_hz=cfg.loop.rate_hz, hal=cfg.hal.backend, t_s0=strategy.t_s,
+             telemetry=cfg.telemetry.listen if cfg.telemetry.enabled else None)  # fmt: skip
     try:
         summary = await loop.run(
             duration_s=duration_s, impacts=impacts, on_status=show,
-            on_ready=lambda: log.info("ready", device=cfg.hal.backend),
+            on_ready=ready,
         )  # fmt: skip
     finally:
+        notifier.stopping()
+        if server is not None:
+            server.close()
+        if telemetry is not None:
+            telemetry.close()
+        if session is not None:
+            session.close()  # type: ignore[no-untyped-call]
         for sig in (signal.SIGTERM, signal.SIGINT):
             running.remove_signal_handler(sig)
         clock.close()
+        notifier.close()
     if status_line:
         sys.stderr.write("\n")
     for fault in summary.faults:
@@ -235,6 +283,26 @@ async def run_daemon(
     log.info("stop", exit_reason=doc["exit_reason"], impacts=doc["impacts"],
              coils_off=doc["coils_off_at_exit"])  # fmt: skip
     return doc
+
+
+def make_strategy(cfg: DaemonConfig, name: str, t_s: float | None) -> Strategy:
+    """A strategy by its config name, with t_s (None: the config's, else the ideal loop's)."""
+    params = cfg.robot.params()
+    if t_s is None:
+        t_s = cfg.loop.t_s if cfg.loop.t_s is not None else default_t_s(params)
+    if name == "auto":
+        beam = laser_beam_x(params) if cfg.sensors.laser else None
+        tuner = Tuner(params, t_s, TunerSettings(laser_x=beam))
+        # in real time a fit runs in a worker thread; in virtual time the run is deterministic
+        return AutoStrategy(tuner, cfg.coils.current_A, offload=cfg.loop.clock == "real")
+    if name in ("open-square", "open-sine"):
+        return OpenLoop(
+            name.removeprefix("open-"), cfg.loop.freq_hz, cfg.coils.current_A,
+            period_ns=round(1e9 / cfg.loop.rate_hz),
+        )  # fmt: skip
+    if name in ("ideal", "partial"):
+        return FixedReflex(name, t_s, cfg.coils.current_A)
+    raise ValueError(f"strategy = {name!r}: choose ideal, partial, auto, open-square or open-sine")
 
 
 def write_summary(doc: dict[str, Any], target: str | None) -> None:

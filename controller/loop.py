@@ -12,12 +12,15 @@ import asyncio
 import math
 import resource
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
 from controller.tuner import ImpactRecord, Tuner
+from estimator.partial_loop import Plant
+from estimator.velocity import estimate_v0
 from hal.base import Hal
 from hal.clock import Clock
 from hal.types import (
@@ -344,7 +347,6 @@ class RunSummary:
     exit_reason: str
 
     def as_json(self) -> dict[str, Any]:
-        lat = self.lateness_ns / 1e3 if self.lateness_ns.size else np.zeros(1)
         last = self.speeds[-100:]
         return {
             "impacts": self.impacts,
@@ -352,12 +354,7 @@ class RunSummary:
             "t_s_final": self.t_s_final,
             "loop": {
                 "rate_hz": self.rate_hz,
-                "lateness_us": {
-                    "p50": float(np.percentile(lat, 50)),
-                    "p99": float(np.percentile(lat, 99)),
-                    "p999": float(np.percentile(lat, 99.9)),
-                    "max": float(np.max(lat)),
-                },
+                "lateness_us": _percentiles(self.lateness_ns / 1e3),
                 "overruns": self.overruns,
                 "cpu_percent": self.cpu_percent,
             },
@@ -367,7 +364,31 @@ class RunSummary:
         }
 
 
+class Sink(Protocol):
+    """Where the loop's records go (controller.telemetry.Telemetry); every call returns at
+    once."""
+
+    def impact(self, doc: dict[str, Any]) -> None: ...
+
+    def fault(self, doc: dict[str, Any]) -> None: ...
+
+    def state(self, doc: dict[str, Any]) -> None: ...
+
+    def samples(self, doc: dict[str, Any]) -> None: ...
+
+    def loop_stats(self, doc: dict[str, Any]) -> None: ...
+
+
+StrategyFactory = Callable[[str, "float | None"], Strategy]
+STATE_HZ = 25.0
+
+
 class BenchLoop:
+    """The fixed-rate loop. `driving`: the strategy has the coils (False: coils off, the loop
+    still runs, heartbeats and reports). An e-stop holds the coils off until `rearm` and an
+    explicit `start`; any other safety stop ends the run. Commands (`execute`) run on the
+    loop's own event loop, between ticks."""
+
     def __init__(
         self,
         clock: Clock,
@@ -375,6 +396,11 @@ class BenchLoop:
         strategy: Strategy,
         supervisor: Supervisor,
         rate_hz: float = 1000.0,
+        *,
+        sink: Sink | None = None,
+        plant: Plant | None = None,
+        make_strategy: StrategyFactory | None = None,
+        autostart: bool = True,
     ) -> None:
         if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 20_000.0):
             raise ValueError(f"rate_hz = {rate_hz!r}: must be in [1, 20000]")
@@ -382,14 +408,155 @@ class BenchLoop:
         self.hal = GuardedHal(hal, supervisor)
         self.period_ns = round(NS / rate_hz)
         self.rate_hz = rate_hz
+        self.sink, self.plant, self.make_strategy = sink, plant, make_strategy
+        self.driving = autostart
+        self.running = False  # between the first tick and the last
         self.stop_reason: str | None = None
         self.impacts = 0
         self.speeds: list[float] = []
         self.lateness: list[int] = []
+        self.overruns = 0
+        self._faults_sent = 0
+        self._last_currents = (0.0, 0.0)
+        self._t0 = 0
 
     def request_stop(self, reason: str) -> None:
         if self.stop_reason is None:
             self.stop_reason = reason
+
+    # --- commands (on the loop's event loop) ------------------------------------------------
+
+    async def execute(self, name: str, value: Any) -> dict[str, Any]:
+        """One command: `{"ok": true, …}` or `{"ok": false, "error": …}`."""
+        sup = self.supervisor
+        if name == "status":
+            return {"ok": True, **self.status()}
+        if name == "estop":
+            sup.estop(self.clock.now_ns(), "operator")
+            await self._hold_off()
+            return {"ok": True, "coils_off": self.hal.coils_off}
+        if name == "rearm":
+            sup.rearm()
+            return {"ok": True, "driving": self.driving}
+        if name == "stop":
+            await self._hold_off()
+            return {"ok": True, "coils_off": self.hal.coils_off}
+        if name == "start":
+            if sup.stopped_reason is not None:
+                return {"ok": False, "error": f"start: refused, {sup.stopped_reason} holds: rearm"}
+            if not self.driving:
+                await self._start_driving()
+            return {"ok": True, "driving": True}
+        if name == "mode":
+            return await self._set_mode(value)
+        if name == "t_s":
+            return await self._set_t_s(value)
+        known = "start, stop, estop, rearm, mode, t_s, status, config"
+        return {"ok": False, "error": f"unknown command {name!r}: choose one of {known}"}
+
+    async def _hold_off(self) -> None:
+        self.driving = False
+        await self.hal.command(ReflexPolicy("off"))
+
+    async def _start_driving(self) -> None:
+        self.supervisor._last_impact_ns = self.clock.now_ns()  # the stall clock starts now
+        self.driving = True
+        await self.strategy.start(self.hal)
+
+    async def _set_mode(self, value: Any) -> dict[str, Any]:
+        if self.make_strategy is None:
+            return {"ok": False, "error": "mode: this loop has no strategy factory"}
+        if not isinstance(value, str):
+            return {"ok": False, "error": f"mode: value = {value!r}: must be a strategy name"}
+        try:
+            strategy = self.make_strategy(value, None)
+        except ValueError as exc:
+            return {"ok": False, "error": f"mode: {exc}"}
+        return await self._switch(strategy)
+
+    async def _set_t_s(self, value: Any) -> dict[str, Any]:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return {"ok": False, "error": f"t_s: value = {value!r}: must be a number of s"}
+        if not (math.isfinite(value) and 0.0 < value <= 1.0):
+            return {"ok": False, "error": f"t_s: value = {value!r}: must be in (0, 1] s"}
+        if self.strategy.name != "partial" or self.make_strategy is None:
+            return {
+                "ok": False,
+                "error": f"t_s: only the partial strategy takes a t_s (mode is "
+                f"{self.strategy.name}: send mode partial first)",
+            }
+        return await self._switch(self.make_strategy("partial", float(value)))
+
+    async def _switch(self, strategy: Strategy) -> dict[str, Any]:
+        self.strategy = strategy
+        if self.driving and self.supervisor.stopped_reason is None:
+            await strategy.start(self.hal)
+        return {"ok": True, "mode": strategy.name, "t_s": strategy.t_s}
+
+    def status(self) -> dict[str, Any]:
+        recent = np.array(self.lateness[-int(self.rate_hz) :], dtype=np.float64) / 1e3
+        return {
+            "mode": self.strategy.name,
+            "driving": self.driving,
+            "stopped_reason": self.supervisor.stopped_reason,
+            "impacts": self.impacts,
+            "t_s": self.strategy.t_s,
+            "v_last": self.speeds[-1] if self.speeds else None,
+            "coils_off": self.hal.coils_off,
+            "i_ant_A": self._last_currents[0],
+            "i_post_A": self._last_currents[1],
+            "uptime_s": (self.clock.now_ns() - self._t0) / NS,
+            "loop": {
+                "rate_hz": self.rate_hz,
+                "lateness_us": _percentiles(recent),
+                "overruns": self.overruns,
+            },
+            "faults": self.supervisor.faults[-10:],
+        }
+
+    # --- records out ------------------------------------------------------------------------
+
+    def _publish_impact(self, event: ImpactEvent, now: int) -> None:
+        assert self.sink is not None
+        v0_est: float | None = None
+        branch: str | None = None
+        if self.plant is not None and event.dt_ns is not None and event.t_s > 0:
+            est = estimate_v0(event.dt_ns / NS, event.t_s, self.plant)
+            v0_est, branch = est.v0, str(est.branch)
+        self.sink.impact({
+            "seq": event.seq, "t": event.t_ns / NS,
+            "dt": None if event.dt_ns is None else event.dt_ns / NS, "t_s": event.t_s,
+            "v_pre": event.v_pre, "v_post": event.v_post_prev, "v0_est": v0_est,
+            "branch": branch, "mode": self.strategy.name,
+            "t_host_ns": time.monotonic_ns() - (now - event.t_ns),  # when it happened, host clock
+        })  # fmt: skip
+
+    def _publish_tick(self, n: int, now: int, state_every: int) -> None:
+        assert self.sink is not None
+        faults = self.supervisor.faults
+        while self._faults_sent < len(faults):
+            self.sink.fault(faults[self._faults_sent])
+            self._faults_sent += 1
+        if n % state_every == 0:
+            self.sink.state({
+                "t": now / NS, "mode": self.strategy.name, "driving": self.driving,
+                "impacts": self.impacts, "t_s": self.strategy.t_s,
+                "v_last": self.speeds[-1] if self.speeds else None,
+                "i_ant_A": self._last_currents[0], "i_post_A": self._last_currents[1],
+                "stopped_reason": self.supervisor.stopped_reason,
+            })  # fmt: skip
+
+    def _publish_second(self, cpu_percent: float) -> None:
+        assert self.sink is not None
+        recent = np.array(self.lateness[-int(self.rate_hz) :], dtype=np.float64) / 1e3
+        drops = getattr(self.sink, "drops", None)
+        self.sink.loop_stats({
+            "rate_hz": self.rate_hz, "lateness_us": _percentiles(recent),
+            "overruns": self.overruns, "cpu_percent": cpu_percent,
+            "drops": {"state": getattr(drops, "state", 0), "samples": getattr(drops, "samples", 0)},
+        })  # fmt: skip
+
+    # --- the loop ---------------------------------------------------------------------------
 
     async def run(
         self, *, duration_s: float | None = None, impacts: int | None = None,
@@ -397,20 +564,25 @@ class BenchLoop:
     ) -> RunSummary:  # fmt: skip
         hal, clock = self.hal, self.clock
         await hal.open()
-        t0 = clock.now_ns()
+        t0 = self._t0 = clock.now_ns()
         self.supervisor._last_impact_ns = t0
-        await self.strategy.start(hal)
+        if self.driving:
+            await self.strategy.start(hal)
+        else:
+            await hal.command(ReflexPolicy("off"))
+        self.running = True
         if on_ready is not None:
             on_ready()
         lateness: list[int] = []
-        self.lateness = lateness  # live, for status lines
-        overruns = 0
+        self.lateness = lateness  # live, for status lines and the status command
         n = 0
         next_heartbeat = t0
         wall0, cpu0 = time.monotonic(), _cpu_s()
-        period, supervisor, strategy = self.period_ns, self.supervisor, self.strategy
+        wall_s, cpu_s = wall0, cpu0
+        period, supervisor, sink = self.period_ns, self.supervisor, self.sink
         end_ns = t0 + round(duration_s * NS) if duration_s is not None else None
-        status_every = max(int(self.rate_hz), 1)
+        every_second = max(int(self.rate_hz), 1)
+        state_every = max(int(self.rate_hz / STATE_HZ), 1)
         try:
             while self.stop_reason is None:
                 due = t0 + n * period
@@ -427,36 +599,69 @@ class BenchLoop:
                         self.impacts += 1
                         if event.v_pre is not None:
                             self.speeds.append(event.v_pre)
-                        await strategy.on_impact(hal, event)
-                await strategy.on_tick(hal, now)
-                supervisor.check(now)
-                if supervisor.stopped_reason is not None:
-                    self.request_stop(f"fault: {supervisor.stopped_reason}")
+                        if sink is not None:
+                            self._publish_impact(event, now)
+                        if self.driving:
+                            await self.strategy.on_impact(hal, event)
+                    elif isinstance(event, CurrentSamples):
+                        self._last_currents = (float(event.i_ant_A[-1]), float(event.i_post_A[-1]))
+                        if sink is not None:
+                            sink.samples({
+                                "t0_ns": event.t_ns, "times_ns": event.times_ns.tolist(),
+                                "i_ant_A": event.i_ant_A.tolist(),
+                                "i_post_A": event.i_post_A.tolist(),
+                            })  # fmt: skip
+                if self.driving:
+                    await self.strategy.on_tick(hal, now)
+                    supervisor.check(now)
+                reason = supervisor.stopped_reason
+                if reason == "estop":
+                    if self.driving or not hal.coils_off:
+                        await self._hold_off()
+                elif reason is not None:
+                    self.request_stop(f"fault: {reason}")
                 if impacts is not None and self.impacts >= impacts:
                     self.request_stop("impacts")
                 if end_ns is not None and now >= end_ns:
                     self.request_stop("duration")
-                if on_status is not None and n % status_every == 0:
-                    on_status(self)
+                if sink is not None:
+                    self._publish_tick(n, now, state_every)
+                if n % every_second == 0:
+                    if on_status is not None:
+                        on_status(self)
+                    if sink is not None and n:
+                        w, c = time.monotonic(), _cpu_s()
+                        self._publish_second(100.0 * (c - cpu_s) / max(w - wall_s, 1e-9))
+                        wall_s, cpu_s = w, c
                 n += 1
                 late = clock.now_ns()
                 behind = (late - (t0 + n * period)) // period
                 if behind > 0:  # skip the ticks already missed
-                    overruns += 1
+                    self.overruns += 1
                     n += int(behind)
                     supervisor.on_overrun(late, self.rate_hz)
         except BaseException as exc:  # any way out ends with the coils off
             self.request_stop(f"exception: {type(exc).__name__}: {exc}")
             raise
         finally:
+            self.running = False
             await hal.close()
+            if sink is not None:
+                self._publish_tick(0, clock.now_ns(), 1)
         wall = time.monotonic() - wall0
         cpu = 100.0 * (_cpu_s() - cpu0) / wall if wall > 0 else 0.0
         return RunSummary(
             self.impacts, self.speeds, self.strategy.t_s, np.array(lateness, dtype=np.float64),
-            overruns, cpu, self.rate_hz, self.supervisor.faults,
+            self.overruns, cpu, self.rate_hz, self.supervisor.faults,
             hal.coils_off, self.stop_reason or "done",
         )  # fmt: skip
+
+
+def _percentiles(lat_us: np.ndarray) -> dict[str, float]:
+    if lat_us.size == 0:
+        return {"p50": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0}
+    p50, p99, p999 = np.percentile(lat_us, [50, 99, 99.9])
+    return {"p50": float(p50), "p99": float(p99), "p999": float(p999), "max": float(lat_us.max())}
 
 
 def _cpu_s() -> float:

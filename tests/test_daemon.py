@@ -247,7 +247,7 @@ def test_missing_config_file(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_virtual_run_summary_contract(capsys: pytest.CaptureFixture[str]) -> None:
-    args = ["run", "--clock", "virtual", "--strategy", "ideal", "--impacts", "40"]
+    args = ["run", "--clock", "virtual", "--strategy", "ideal", "--impacts", "40", "--no-telemetry"]
     assert main([*args, "--summary-json", "-"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["impacts"] == 40 and doc["exit_reason"] == "impacts"
@@ -260,7 +260,7 @@ def test_sigterm_mid_run_exits_0_with_coils_off(tmp_path: Path) -> None:
     summary = tmp_path / "summary.json"
     proc = subprocess.Popen(
         [sys.executable, "-m", "controller.cli", "run", "--clock", "real", "--strategy", "auto",
-         "--duration", "60", "--summary-json", str(summary)],
+         "--no-telemetry", "--duration", "60", "--summary-json", str(summary)],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -332,7 +332,16 @@ def test_a_stalled_bench_is_stopped_with_the_coils_off(
     """Friction above the coil force: the sphere never leaves the plate."""
     cfg = tmp_path / "stuck.toml"
     cfg.write_text("[robot]\nfriction = 2e-3\n[loop]\nstrategy = 'ideal'\nclock = 'virtual'\n")
-    args = ["run", "--config", str(cfg), "--duration", "10", "--summary-json", "-"]
+    args = [
+        "run",
+        "--config",
+        str(cfg),
+        "--duration",
+        "10",
+        "--summary-json",
+        "-",
+        "--no-telemetry",
+    ]
     assert main(args) == 1
     doc = json.loads(capsys.readouterr().out)
     assert doc["exit_reason"] == "fault: stall"
@@ -380,7 +389,7 @@ def test_real_clock_never_wakes_early_on_or_off_its_grid(use_timerfd: bool) -> N
 def test_logs_are_readable_lines_on_a_terminal_and_json_otherwise() -> None:
     import pty
 
-    args = [sys.executable, "-m", "controller.cli", "run", "--clock", "virtual",
+    args = [sys.executable, "-m", "controller.cli", "run", "--clock", "virtual", "--no-telemetry",
             "--strategy", "ideal", "--impacts", "3"]  # fmt: skip
     piped = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=120)
     assert piped.returncode == 0

@@ -1,0 +1,218 @@
+"""The daemon on the network: telemetry publishers, the liveliness token and the command
+queryables over Zenoh, under `hammer/<bench_id>/`.
+
+Publishing never blocks a tick: the loop only appends to in-memory queues, and a writer
+thread does the putting. Impact and fault records are never dropped (an unbounded queue,
+reliable, congestion control BLOCK: a stalled subscriber holds up the writer thread, not the
+loop); `state` and `samples/current` sit in bounded queues whose oldest entries give way, and
+the drops are counted and published in `loop`. Payloads are JSON with `"schema": 1`, SI units
+except names ending in `_us` / `_ns`.
+
+Defaults (see `TelemetryConfig`): peer mode, multicast scouting off, listening on
+tcp/127.0.0.1:7448 only (7447 is a router's); `connect` joins a router.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import re
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+SCHEMA = 1
+DEFAULT_LISTEN = "tcp/127.0.0.1:7448"
+ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+$")
+RELIABLE_KINDS = ("impact", "fault")
+DROPPABLE_KINDS = ("state", "samples/current", "loop")
+
+
+def zenoh_config(listen: Sequence[str], connect: Sequence[str]) -> zenoh.Config:
+    """Peer mode, no multicast scouting: the daemon is found only where it is told to be."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
+def open_session(listen: Sequence[str], connect: Sequence[str]) -> zenoh.Session:
+    """A session, or a clear error naming the endpoints."""
+    try:
+        return zenoh.open(zenoh_config(listen, connect))
+    except Exception as exc:  # zenoh raises ZError with the cause in its text
+        raise OSError(
+            f"zenoh: cannot open a session listening on {list(listen)} and connecting to "
+            f"{list(connect)}: {exc}"
+        ) from None
+
+
+def open_client(connect: str) -> zenoh.Session:
+    """A client-side session that listens nowhere and connects to one endpoint."""
+    return open_session([], [connect])
+
+
+def encode(kind: str, doc: dict[str, Any]) -> bytes:
+    return json.dumps({"schema": SCHEMA, **doc}, allow_nan=False, separators=(",", ":")).encode()
+
+
+@dataclass
+class Drops:
+    state: int = 0
+    samples: int = 0
+
+
+class Telemetry:
+    """Publishers on hammer/<bench_id>/{impact, fault, state, samples/current, loop} and the
+    token hammer/<bench_id>/alive; `close()` flushes the records still queued (bounded)."""
+
+    def __init__(
+        self, session: zenoh.Session, bench_id: str, *, state_queue: int = 64,
+        samples_queue: int = 64,
+    ) -> None:  # fmt: skip
+        self.session = session
+        self.prefix = f"hammer/{bench_id}"
+        block, drop = zenoh.CongestionControl.BLOCK, zenoh.CongestionControl.DROP
+        reliable = zenoh.Reliability.RELIABLE
+        self._pubs = {
+            kind: session.declare_publisher(
+                f"{self.prefix}/{kind}",
+                reliability=reliable,
+                congestion_control=block if kind in RELIABLE_KINDS else drop,
+            )
+            for kind in (*RELIABLE_KINDS, *DROPPABLE_KINDS)
+        }
+        self._reliable: collections.deque[tuple[str, bytes]] = collections.deque()
+        self._droppable: dict[str, collections.deque[bytes]] = {
+            "state": collections.deque(maxlen=state_queue),
+            "samples/current": collections.deque(maxlen=samples_queue),
+            "loop": collections.deque(maxlen=4),
+        }
+        self.drops = Drops()
+        self.published = collections.Counter[str]()
+        self._wake = threading.Event()
+        self._closing = False
+        self._token = session.liveliness().declare_token(f"{self.prefix}/alive")
+        self._writer = threading.Thread(target=self._write, name="telemetry", daemon=True)
+        self._writer.start()
+
+    # --- from the loop: O(1), never blocks --------------------------------------------------
+
+    def impact(self, doc: dict[str, Any]) -> None:
+        self._reliable.append(("impact", encode("impact", doc)))
+        self._wake.set()
+
+    def fault(self, doc: dict[str, Any]) -> None:
+        self._reliable.append(("fault", encode("fault", doc)))
+        self._wake.set()
+
+    def state(self, doc: dict[str, Any]) -> None:
+        self._offer("state", doc)
+
+    def samples(self, doc: dict[str, Any]) -> None:
+        self._offer("samples/current", doc)
+
+    def loop_stats(self, doc: dict[str, Any]) -> None:
+        self._offer("loop", doc)
+
+    def _offer(self, kind: str, doc: dict[str, Any]) -> None:
+        queue = self._droppable[kind]
+        if len(queue) == queue.maxlen:  # the oldest gives way
+            if kind == "state":
+                self.drops.state += 1
+            elif kind == "samples/current":
+                self.drops.samples += 1
+        queue.append(encode(kind, doc))
+        self._wake.set()
+
+    # --- the writer thread ------------------------------------------------------------------
+
+    def _write(self) -> None:
+        while True:
+            self._wake.wait(0.05)
+            self._wake.clear()
+            while self._reliable:
+                kind, payload = self._reliable.popleft()
+                self._pubs[kind].put(payload)
+                self.published[kind] += 1
+            for kind, queue in self._droppable.items():
+                while queue and not self._reliable:  # records first, always
+                    try:
+                        payload = queue.popleft()
+                    except IndexError:
+                        break
+                    self._pubs[kind].put(payload)
+                    self.published[kind] += 1
+            if self._closing and not self._reliable:
+                return
+
+    def pending(self) -> int:
+        return len(self._reliable)
+
+    def close(self, flush_s: float = 2.0) -> None:
+        """Flush the queued records (at most flush_s), withdraw the token, undeclare."""
+        self._closing = True
+        self._wake.set()
+        self._writer.join(flush_s)
+        self._token.undeclare()  # type: ignore[no-untyped-call]
+        for pub in self._pubs.values():
+            pub.undeclare()  # type: ignore[no-untyped-call]
+
+
+Handler = Callable[[str, Any], dict[str, Any]]
+
+
+class CommandServer:
+    """Queryables on hammer/<bench_id>/cmd/<name>: the payload `{"value": …}` (or none) goes to
+    `handle(name, value)`, which answers `{"ok": true, …}` or `{"ok": false, "error": …}`.
+    Runs on Zenoh's threads; `handle` must be thread-safe (the daemon hands it to its loop)."""
+
+    def __init__(self, session: zenoh.Session, bench_id: str, handle: Handler) -> None:
+        self.prefix = f"hammer/{bench_id}/cmd"
+        self._handle = handle
+        self._queryable = session.declare_queryable(f"{self.prefix}/*", self._on_query)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        name = str(query.key_expr).removeprefix(self.prefix + "/")
+        reply = self._answer(name, query.payload.to_bytes() if query.payload else b"")
+        query.reply(query.key_expr, json.dumps({"schema": SCHEMA, **reply}).encode())
+
+    def _answer(self, name: str, raw: bytes) -> dict[str, Any]:
+        value: Any = None
+        if raw.strip():
+            try:
+                doc = json.loads(raw)
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                return {"ok": False, "error": f"payload: not JSON ({exc})"}
+            if not isinstance(doc, dict) or set(doc) - {"value"}:
+                return {"ok": False, "error": 'payload: must be {"value": …} or empty'}
+            value = doc.get("value")
+        try:
+            return self._handle(name, value)
+        except Exception as exc:  # a command must answer, whatever went wrong
+            return {"ok": False, "error": f"{name}: {type(exc).__name__}: {exc}"}
+
+    def close(self) -> None:
+        self._queryable.undeclare()  # type: ignore[no-untyped-call]
+
+
+def query(
+    session: zenoh.Session, bench_id: str, name: str, value: Any = None, timeout_s: float = 2.0
+) -> dict[str, Any] | None:
+    """Send one command; its reply, or None when no daemon answered within timeout_s."""
+    payload = json.dumps({"value": value}).encode() if value is not None else b""
+    deadline = time.monotonic() + timeout_s
+    replies = session.get(f"hammer/{bench_id}/cmd/{name}", payload=payload, timeout=timeout_s)
+    for reply in replies:
+        if reply.ok is not None:
+            doc: dict[str, Any] = json.loads(reply.ok.payload.to_bytes())
+            return doc
+        if time.monotonic() > deadline:
+            break
+    return None
