@@ -252,8 +252,7 @@ class SimDevice:
     def _commit(self) -> None:
         """Before the drive changes: the samples and beam edges up to now, and no shortcut
         past it."""
-        self._coils_to(self.now_ns)
-        self._beam_to(self.now_ns)
+        self._move_to(self.now_ns)
         self._quiet_until_ns = 0
 
     def _beam_to(self, t_ns: int) -> None:
@@ -376,26 +375,24 @@ class SimDevice:
                 # stalled, or no progress at all: nothing moves until a new drive
                 stuck = plan.end_reason is EndReason.STALLED or end_ns <= self._cycle_start_ns
                 if end_ns > t_ns or self.mode == "off" or stuck:
-                    self._coils_to(t_ns)
-                    self._beam_to(t_ns)
-                    self.now_ns = max(self.now_ns, t_ns)
+                    self._move_to(t_ns)
                     return
                 # nothing happened for the whole horizon: continue from where it ended
-                self._coils_to(end_ns)
-                self._beam_to(end_ns)
-                self.now_ns = end_ns
+                self._move_to(end_ns)
                 self._start_cycle(end_ns, Start.where_ended(plan, self.params))
                 continue
             t_imp_ns = self._cycle_start_ns + round(float(plan.impact_times[0]) * NS)
             if t_imp_ns > t_ns:
-                self._coils_to(t_ns)
-                self._beam_to(t_ns)
-                self.now_ns = max(self.now_ns, t_ns)
+                self._move_to(t_ns)
                 return
-            self._coils_to(t_imp_ns)
-            self._beam_to(t_imp_ns)
-            self.now_ns = t_imp_ns
+            self._move_to(t_imp_ns)
             self._impact(plan, t_imp_ns)
+
+    def _move_to(self, t_ns: int) -> None:
+        """Device time to t_ns within the plan in force: its current samples and laser edges."""
+        self._coils_to(t_ns)
+        self._beam_to(t_ns)
+        self.now_ns = max(self.now_ns, t_ns)
 
     def _impact(self, plan: Trajectory, t_imp_ns: int) -> None:
         v = float(plan.impact_speeds[0])

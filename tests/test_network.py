@@ -278,8 +278,6 @@ def test_telemetry_queues_records_and_drops_only_state_when_the_network_blocks()
 
 
 def test_the_unit_renders_and_systemd_accepts_it(tmp_path: Path) -> None:
-    if shutil.which("systemd-analyze") is None:
-        pytest.skip("systemd-analyze is not installed")
     hammerd = shutil.which("hammerd", path=str(Path(sys.executable).parent))
     assert hammerd is not None
     unit = (REPO / "deploy" / "hammerd.service").read_text().replace("@HAMMERD@", hammerd)
