@@ -18,13 +18,13 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from hal.timerfd import Timerfd, set_timer_slack
+from hal.clock import RealClock
 
 HERE = Path(__file__).resolve().parent
 RATE_HZ = 1000.0
@@ -47,62 +47,28 @@ def _cpu_s() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-async def _fixed_rate(
-    sleep_until: Callable[[int], Awaitable[None]], seconds: float
-) -> dict[str, float]:
+class _Clock(Protocol):
+    def now_ns(self) -> int: ...
+
+    async def sleep_until(self, t_ns: int) -> None: ...
+
+    def close(self) -> None: ...
+
+
+async def _fixed_rate(clock: _Clock, seconds: float) -> dict[str, float]:
     period = round(1e9 / RATE_HZ)
     n_ticks = int(seconds * RATE_HZ)
-    t0 = time.monotonic_ns() + period
+    t0 = clock.now_ns() + period
     lateness = []
     wall0, cpu0 = time.monotonic(), _cpu_s()
-    for n in range(n_ticks):
-        due = t0 + n * period
-        await sleep_until(due)
-        lateness.append(time.monotonic_ns() - due)
+    try:
+        for n in range(n_ticks):
+            due = t0 + n * period
+            await clock.sleep_until(due)
+            lateness.append(clock.now_ns() - due)
+    finally:
+        clock.close()
     return _stats(lateness, _cpu_s() - cpu0, time.monotonic() - wall0)
-
-
-def _spin_until(t_ns: int) -> None:
-    while time.monotonic_ns() < t_ns:
-        pass
-
-
-def variant_asyncio_sleep(spin_ns: int = 0) -> Callable[[int], Awaitable[None]]:
-    async def sleep_until(t_ns: int) -> None:
-        ahead = t_ns - spin_ns - time.monotonic_ns()
-        if ahead > 0:
-            await asyncio.sleep(ahead / 1e9)
-        _spin_until(t_ns)
-
-    return sleep_until
-
-
-def variant_timerfd(spin_ns: int = 0) -> Callable[[int], Awaitable[None]]:
-    timer = Timerfd()
-    waiter: list[asyncio.Future[None] | None] = [None]
-
-    def fired() -> None:
-        timer.clear()
-        fut = waiter[0]
-        if fut is not None and not fut.done():
-            fut.set_result(None)
-
-    registered = [False]
-
-    async def sleep_until(t_ns: int) -> None:
-        loop = asyncio.get_running_loop()
-        if not registered[0]:
-            loop.add_reader(timer.fd, fired)
-            registered[0] = True
-        target = t_ns - spin_ns
-        if target > time.monotonic_ns():
-            fut: asyncio.Future[None] = loop.create_future()
-            waiter[0] = fut
-            timer.arm_at(target)
-            await fut
-        _spin_until(t_ns)
-
-    return sleep_until
 
 
 def _resolve(fut: asyncio.Future[None]) -> None:
@@ -110,11 +76,14 @@ def _resolve(fut: asyncio.Future[None]) -> None:
         fut.set_result(None)
 
 
-def variant_thread_timer() -> Callable[[int], Awaitable[None]]:
+class _ThreadTimerClock:
     """A helper thread sleeps (clock_nanosleep, relative) and wakes the loop through its
     self-pipe."""
 
-    async def sleep_until(t_ns: int) -> None:
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    async def sleep_until(self, t_ns: int) -> None:
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[None] = loop.create_future()
 
@@ -127,27 +96,31 @@ def variant_thread_timer() -> Callable[[int], Awaitable[None]]:
         threading.Thread(target=wait, daemon=True).start()
         await fut
 
-    return sleep_until
+    def close(self) -> None:
+        pass
 
 
-VARIANTS: dict[str, tuple[Callable[[], Callable[[int], Awaitable[None]]], int, bool]] = {
-    # name: (factory, timer slack ns (0: leave the default), needs uvloop)
-    "asyncio_sleep": (variant_asyncio_sleep, 0, False),
-    "asyncio_sleep_spin300us": (lambda: variant_asyncio_sleep(300_000), 0, False),
-    "thread_timer": (variant_thread_timer, 0, False),
-    "timerfd": (variant_timerfd, 0, False),
-    "timerfd_slack1us": (variant_timerfd, 1000, False),
-    "timerfd_slack1us_spin50us": (lambda: variant_timerfd(50_000), 1000, False),
-    "uvloop_sleep": (variant_asyncio_sleep, 0, True),
-    "uvloop_timerfd_slack1us": (variant_timerfd, 1000, True),
+def _real(spin_us: int, slack_ns: int | None, timerfd: bool) -> Callable[[], _Clock]:
+    """The daemon's own clock (hal.clock.RealClock), set up one way."""
+    return lambda: RealClock(spin_ns=spin_us * 1000, slack_ns=slack_ns, use_timerfd=timerfd)
+
+
+VARIANTS: dict[str, tuple[Callable[[], _Clock], bool]] = {
+    # name: (clock factory, needs uvloop)
+    "asyncio_sleep": (_real(0, None, False), False),
+    "asyncio_sleep_spin300us": (_real(300, None, False), False),
+    "thread_timer": (_ThreadTimerClock, False),
+    "timerfd": (_real(0, None, True), False),
+    "timerfd_slack1us": (_real(0, 1000, True), False),
+    "timerfd_slack1us_spin50us": (_real(50, 1000, True), False),
+    "uvloop_sleep": (_real(0, None, False), True),
+    "uvloop_timerfd_slack1us": (_real(0, 1000, True), True),
 }
 
 
 def run_variant(name: str, seconds: float) -> dict[str, Any]:
     """One variant in this process."""
-    factory, slack_ns, wants_uvloop = VARIANTS[name]
-    if slack_ns:
-        set_timer_slack(slack_ns)
+    factory, wants_uvloop = VARIANTS[name]
     if wants_uvloop:
         import uvloop
 
@@ -176,7 +149,7 @@ def study(seconds: float) -> list[dict[str, Any]]:
     """Every variant in its own process (timer slack and event-loop policy are per process),
     then the C floor."""
     rows = []
-    for name, (_, _, wants_uvloop) in VARIANTS.items():
+    for name, (_, wants_uvloop) in VARIANTS.items():
         if wants_uvloop:
             try:
                 import uvloop  # noqa: F401

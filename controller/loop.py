@@ -376,7 +376,9 @@ class Sink(Protocol):
 
     def samples(self, doc: dict[str, Any]) -> None: ...
 
-    def loop_stats(self, doc: dict[str, Any]) -> None: ...
+    def loop_stats(self, doc: dict[str, Any]) -> None:
+        """Once a second; the sink adds what it knows of itself (its drops)."""
+        ...
 
 
 StrategyFactory = Callable[[str, "float | None"], Strategy]
@@ -493,8 +495,8 @@ class BenchLoop:
             await strategy.start(self.hal)
         return {"ok": True, "mode": strategy.name, "t_s": strategy.t_s}
 
-    def status(self) -> dict[str, Any]:
-        recent = np.array(self.lateness[-int(self.rate_hz) :], dtype=np.float64) / 1e3
+    def _state(self) -> dict[str, Any]:
+        """What `state` records and the status reply share."""
         return {
             "mode": self.strategy.name,
             "driving": self.driving,
@@ -502,13 +504,22 @@ class BenchLoop:
             "impacts": self.impacts,
             "t_s": self.strategy.t_s,
             "v_last": self.speeds[-1] if self.speeds else None,
-            "coils_off": self.hal.coils_off,
             "i_ant_A": self._last_currents[0],
             "i_post_A": self._last_currents[1],
+        }
+
+    def _last_second_lateness_us(self) -> dict[str, float]:
+        recent = np.array(self.lateness[-int(self.rate_hz) :], dtype=np.float64) / 1e3
+        return _percentiles(recent)
+
+    def status(self) -> dict[str, Any]:
+        return {
+            **self._state(),
+            "coils_off": self.hal.coils_off,
             "uptime_s": (self.clock.now_ns() - self._t0) / NS,
             "loop": {
                 "rate_hz": self.rate_hz,
-                "lateness_us": _percentiles(recent),
+                "lateness_us": self._last_second_lateness_us(),
                 "overruns": self.overruns,
             },
             "faults": self.supervisor.faults[-10:],
@@ -538,22 +549,13 @@ class BenchLoop:
             self.sink.fault(faults[self._faults_sent])
             self._faults_sent += 1
         if n % state_every == 0:
-            self.sink.state({
-                "t": now / NS, "mode": self.strategy.name, "driving": self.driving,
-                "impacts": self.impacts, "t_s": self.strategy.t_s,
-                "v_last": self.speeds[-1] if self.speeds else None,
-                "i_ant_A": self._last_currents[0], "i_post_A": self._last_currents[1],
-                "stopped_reason": self.supervisor.stopped_reason,
-            })  # fmt: skip
+            self.sink.state({"t": now / NS, **self._state()})
 
     def _publish_second(self, cpu_percent: float) -> None:
         assert self.sink is not None
-        recent = np.array(self.lateness[-int(self.rate_hz) :], dtype=np.float64) / 1e3
-        drops = getattr(self.sink, "drops", None)
         self.sink.loop_stats({
-            "rate_hz": self.rate_hz, "lateness_us": _percentiles(recent),
+            "rate_hz": self.rate_hz, "lateness_us": self._last_second_lateness_us(),
             "overruns": self.overruns, "cpu_percent": cpu_percent,
-            "drops": {"state": getattr(drops, "state", 0), "samples": getattr(drops, "samples", 0)},
         })  # fmt: skip
 
     # --- the loop ---------------------------------------------------------------------------

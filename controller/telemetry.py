@@ -18,7 +18,6 @@ import collections
 import json
 import re
 import threading
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -58,7 +57,7 @@ def open_client(connect: str) -> zenoh.Session:
     return open_session([], [connect])
 
 
-def encode(kind: str, doc: dict[str, Any]) -> bytes:
+def encode(doc: dict[str, Any]) -> bytes:
     return json.dumps({"schema": SCHEMA, **doc}, allow_nan=False, separators=(",", ":")).encode()
 
 
@@ -105,11 +104,11 @@ class Telemetry:
     # --- from the loop: O(1), never blocks --------------------------------------------------
 
     def impact(self, doc: dict[str, Any]) -> None:
-        self._reliable.append(("impact", encode("impact", doc)))
+        self._reliable.append(("impact", encode(doc)))
         self._wake.set()
 
     def fault(self, doc: dict[str, Any]) -> None:
-        self._reliable.append(("fault", encode("fault", doc)))
+        self._reliable.append(("fault", encode(doc)))
         self._wake.set()
 
     def state(self, doc: dict[str, Any]) -> None:
@@ -119,7 +118,8 @@ class Telemetry:
         self._offer("samples/current", doc)
 
     def loop_stats(self, doc: dict[str, Any]) -> None:
-        self._offer("loop", doc)
+        drops = {"state": self.drops.state, "samples": self.drops.samples}
+        self._offer("loop", {**doc, "drops": drops})
 
     def _offer(self, kind: str, doc: dict[str, Any]) -> None:
         queue = self._droppable[kind]
@@ -128,7 +128,7 @@ class Telemetry:
                 self.drops.state += 1
             elif kind == "samples/current":
                 self.drops.samples += 1
-        queue.append(encode(kind, doc))
+        queue.append(encode(doc))
         self._wake.set()
 
     # --- the writer thread ------------------------------------------------------------------
@@ -207,12 +207,9 @@ def query(
 ) -> dict[str, Any] | None:
     """Send one command; its reply, or None when no daemon answered within timeout_s."""
     payload = json.dumps({"value": value}).encode() if value is not None else b""
-    deadline = time.monotonic() + timeout_s
-    replies = session.get(f"hammer/{bench_id}/cmd/{name}", payload=payload, timeout=timeout_s)
-    for reply in replies:
+    # the replies channel ends by itself after timeout_s
+    for reply in session.get(f"hammer/{bench_id}/cmd/{name}", payload=payload, timeout=timeout_s):
         if reply.ok is not None:
             doc: dict[str, Any] = json.loads(reply.ok.payload.to_bytes())
             return doc
-        if time.monotonic() > deadline:
-            break
     return None

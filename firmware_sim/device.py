@@ -97,11 +97,9 @@ class SimDevice:
         self._plan: Trajectory | None = None
         self._beam_log: list[tuple[float, bool]] = []  # laser edges since the last impact
         self._edges: list[tuple[float, bool]] = []  # (time s, blocked) of the plan in force
-        self._edges_of: Trajectory | None = None
         self._edges_next = 0
         self._edges_logged_s = -math.inf
-        self._reversal_of: Trajectory | None = None
-        self._reversal_s = math.inf
+        self._reversal_s = math.inf  # the plan's first velocity reversal, s into the cycle
         self._impacts: list[DeviceImpact] = []
         self._faults: list[DeviceFault] = []
         self._samples: list[tuple[Ints, Floats, Floats]] = []  # computed, not yet sent
@@ -258,18 +256,8 @@ class SimDevice:
     def _beam_to(self, t_ns: int) -> None:
         """Log the laser's edges of the plan in force up to t_ns (device time, s): the board
         timestamps them as they happen, whatever drive or plan they came from."""
-        plan = self._plan
-        if plan is None:
+        if self._plan is None:
             return
-        if self._edges_of is not plan:  # once per plan
-            kinds = plan.event_kinds
-            beam = (kinds == EventKind.BEAM_BLOCK) | (kinds == EventKind.BEAM_CLEAR)
-            start_s = self._cycle_start_ns / NS
-            self._edges = [
-                (start_s + t, k == EventKind.BEAM_BLOCK)
-                for t, k in zip(plan.event_times[beam].tolist(), kinds[beam].tolist(), strict=True)
-            ]
-            self._edges_of, self._edges_next = plan, 0
         upto_s = t_ns / NS
         while self._edges_next < len(self._edges) and self._edges[self._edges_next][0] <= upto_s:
             edge = self._edges[self._edges_next]
@@ -339,6 +327,16 @@ class SimDevice:
                     plan, impact_times=np.zeros(0), impact_speeds=np.zeros(0)
                 )
             self._plan = plan
+            kinds = plan.event_kinds
+            rev = plan.event_times[kinds == EventKind.REVERSAL]
+            self._reversal_s = float(rev[0]) if rev.size else math.inf
+            beam = (kinds == EventKind.BEAM_BLOCK) | (kinds == EventKind.BEAM_CLEAR)
+            start_s = self._cycle_start_ns / NS
+            self._edges = [
+                (start_s + t, k == EventKind.BEAM_BLOCK)
+                for t, k in zip(plan.event_times[beam].tolist(), kinds[beam].tolist(), strict=True)
+            ]
+            self._edges_next = 0
         return self._plan
 
     def _state_now(self) -> Start:
@@ -452,9 +450,5 @@ class SimDevice:
         return (0.0, on), (on, 0.0), switch
 
     def _ideal_reversal_s(self) -> float:
-        plan = self._planned()
-        if self._reversal_of is not plan:  # once per plan
-            rev = plan.event_times[plan.event_kinds == EventKind.REVERSAL]
-            self._reversal_s = float(rev[0]) if rev.size else math.inf
-            self._reversal_of = plan
+        self._planned()
         return self._reversal_s

@@ -48,11 +48,15 @@ class RealClock:
     down to `slack_ns` while the clock is in use. `spin_ns` spins the last stretch before
     each deadline (costs that share of a core). Off Linux: asyncio.sleep, then the spin."""
 
-    def __init__(self, spin_ns: int = 0, slack_ns: int = 1000, use_timerfd: bool = True) -> None:
+    def __init__(
+        self, spin_ns: int = 0, slack_ns: int | None = 1000, use_timerfd: bool = True
+    ) -> None:
         self._t0 = time.monotonic_ns()
         self.spin_ns = spin_ns
         self._timer = Timerfd() if use_timerfd and timerfd_available() else None
-        self._slack_before = set_timer_slack(slack_ns) if self._timer is not None else -1
+        # None: leave the process's timer slack as it is
+        wants_slack = self._timer is not None and slack_ns is not None
+        self._slack_before = set_timer_slack(slack_ns) if wants_slack and slack_ns else -1
         self._waiter: asyncio.Future[None] | None = None
         self._reader_on: asyncio.AbstractEventLoop | None = None
         self._last_target = 0  # monotonic ns
