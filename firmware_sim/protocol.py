@@ -1,0 +1,399 @@
+"""The board's wire protocol, sans-IO: messages to bytes and bytes to messages (docs/protocol.md).
+
+A frame is COBS(header | payload | CRC-16) followed by one 0x00 delimiter, so a receiver
+finds the next frame start after any corruption by waiting for a zero. Header: message type
+(u8) and the sender's own frame sequence number (u16, wraps); replies name the command they
+answer by its sequence number (`ref`). CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) over
+header and payload, big-endian. All integers little-endian. Device times are u64 ns since
+the board powered on (they wrap after 584 years: never, in practice).
+
+`decode_frame` raises `ProtocolError` and nothing else; `FrameDecoder.feed` never raises: it
+counts what it threw away.
+"""
+
+from __future__ import annotations
+
+import binascii
+import math
+import struct
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+from cobs import cobs
+
+PROTOCOL_VERSION = 1
+MAX_FRAME = 256  # decoded bytes; anything longer is noise between delimiters
+SAMPLES_PER_FRAME = 32
+MODES = ("off", "partial", "ideal")
+CAPABILITIES = (
+    "reflex_partial",
+    "reflex_ideal",
+    "coil_command",
+    "timed_command",
+    "laser",
+    "current_samples",
+    "fault_injection",
+)  # fmt: skip  — bit n of the hello's capability mask
+FAULT_CODES = (
+    "other", "watchdog_trip", "overcurrent", "power_stage_trip", "laser_stuck", "tx_overflow",
+)  # fmt: skip
+NACK_CODES = ("other", "bad_value", "tripped", "unknown_command")
+INJECTIONS = (
+    "corrupt_rate", "drop_rate", "delay_ms", "disconnect_s", "stuck_laser", "miss_rate",
+    "power_trip",
+)  # fmt: skip
+_HEADER = struct.Struct("<BH")
+_CRC = struct.Struct(">H")
+
+
+class ProtocolError(ValueError):
+    """A frame that is not a valid message; `reason` is one of cobs, crc, length, type, value."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class Message:
+    TYPE: ClassVar[int]
+    FORMAT: ClassVar[struct.Struct]
+    seq: int  # the sender's frame sequence number, u16
+
+    def pack(self) -> bytes:
+        return self.FORMAT.pack(*self._fields())
+
+    def _fields(self) -> tuple[object, ...]:
+        return ()
+
+    @classmethod
+    def unpack(cls, seq: int, body: bytes) -> Message:
+        if len(body) != cls.FORMAT.size:
+            raise ProtocolError(
+                "length", f"{cls.__name__}: {len(body)} bytes, {cls.FORMAT.size} expected"
+            )
+        return cls(seq, *cls.FORMAT.unpack(body))
+
+
+# --- host → device ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Hello(Message):
+    """A host session begins: the board answers with HelloReply, coils off, watchdog fed."""
+
+    TYPE = 0x01
+    FORMAT = struct.Struct("<B")
+    host_version: int = PROTOCOL_VERSION
+
+    def _fields(self) -> tuple[object, ...]:
+        return (self.host_version,)
+
+
+@dataclass(frozen=True)
+class Heartbeat(Message):
+    """Every 10 ms; the board's watchdog zeroes the coils after 50 ms without one."""
+
+    TYPE = 0x02
+    FORMAT = struct.Struct("<")
+
+
+@dataclass(frozen=True)
+class SetReflex(Message):
+    """The reflex at the board's sensor edges; mode 0 off, 1 partial (t_s), 2 ideal."""
+
+    TYPE = 0x03
+    FORMAT = struct.Struct("<BIH")
+    mode: int = 0
+    t_s_ns: int = 0
+    current_mA: int = 0
+
+    def _fields(self) -> tuple[object, ...]:
+        return (self.mode, self.t_s_ns, self.current_mA)
+
+    @classmethod
+    def unpack(cls, seq: int, body: bytes) -> Message:
+        msg = super().unpack(seq, body)
+        assert isinstance(msg, SetReflex)
+        if msg.mode >= len(MODES):
+            raise ProtocolError("value", f"SetReflex mode {msg.mode}")
+        if msg.mode == 1 and msg.t_s_ns == 0:
+            raise ProtocolError("value", "SetReflex partial with t_s 0")
+        return msg
+
+
+@dataclass(frozen=True)
+class SetCurrents(Message):
+    """Coil currents from device time at_ns (0: now)."""
+
+    TYPE = 0x04
+    FORMAT = struct.Struct("<HHQ")
+    i_ant_mA: int = 0
+    i_post_mA: int = 0
+    at_ns: int = 0
+
+    def _fields(self) -> tuple[object, ...]:
+        return (self.i_ant_mA, self.i_post_mA, self.at_ns)
+
+
+@dataclass(frozen=True)
+class Restart(Message):
+    """Start a cycle now if no impact was detected since impact `since_seq`."""
+
+    TYPE = 0x05
+    FORMAT = struct.Struct("<I")
+    since_seq: int = 0
+
+    def _fields(self) -> tuple[object, ...]:
+        return (self.since_seq,)
+
+
+@dataclass(frozen=True)
+class Inject(Message):
+    """Fault injection (firmware_sim only): INJECTIONS[kind] set to value."""
+
+    TYPE = 0x06
+    FORMAT = struct.Struct("<Bf")
+    kind: int = 0
+    value: float = 0.0
+
+    def _fields(self) -> tuple[object, ...]:
+        return (self.kind, self.value)
+
+    @classmethod
+    def unpack(cls, seq: int, body: bytes) -> Message:
+        msg = super().unpack(seq, body)
+        assert isinstance(msg, Inject)
+        if msg.kind >= len(INJECTIONS) or not (math.isfinite(msg.value) and msg.value >= 0):
+            raise ProtocolError("value", f"Inject kind {msg.kind} value {msg.value}")
+        return msg
+
+
+# --- device → host ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class HelloReply(Message):
+    TYPE = 0x81
+    FORMAT = struct.Struct("<HBIHQ")
+    ref: int = 0
+    version: int = PROTOCOL_VERSION
+    capabilities: int = 0  # bit n: CAPABILITIES[n]
+    i_max_mA: int = 0
+    device_ns: int = 0
+
+    def _fields(self) -> tuple[object, ...]:
+        return (self.ref, self.version, self.capabilities, self.i_max_mA, self.device_ns)
+
+
+@dataclass(frozen=True)
+class Ack(Message):
+    """A command done (and every heartbeat): the device time it was sent and the coil state.
+    flags bit 0: both coil commands at zero; bit 1: the command's result (Restart: started)."""
+
+    TYPE = 0x82
+    FORMAT = struct.Struct("<HQB")
+    ref: int = 0
+    device_ns: int = 0
+    flags: int = 0
+
+    def _fields(self) -> tuple[object, ...]:
+        return (self.ref, self.device_ns, self.flags)
+
+    @property
+    def coils_off(self) -> bool:
+        return bool(self.flags & 1)
+
+    @property
+    def result(self) -> bool:
+        return bool(self.flags & 2)
+
+
+@dataclass(frozen=True)
+class Nack(Message):
+    TYPE = 0x83
+    FORMAT = struct.Struct("<HB")
+    ref: int = 0
+    code: int = 0  # NACK_CODES
+    detail: str = ""
+
+    def pack(self) -> bytes:
+        return self.FORMAT.pack(self.ref, self.code) + self.detail.encode()[:64]
+
+    @classmethod
+    def unpack(cls, seq: int, body: bytes) -> Message:
+        ref, code = _head(cls, body)
+        if code >= len(NACK_CODES):
+            raise ProtocolError("value", f"Nack code {code}")
+        return cls(seq, ref, code, _text(body[cls.FORMAT.size :]))
+
+
+@dataclass(frozen=True)
+class Impact(Message):
+    """A detected impact at t_ns; dt_ns −1: first after a start; speeds NaN: no laser reading."""
+
+    TYPE = 0x84
+    FORMAT = struct.Struct("<QIqIff")
+    t_ns: int = 0
+    impact_seq: int = 0
+    dt_ns: int = -1
+    t_s_ns: int = 0
+    v_pre: float = math.nan
+    v_post_prev: float = math.nan
+
+    def _fields(self) -> tuple[object, ...]:
+        return (self.t_ns, self.impact_seq, self.dt_ns, self.t_s_ns, self.v_pre, self.v_post_prev)
+
+    @classmethod
+    def unpack(cls, seq: int, body: bytes) -> Message:
+        msg = super().unpack(seq, body)
+        assert isinstance(msg, Impact)
+        if msg.dt_ns < -1:
+            raise ProtocolError("value", f"Impact dt_ns {msg.dt_ns}")
+        return msg
+
+
+@dataclass(frozen=True)
+class Samples(Message):
+    """n current samples of both coils from t0_ns, every period_ns; mA (signed)."""
+
+    TYPE = 0x85
+    FORMAT = struct.Struct("<QIB")
+    t0_ns: int = 0
+    period_ns: int = 1_000_000
+    i_ant_mA: tuple[int, ...] = field(default=())
+    i_post_mA: tuple[int, ...] = field(default=())
+
+    def pack(self) -> bytes:
+        n = len(self.i_ant_mA)
+        if n != len(self.i_post_mA) or n > SAMPLES_PER_FRAME:
+            raise ProtocolError("length", f"Samples of {n} and {len(self.i_post_mA)}")
+        return self.FORMAT.pack(self.t0_ns, self.period_ns, n) + struct.pack(
+            f"<{2 * n}h", *self.i_ant_mA, *self.i_post_mA
+        )
+
+    @classmethod
+    def unpack(cls, seq: int, body: bytes) -> Message:
+        t0, period, n = _head(cls, body)
+        if n == 0 or n > SAMPLES_PER_FRAME or period == 0:
+            raise ProtocolError("value", f"Samples n {n} period {period}")
+        rest = body[cls.FORMAT.size :]
+        if len(rest) != 4 * n:
+            raise ProtocolError("length", f"Samples of {n}: {len(rest)} bytes of currents")
+        values = struct.unpack(f"<{2 * n}h", rest)
+        return cls(seq, t0, period, values[:n], values[n:])
+
+
+@dataclass(frozen=True)
+class Fault(Message):
+    TYPE = 0x86
+    FORMAT = struct.Struct("<QB")
+    t_ns: int = 0
+    code: int = 0  # FAULT_CODES
+    detail: str = ""
+
+    def pack(self) -> bytes:
+        return self.FORMAT.pack(self.t_ns, self.code) + self.detail.encode()[:128]
+
+    @classmethod
+    def unpack(cls, seq: int, body: bytes) -> Message:
+        t_ns, code = _head(cls, body)
+        if code >= len(FAULT_CODES):
+            raise ProtocolError("value", f"Fault code {code}")
+        return cls(seq, t_ns, code, _text(body[cls.FORMAT.size :]))
+
+
+MESSAGES: dict[int, type[Message]] = {
+    m.TYPE: m
+    for m in (
+        *(Hello, Heartbeat, SetReflex, SetCurrents, Restart, Inject),
+        *(HelloReply, Ack, Nack, Impact, Samples, Fault),
+    )
+}
+
+
+def _head(cls: type[Message], body: bytes) -> tuple[int, ...]:
+    if len(body) < cls.FORMAT.size:
+        raise ProtocolError("length", f"{cls.__name__}: {len(body)} bytes")
+    return tuple(cls.FORMAT.unpack_from(body))
+
+
+def _text(raw: bytes) -> str:
+    return raw.decode("utf-8", errors="replace")
+
+
+def crc16(data: bytes) -> int:
+    return binascii.crc_hqx(data, 0xFFFF)
+
+
+def encode(message: Message) -> bytes:
+    """One frame on the wire, delimiter included."""
+    try:
+        body = _HEADER.pack(message.TYPE, message.seq) + message.pack()
+    except struct.error as err:
+        raise ProtocolError("value", f"{type(message).__name__}: {err}") from None
+    frame: bytes = cobs.encode(body + _CRC.pack(crc16(body)))
+    return frame + b"\x00"
+
+
+def decode_frame(frame: bytes) -> Message:
+    """One frame without its delimiter."""
+    if len(frame) > MAX_FRAME + 8:
+        raise ProtocolError("length", f"{len(frame)} bytes between delimiters")
+    try:
+        raw = cobs.decode(frame)
+    except cobs.DecodeError as err:
+        raise ProtocolError("cobs", str(err)) from None
+    if len(raw) < _HEADER.size + _CRC.size:
+        raise ProtocolError("length", f"{len(raw)} bytes")
+    body, (crc,) = raw[:-2], _CRC.unpack(raw[-2:])
+    if crc16(body) != crc:
+        raise ProtocolError("crc", f"{crc:#06x} received, {crc16(body):#06x} computed")
+    kind, seq = _HEADER.unpack_from(body)
+    cls = MESSAGES.get(kind)
+    if cls is None:
+        raise ProtocolError("type", f"message type {kind:#04x}")
+    try:
+        return cls.unpack(seq, body[_HEADER.size :])
+    except struct.error as err:  # pragma: no cover - the length checks come first
+        raise ProtocolError("length", str(err)) from None
+
+
+@dataclass
+class FrameDecoder:
+    """Bytes in (any chunking), messages out; bad frames are counted by reason and skipped."""
+
+    errors: dict[str, int] = field(default_factory=dict)
+    frames: int = 0
+    _buffer: bytearray = field(default_factory=bytearray)
+
+    def feed(self, data: bytes) -> list[Message]:
+        out: list[Message] = []
+        self._buffer += data
+        while True:
+            end = self._buffer.find(0)
+            if end < 0:
+                if len(self._buffer) > MAX_FRAME + 8:  # no delimiter for too long: noise
+                    self._count("length")
+                    self._buffer.clear()
+                return out
+            frame = bytes(self._buffer[:end])
+            del self._buffer[: end + 1]
+            if not frame:
+                continue  # back-to-back delimiters (a resync)
+            try:
+                out.append(decode_frame(frame))
+                self.frames += 1
+            except ProtocolError as err:
+                self._count(err.reason)
+
+    def reset(self) -> None:
+        """A new connection: forget a partial frame."""
+        self._buffer.clear()
+
+    def _count(self, reason: str) -> None:
+        self.errors[reason] = self.errors.get(reason, 0) + 1
+
+    @property
+    def crc_errors(self) -> int:
+        return self.errors.get("crc", 0)
