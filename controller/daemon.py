@@ -17,7 +17,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 import structlog
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from controller.config import ConfigError, RobotConfig, read_toml
 from controller.loop import (
@@ -80,7 +80,18 @@ class SafetyConfig(BaseModel):
 
 class HalConfig(BaseModel):
     model_config = _Strict
-    backend: Literal["sim"] = "sim"
+    backend: Literal["sim", "serial"] = "sim"
+    port: str | None = None  # serial: the board's port (a path, or a pyserial URL)
+    baud: Annotated[int, Field(ge=1200, le=12_000_000)] = 115200
+    link_timeout_s: Annotated[float, Field(ge=0.02, le=10)] = 0.1
+    on_link_loss: Literal["stop", "wait"] = "stop"
+    open_timeout_s: Annotated[float, Field(gt=0, le=600)] = 5.0
+
+    @model_validator(mode="after")
+    def _port_for_serial(self) -> HalConfig:
+        if self.backend == "serial" and not self.port:
+            raise ValueError("hal.port: backend 'serial' needs a port (--port PORT)")
+        return self
 
 
 Endpoint = Annotated[str, Field(pattern=r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+$")]
@@ -104,6 +115,14 @@ class DaemonConfig(BaseModel):
     telemetry: TelemetryConfig = TelemetryConfig()
     hal: HalConfig = HalConfig()
 
+    @model_validator(mode="after")
+    def _real_time_device(self) -> DaemonConfig:
+        if self.hal.backend != "sim" and self.loop.clock == "virtual":
+            raise ValueError(
+                f"loop.clock = 'virtual': the {self.hal.backend} board runs in real time (use real)"
+            )
+        return self
+
 
 # flag dest → (section, key)
 RUN_FLAGS = {
@@ -114,6 +133,8 @@ RUN_FLAGS = {
     "rate": ("loop", "rate_hz"),
     "seed": ("loop", "seed"),
     "hal": ("hal", "backend"),
+    "port": ("hal", "port"),
+    "baud": ("hal", "baud"),
     "bench_id": ("telemetry", "bench_id"),
     "zenoh_listen": ("telemetry", "listen"),
     "zenoh_connect": ("telemetry", "connect"),
@@ -144,6 +165,9 @@ def load_config(path: Path | None, overrides: dict[str, Any]) -> DaemonConfig:
         name = where or f"{path or 'config'}: {'.'.join(loc)}"
         if first["type"] == "extra_forbidden":
             raise ConfigError(f"{name}: unknown key") from None
+        if first["type"] == "value_error" and not where:  # a check across fields names them
+            message = str(first["msg"]).removeprefix("Value error, ")
+            raise ConfigError(f"{path or 'config'}: {message}") from None
         raise ConfigError(f"{name} = {first.get('input')!r}: {first['msg']}") from None
 
 
@@ -182,14 +206,7 @@ async def run_daemon(
             spin_ns=round(cfg.loop.spin_us * 1e3), use_timerfd=cfg.loop.wake == "timerfd"
         )
     )
-    device = DeviceSettings(
-        timing_noise_s=cfg.sensors.timing_noise_s,
-        lost_rate=cfg.sensors.lost_rate,
-        miss_rate=cfg.sensors.miss_rate,
-        watchdog_ns=int(cfg.safety.watchdog_ms * 1e6),
-        seed=cfg.loop.seed,
-    )
-    hal = open_backend(cfg.hal.backend, params=params, clock=clock, settings=device)
+    hal = open_backend(cfg.hal.backend, **_backend_args(cfg, clock))
     strategy = make_strategy(cfg, cfg.loop.strategy, cfg.loop.t_s)
     supervisor = Supervisor(
         SafetyLimits(
@@ -198,6 +215,7 @@ async def run_daemon(
             thermal_tau_s=cfg.safety.thermal_tau_s,
             stall_s=cfg.safety.stall_s,
             max_overrun_share=cfg.safety.max_overrun_share,
+            stop_on_link_loss=cfg.hal.on_link_loss == "stop",
         )
     )
     telemetry: Telemetry | None = None
@@ -283,6 +301,27 @@ async def run_daemon(
     log.info("stop", exit_reason=doc["exit_reason"], impacts=doc["impacts"],
              coils_off=doc["coils_off_at_exit"])  # fmt: skip
     return doc
+
+
+def _backend_args(cfg: DaemonConfig, clock: VirtualClock | RealClock) -> dict[str, Any]:
+    """What the configured backend is built from: the in-process board takes the plant and
+    the sensor settings; a real link takes its port (the board has its own settings)."""
+    if cfg.hal.backend == "serial":
+        from hal.serial import LinkSettings
+
+        assert cfg.hal.port is not None  # the config's validator saw to it
+        link = LinkSettings(
+            link_timeout_s=cfg.hal.link_timeout_s, open_timeout_s=cfg.hal.open_timeout_s
+        )
+        return {"port": cfg.hal.port, "baud": cfg.hal.baud, "link": link}
+    device = DeviceSettings(
+        timing_noise_s=cfg.sensors.timing_noise_s,
+        lost_rate=cfg.sensors.lost_rate,
+        miss_rate=cfg.sensors.miss_rate,
+        watchdog_ns=int(cfg.safety.watchdog_ms * 1e6),
+        seed=cfg.loop.seed,
+    )
+    return {"params": cfg.robot.params(), "clock": clock, "settings": device}
 
 
 def make_strategy(cfg: DaemonConfig, name: str, t_s: float | None) -> Strategy:

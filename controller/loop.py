@@ -47,6 +47,10 @@ class Strategy(Protocol):
 
     async def on_tick(self, hal: Hal, now_ns: int) -> None: ...
 
+    def warm_up(self) -> None:
+        """Before the loop runs: whatever would otherwise stall the first ticks."""
+        ...
+
     @property
     def t_s(self) -> float | None:
         """The switching time in force, s (None: an open-loop drive has none)."""
@@ -63,6 +67,9 @@ class FixedReflex:
     @property
     def t_s(self) -> float:
         return self._policy.t_s
+
+    def warm_up(self) -> None:
+        """Nothing to compile: the device does the switching."""
 
     async def start(self, hal: Hal) -> None:
         await hal.command(self._policy)
@@ -116,6 +123,9 @@ class OpenLoop:
             await hal.command(cmd)
             self._k += 1
 
+    def warm_up(self) -> None:
+        """Nothing to compile."""
+
     async def start(self, hal: Hal) -> None:
         self._t0, self._k = hal.now(), 0
         await self._send_ahead(hal, self._t0)
@@ -149,6 +159,9 @@ class AutoStrategy:
     @property
     def t_s(self) -> float:
         return self.tuner.t_s
+
+    def warm_up(self) -> None:
+        self.tuner.warm_up()
 
     async def start(self, hal: Hal) -> None:
         self._last_ns = hal.now()
@@ -199,6 +212,11 @@ class SafetyLimits:
     thermal_tau_s: float = 60.0  # the winding's thermal time constant (a 10 AWG, 0.4 kg coil)
     stall_s: float = 2.0  # no impact for this long while driving: stop
     max_overrun_share: float = 0.2  # more skipped ticks than this share over a second: stop
+    stop_on_link_loss: bool = True  # a lost device link stops the run (False: wait for it)
+
+
+# device faults that end a run; the others are reported and the run goes on
+STOPPING_FAULTS = frozenset({"power_stage_trip", "overcurrent"})
 
 
 @dataclass
@@ -215,6 +233,7 @@ class Supervisor:
     _last_impact_ns: int = 0
     _last_sample_ns: int | None = None
     _overruns: list[int] = field(default_factory=list)
+    link_down: bool = False  # waiting for a lost link: no stall verdicts meanwhile
 
     def fault(self, t_ns: int, code: str, detail: str, stop: bool) -> None:
         self.faults.append({"t": t_ns / NS, "code": code, "detail": detail})
@@ -233,7 +252,12 @@ class Supervisor:
         if isinstance(event, ImpactEvent):
             self._last_impact_ns = event.t_ns
         elif isinstance(event, FaultEvent):
-            self.fault(event.t_ns, event.code, event.detail, stop=False)
+            stop = event.code in STOPPING_FAULTS
+            if event.code == "link_lost":
+                stop, self.link_down = self.limits.stop_on_link_loss, True
+            elif event.code == "link_restored":
+                self.link_down, self._last_impact_ns = False, event.t_ns
+            self.fault(event.t_ns, event.code, event.detail, stop=stop)
         elif isinstance(event, CurrentSamples):
             self._on_samples(event)
 
@@ -269,7 +293,7 @@ class Supervisor:
             self.fault(t_ns, "overrun", f"{len(self._overruns)} late ticks in 1 s", stop=True)
 
     def check(self, now_ns: int) -> None:
-        if now_ns - self._last_impact_ns > self.limits.stall_s * NS:
+        if not self.link_down and now_ns - self._last_impact_ns > self.limits.stall_s * NS:
             self.fault(now_ns, "stall", f"no impact for {self.limits.stall_s:g} s", stop=True)
 
 
@@ -332,6 +356,9 @@ class GuardedHal:
     def coils_off(self) -> bool:
         return self.hal.coils_off
 
+    def counters(self) -> dict[str, int]:
+        return self.hal.counters()
+
 
 @dataclass
 class RunSummary:
@@ -345,6 +372,7 @@ class RunSummary:
     faults: list[dict[str, Any]]
     coils_off_at_exit: bool
     exit_reason: str
+    link: dict[str, int] = field(default_factory=dict)
 
     def as_json(self) -> dict[str, Any]:
         last = self.speeds[-100:]
@@ -361,6 +389,7 @@ class RunSummary:
             "faults": self.faults,
             "coils_off_at_exit": self.coils_off_at_exit,
             "exit_reason": self.exit_reason,
+            "link": self.link,
         }
 
 
@@ -434,7 +463,7 @@ class BenchLoop:
         if name == "status":
             return {"ok": True, **self.status()}
         if name == "estop":
-            sup.estop(self.clock.now_ns(), "operator")
+            sup.estop(self.hal.now(), "operator")
             await self._hold_off()
             return {"ok": True, "coils_off": self.hal.coils_off}
         if name == "rearm":
@@ -461,7 +490,7 @@ class BenchLoop:
         await self.hal.command(ReflexPolicy("off"))
 
     async def _start_driving(self) -> None:
-        self.supervisor._last_impact_ns = self.clock.now_ns()  # the stall clock starts now
+        self.supervisor._last_impact_ns = self.hal.now()  # the stall clock starts now
         self.driving = True
         await self.strategy.start(self.hal)
 
@@ -490,6 +519,7 @@ class BenchLoop:
         return await self._switch(self.make_strategy("partial", float(value)))
 
     async def _switch(self, strategy: Strategy) -> dict[str, Any]:
+        strategy.warm_up()
         self.strategy = strategy
         if self.driving and self.supervisor.stopped_reason is None:
             await strategy.start(self.hal)
@@ -565,9 +595,10 @@ class BenchLoop:
         on_status: Any = None, on_ready: Any = None,
     ) -> RunSummary:  # fmt: skip
         hal, clock = self.hal, self.clock
+        self.strategy.warm_up()
         await hal.open()
         t0 = self._t0 = clock.now_ns()
-        self.supervisor._last_impact_ns = t0
+        dev0 = self.supervisor._last_impact_ns = hal.now()  # device time: events, deadlines
         if self.driving:
             await self.strategy.start(hal)
         else:
@@ -582,7 +613,7 @@ class BenchLoop:
         wall0, cpu0 = time.monotonic(), _cpu_s()
         wall_s, cpu_s = wall0, cpu0
         period, supervisor, sink = self.period_ns, self.supervisor, self.sink
-        end_ns = t0 + round(duration_s * NS) if duration_s is not None else None
+        end_ns = dev0 + round(duration_s * NS) if duration_s is not None else None
         every_second = max(int(self.rate_hz), 1)
         state_every = max(int(self.rate_hz / STATE_HZ), 1)
         try:
@@ -595,14 +626,18 @@ class BenchLoop:
                 if now >= next_heartbeat:
                     await hal.heartbeat()
                     next_heartbeat = now + HEARTBEAT_NS
+                dev = hal.now()
                 for event in events:
                     supervisor.on_event(event)
-                    if isinstance(event, ImpactEvent):
+                    if isinstance(event, FaultEvent):
+                        if event.code == "link_restored" and self.driving:
+                            await self.strategy.start(hal)  # the board's hello left coils off
+                    elif isinstance(event, ImpactEvent):
                         self.impacts += 1
                         if event.v_pre is not None:
                             self.speeds.append(event.v_pre)
                         if sink is not None:
-                            self._publish_impact(event, now)
+                            self._publish_impact(event, dev)
                         if self.driving:
                             await self.strategy.on_impact(hal, event)
                     elif isinstance(event, CurrentSamples):
@@ -614,8 +649,8 @@ class BenchLoop:
                                 "i_post_A": event.i_post_A.tolist(),
                             })  # fmt: skip
                 if self.driving:
-                    await self.strategy.on_tick(hal, now)
-                    supervisor.check(now)
+                    await self.strategy.on_tick(hal, dev)
+                    supervisor.check(dev)
                 reason = supervisor.stopped_reason
                 if reason == "estop":
                     if self.driving or not hal.coils_off:
@@ -624,10 +659,10 @@ class BenchLoop:
                     self.request_stop(f"fault: {reason}")
                 if impacts is not None and self.impacts >= impacts:
                     self.request_stop("impacts")
-                if end_ns is not None and now >= end_ns:
+                if end_ns is not None and dev >= end_ns:
                     self.request_stop("duration")
                 if sink is not None:
-                    self._publish_tick(n, now, state_every)
+                    self._publish_tick(n, dev, state_every)
                 if n % every_second == 0:
                     if on_status is not None:
                         on_status(self)
@@ -649,13 +684,13 @@ class BenchLoop:
             self.running = False
             await hal.close()
             if sink is not None:
-                self._publish_tick(0, clock.now_ns(), 1)
+                self._publish_tick(0, hal.now(), 1)
         wall = time.monotonic() - wall0
         cpu = 100.0 * (_cpu_s() - cpu0) / wall if wall > 0 else 0.0
         return RunSummary(
             self.impacts, self.speeds, self.strategy.t_s, np.array(lateness, dtype=np.float64),
             self.overruns, cpu, self.rate_hz, self.supervisor.faults,
-            hal.coils_off, self.stop_reason or "done",
+            hal.coils_off, self.stop_reason or "done", hal.counters(),
         )  # fmt: skip
 
 

@@ -25,6 +25,7 @@ the host then restarts the cycle from wherever the sphere is with `on_missed()`'
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from collections import deque
@@ -212,6 +213,20 @@ class Tuner:
             gradient = float(np.mean(signs * (speeds / np.mean(speeds) - 1.0)))
             self._es_offset = float(np.clip(self._es_offset + s.es_gain * gradient, -0.2, 0.2))
         self._es_sign = -self._es_sign
+
+    def warm_up(self) -> None:
+        """Compile every kernel the tuner calls (seconds of numba, once per process) on a
+        scratch copy fed with model cycles, so that no loop tick pays for it."""
+        scratch = copy.deepcopy(self)
+        t_s, v0 = self.t_s, 0.0
+        for seq in range(1, 2 * _MIN_FIT_RECORDS + 2):
+            dt, v_imp, _ = cycle_scalar(t_s, v0, *self.plant.constants)
+            laser = seq <= _MIN_FIT_RECORDS + 1  # then Δt and t_s only: the estimator's path
+            rec = ImpactRecord(seq, dt if seq > 1 else None, t_s, v_imp if laser else None,
+                               v0 if laser and seq > 1 else None)  # fmt: skip
+            t_s, v0 = scratch.on_impact(rec), self.params.e * v_imp
+        scratch.expected_dt()
+        scratch.on_missed()
 
     # --- missed impacts ---------------------------------------------------------------------
 

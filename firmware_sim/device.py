@@ -189,6 +189,12 @@ class SimDevice:
 
     # --- device time ------------------------------------------------------------------------
 
+    @property
+    def quiet_until_ns(self) -> int:
+        """Nothing happens on the device before this device time (a real-time shell sleeps
+        until then)."""
+        return self._quiet_until_ns
+
     def advance_to(self, t_ns: int) -> None:
         if t_ns < self._quiet_until_ns:  # nothing happens before then
             self.now_ns = max(self.now_ns, t_ns)

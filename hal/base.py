@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -45,8 +46,13 @@ class Hal(Protocol):
         """The device reports both coil commands at zero."""
         ...
 
+    def counters(self) -> dict[str, int]:
+        """The link's counters (frames, CRC errors, retransmits, reconnects, …; none in-process)."""
+        ...
+
 
 BACKENDS: dict[str, Callable[..., Hal]] = {}
+_MODULES = {"sim": "hal.sim", "serial": "hal.serial"}  # imported when first asked for
 
 
 def register(name: str) -> Callable[[Callable[..., Hal]], Callable[..., Hal]]:
@@ -59,8 +65,9 @@ def register(name: str) -> Callable[[Callable[..., Hal]], Callable[..., Hal]]:
 
 def open_backend(name: str, **kwargs: Any) -> Hal:
     """A backend by its config name (`[hal] backend`, `--hal`)."""
-    import hal.sim  # noqa: F401  (registers "sim")
-
+    if name not in BACKENDS and name in _MODULES:
+        importlib.import_module(_MODULES[name])  # registers itself
     if name not in BACKENDS:
-        raise ValueError(f"hal backend = {name!r}: choose one of {', '.join(sorted(BACKENDS))}")
+        choices = ", ".join(sorted(set(BACKENDS) | set(_MODULES)))
+        raise ValueError(f"hal backend = {name!r}: choose one of {choices}")
     return BACKENDS[name](**kwargs)

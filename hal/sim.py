@@ -75,3 +75,6 @@ class SimHal:
     @property
     def coils_off(self) -> bool:
         return self.device.mode == "off"
+
+    def counters(self) -> dict[str, int]:
+        return {}

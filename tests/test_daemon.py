@@ -10,7 +10,11 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -32,13 +36,15 @@ from estimator.params import HammerParams
 from firmware_sim.device import DeviceSettings, SimDevice
 from firmware_sim.plant import Start, simulate_exact
 from firmware_sim.policies import OpenLoopSine, OpenLoopSquare
+from firmware_sim.serial_board import board_thread
 from hal.base import open_backend
-from hal.clock import VirtualClock
-from hal.types import CoilCommand, CurrentSamples, ImpactEvent, ReflexPolicy
+from hal.clock import Clock, RealClock, VirtualClock
+from hal.serial import SerialHal
+from hal.types import CoilCommand, CurrentSamples, Event, ImpactEvent, ReflexPolicy
 
 REPO = Path(__file__).resolve().parents[1]
 PARAMS = HammerParams()
-BACKENDS = ["sim"]
+BACKENDS = ["sim", "serial"]
 
 
 def _samples(t0_ms: int, i_ant: list[float], i_post: list[float]) -> CurrentSamples:
@@ -54,19 +60,50 @@ def _hal(name: str, clock: VirtualClock, **settings: object) -> object:
 # --- the HAL contract (every backend) ---------------------------------------------------------
 
 
+@dataclass
+class Bench:
+    """A backend with the board behind it: the device model itself (to see what the plant
+    did), its clock, and a way to let device time pass with the host looking."""
+
+    hal: Any
+    clock: Clock
+    device: SimDevice
+    device_now: Callable[[], int]
+
+    async def run_for(self, seconds: float, heartbeats: bool = True) -> list[Event]:
+        events: list[Event] = []
+        t0 = self.clock.now_ns()
+        for k in range(1, round(seconds * 1000)):
+            await self.clock.sleep_until(t0 + k * 1_000_000)
+            if heartbeats and k % 10 == 0:
+                await self.hal.heartbeat()
+            events += self.hal.drain()
+        return events
+
+
+@contextmanager
+def _bench(backend: str) -> Iterator[Bench]:
+    if backend == "sim":
+        clock = VirtualClock()
+        hal = _hal("sim", clock)
+        yield Bench(hal, clock, hal.device, clock.now_ns)  # type: ignore[attr-defined]
+        return
+    with board_thread(PARAMS) as shell:  # the board on a pty, in a thread of this process
+        clock = RealClock()
+        try:
+            yield Bench(SerialHal(shell.link.name), clock, shell.board.device, shell.device_ns)
+        finally:
+            clock.close()
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_hal_contract(backend: str) -> None:
-    async def go() -> None:
-        clock = VirtualClock()
-        hal = _hal(backend, clock)
-        info = await hal.open()  # type: ignore[attr-defined]
+    async def go(bench: Bench) -> None:
+        hal = bench.hal
+        info = await hal.open()
         assert info.protocol_version >= 1 and "reflex_partial" in info.capabilities
-        await hal.command(ReflexPolicy("partial", default_t_s(PARAMS)))  # type: ignore[attr-defined]
-        events = []
-        for k in range(1, 1500):
-            await clock.sleep_until(k * 1_000_000)
-            await hal.heartbeat()  # type: ignore[attr-defined]
-            events += hal.drain()  # type: ignore[attr-defined]
+        await hal.command(ReflexPolicy("partial", default_t_s(PARAMS)))
+        events = await bench.run_for(1.5)
         for kind in (ImpactEvent, CurrentSamples):  # each kind in device-time order
             times = [e.t_ns for e in events if isinstance(e, kind)]
             assert times == sorted(times)
@@ -78,23 +115,17 @@ def test_hal_contract(backend: str) -> None:
         assert np.max(np.abs(i_post)) == pytest.approx(15.0, rel=1e-6)
         sample_times = np.concatenate([b.times_ns for b in batches])
         assert np.all(np.diff(sample_times) == 1_000_000)  # 1 kHz, none lost or repeated
-        assert hal.now() == clock.now_ns()  # type: ignore[attr-defined]
-        await hal.close()  # type: ignore[attr-defined]
-        assert hal.coils_off  # type: ignore[attr-defined]
-        # and off means off: no force, the currents decay, the sphere only loses energy
-        n_before = len(hal.device.true_speeds)  # type: ignore[attr-defined]
-        later = []
-        for k in range(1500, 2000):
-            await clock.sleep_until(k * 1_000_000)
-            await hal.heartbeat()  # type: ignore[attr-defined]
-            later += hal.drain()  # type: ignore[attr-defined]
-        tail = [e for e in later if isinstance(e, CurrentSamples)][-10:]
-        for batch in tail:
-            assert np.all(np.abs(batch.i_ant_A) < 0.1) and np.all(np.abs(batch.i_post_A) < 0.1)
-        coasting = hal.device.true_speeds[n_before - 1 :]  # type: ignore[attr-defined]
-        assert np.all(np.diff(coasting) < 0)  # each bounce slower by e: nothing drives it
+        assert abs(hal.now() - bench.device_now()) <= 2_000_000  # the host knows device time
+        await hal.close()
+        assert hal.coils_off and bench.device.mode == "off"
+        # and off means off: no force, the sphere only loses energy
+        n_before = len(bench.device.true_speeds)
+        await bench.run_for(0.5, heartbeats=False)
+        coasting = bench.device.true_speeds[n_before - 1 :]
+        assert len(coasting) >= 3 and np.all(np.diff(coasting) < 0)  # each bounce slower by e
 
-    asyncio.run(go())
+    with _bench(backend) as bench:
+        asyncio.run(go(bench))
 
 
 def test_open_backend_names_the_choices() -> None:

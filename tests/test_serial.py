@@ -1,0 +1,234 @@
+"""HIL over a real pty: `hammer run --hal serial` against a separate firmware_sim process.
+
+The board keeps running across host sessions; a killed daemon leaves it to its watchdog; a
+killed board is a lost link; injected faults are reported and never leave a coil on."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+WARM_UP_S = 240.0  # numba compiles the plant in each new process (10–30 s here, more on CI)
+
+
+class Process:
+    """A subprocess whose JSON lines (stdout or stderr) are collected as they come."""
+
+    def __init__(self, argv: list[str], lines_from: str, stdin: bool = False) -> None:
+        self.proc = subprocess.Popen(
+            argv, cwd=REPO, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
+        )  # fmt: skip
+        self.lines: list[dict[str, Any]] = []
+        self.raw: list[str] = []
+        stream = self.proc.stdout if lines_from == "stdout" else self.proc.stderr
+        self._reader = threading.Thread(target=self._read, args=(stream,), daemon=True)
+        self._reader.start()
+
+    def _read(self, stream: Any) -> None:
+        for line in stream:
+            self.raw.append(line)
+            try:
+                doc = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(doc, dict):
+                doc["_host_ns"] = time.monotonic_ns()
+                self.lines.append(doc)
+
+    def wait_for(
+        self, pred: Callable[[dict[str, Any]], bool], timeout: float, after: int = 0
+    ) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for doc in self.lines[after:]:
+                if pred(doc):
+                    return doc
+            if self.proc.poll() is not None and self._reader.is_alive() is False:
+                break
+            time.sleep(0.01)
+        raise AssertionError(f"not seen in {timeout} s; last lines: {''.join(self.raw[-15:])}")
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+
+class Board(Process):
+    """`python -m firmware_sim --serial-pty --symlink PATH`."""
+
+    def __init__(self, symlink: Path, *args: str) -> None:
+        argv = [sys.executable, "-m", "firmware_sim", "--serial-pty", "--symlink", str(symlink)]
+        super().__init__([*argv, *args], "stdout", stdin=True)
+        self.port = str(symlink)
+        self.first: dict[str, Any] | None = None
+
+    def ready(self) -> Board:
+        self.first = self.wait_for(lambda d: "port" in d, WARM_UP_S)
+        assert self.first is self.lines[0] and self.first["port"] == self.port
+        return self
+
+    def device_s(self, host_ns: int) -> float:
+        """A host monotonic time on the board's clock (the same machine: one CLOCK_MONOTONIC)."""
+        assert self.first is not None
+        return float((host_ns - self.first["t0_monotonic_ns"]) / 1e9)
+
+    def inject(self, name: str, value: float) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(json.dumps({"inject": name, "value": value}) + "\n")
+        self.proc.stdin.flush()
+        self.wait_for(lambda d: d.get("event") == "inject" and d["kind"] == name, 5.0)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(10)
+
+
+class Daemon(Process):
+    def __init__(self, *args: str) -> None:
+        argv = [sys.executable, "-m", "controller.cli", "run", "--no-telemetry"]
+        super().__init__([*argv, "--summary-json", "-", *args], "stderr")
+
+    def finish(self, timeout: float) -> tuple[int, dict[str, Any]]:
+        out, _ = self.proc.communicate(timeout=timeout)
+        self._reader.join(5)
+        return self.proc.returncode, json.loads(out)
+
+
+def _serial(board: Board, *args: str) -> Daemon:
+    return Daemon("--hal", "serial", "--port", board.port, *args)
+
+
+@pytest.fixture(scope="module")
+def board(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Board]:
+    """One board for the module's host sessions, as a powered bench keeps its board."""
+    b = Board(tmp_path_factory.mktemp("board") / "hammer-board")
+    try:
+        yield b.ready()
+    finally:
+        b.stop()
+
+
+def test_serial_auto_reaches_the_in_process_run_over_300_impacts(board: Board) -> None:
+    in_process = Daemon("--hal", "sim", "--clock", "virtual", "--strategy", "auto",
+                        "--impacts", "300", "--seed", "0")  # fmt: skip
+    mark = len(board.lines)
+    rc, serial = _serial(board, "--strategy", "auto", "--impacts", "300").finish(timeout=300)
+    rc_sim, sim = in_process.finish(timeout=300)
+    assert (rc, rc_sim) == (0, 0), (serial, sim)
+    assert serial["exit_reason"] == sim["exit_reason"] == "impacts"
+    assert serial["impacts"] >= 300 and serial["coils_off_at_exit"]
+    ratio = serial["v_avg_last100"] / sim["v_avg_last100"]
+    assert ratio >= 0.97, (serial["v_avg_last100"], sim["v_avg_last100"])
+    link = serial["link"]
+    assert link["crc_errors"] == link["frames_lost"] == 0 and link["frames"] > 3000
+    board.wait_for(lambda d: d.get("event") == "mode" and d["mode"] == "off", 5.0, after=mark)
+
+
+def test_a_killed_daemon_leaves_the_board_to_its_watchdog_and_ready(board: Board) -> None:
+    mark = len(board.lines)
+    daemon = _serial(board, "--strategy", "partial", "--duration", "60")
+    try:
+        board.wait_for(lambda d: d.get("mode") == "partial", 60.0, after=mark)
+        time.sleep(0.5)
+        killed = len(board.lines)
+        daemon.kill()  # SIGKILL: no goodbye, no coils-off command
+        trip = board.wait_for(lambda d: d.get("event") == "watchdog_trip", 5.0, after=killed)
+    finally:
+        daemon.kill()
+    assert trip["since_heartbeat_s"] <= 0.055
+    board.wait_for(lambda d: d.get("mode") == "off", 1.0, after=killed)
+    # a new host session finds the board ready
+    rc, doc = _serial(board, "--strategy", "partial", "--impacts", "10").finish(timeout=120)
+    assert rc == 0 and doc["exit_reason"] == "impacts" and doc["impacts"] >= 10
+
+
+def _config(tmp_path: Path, on_link_loss: str) -> str:
+    path = tmp_path / f"{on_link_loss}.toml"
+    path.write_text(f'[hal]\nlink_timeout_s = 0.1\non_link_loss = "{on_link_loss}"\n')
+    return str(path)
+
+
+def test_a_killed_board_is_a_lost_link_the_daemon_stops_or_waits(tmp_path: Path) -> None:
+    boards = {m: Board(tmp_path / f"board-{m}") for m in ("stop", "wait")}
+    daemons: dict[str, Daemon] = {}
+    try:
+        for mode, b in boards.items():
+            b.ready()
+            daemons[mode] = _serial(b, "--config", _config(tmp_path, mode), "--strategy",
+                                    "partial", "--duration", "60")  # fmt: skip
+        kill_s = {}
+        for mode, b in boards.items():
+            b.wait_for(lambda d: d.get("mode") == "partial", 60.0)
+            time.sleep(0.3)
+            kill_ns = time.monotonic_ns()
+            b.kill()
+            kill_s[mode] = b.device_s(kill_ns)
+        rc, doc = daemons["stop"].finish(timeout=30)
+        assert rc == 1 and doc["exit_reason"] == "fault: link_lost"
+        lost = next(f for f in doc["faults"] if f["code"] == "link_lost")
+        assert 0 <= lost["t"] - kill_s["stop"] <= 2 * 0.1  # within 2× link_timeout_s
+        assert doc["coils_off_at_exit"]  # the board is beyond its own watchdog by then
+        waiting = daemons["wait"]
+        time.sleep(1.0)
+        assert waiting.proc.poll() is None  # still there, for the board to come back
+        waiting.proc.send_signal(signal.SIGTERM)
+        rc, doc = waiting.finish(timeout=30)
+        assert rc == 0 and doc["exit_reason"] == "signal SIGTERM"
+        lost = next(f for f in doc["faults"] if f["code"] == "link_lost")
+        assert 0 <= lost["t"] - kill_s["wait"] <= 2 * 0.1
+        assert doc["link"]["reconnects"] == 0
+    finally:
+        for d in daemons.values():
+            d.kill()
+        for b in boards.values():
+            b.kill()
+
+
+def test_injected_faults_are_reported_and_no_coil_is_left_on(board: Board, tmp_path: Path) -> None:
+    mark = len(board.lines)
+    daemon = _serial(board, "--config", _config(tmp_path, "wait"), "--strategy", "auto",
+                     "--duration", "120")  # fmt: skip
+    try:
+        board.wait_for(lambda d: d.get("mode") == "partial", 60.0, after=mark)
+        phases = [  # (injections, seconds): each phase ends with the daemon still running
+            ({"corrupt_rate": 2e-3, "drop_rate": 1e-3, "delay_ms": 3.0}, 3.0),
+            ({"corrupt_rate": 0.0, "drop_rate": 0.0, "delay_ms": 0.0}, 1.0),
+            ({"stuck_laser": 1.0, "miss_rate": 0.2}, 3.0),
+            ({"stuck_laser": 0.0, "miss_rate": 0.0}, 1.0),
+        ]
+        for injections, seconds in phases:
+            for name, value in injections.items():
+                board.inject(name, value)
+            time.sleep(seconds)
+            assert daemon.proc.poll() is None, "".join(daemon.raw[-20:])
+        back = len(board.lines)
+        board.inject("disconnect_s", 0.5)  # the port goes away and comes back
+        board.wait_for(lambda d: d.get("event") == "port", 5.0, after=back)
+        board.wait_for(lambda d: d.get("event") == "host_hello", 10.0, after=back)
+        board.wait_for(lambda d: d.get("mode") == "partial", 10.0, after=back)  # driving again
+        time.sleep(1.0)
+        board.inject("power_trip", 1.0)
+        rc, doc = daemon.finish(timeout=30)
+    finally:
+        daemon.kill()
+    codes = [f["code"] for f in doc["faults"]]
+    for code in ("laser_stuck", "link_lost", "link_restored", "power_stage_trip"):
+        assert code in codes, codes
+    assert rc == 1 and doc["exit_reason"] == "fault: power_stage_trip"
+    assert doc["link"]["bad_frames"] > 0 and doc["link"]["reconnects"] == 1
+    assert doc["coils_off_at_exit"]
+    tail = [d for d in board.lines[mark:] if d.get("event") == "mode"]
+    assert tail[-1]["mode"] == "off"
