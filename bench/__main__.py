@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from bench import link
 from bench.thesis_method import ideal_impact_speeds
 from controller.simulation import linspace, run_strategy, sweep
 from controller.strategies import PartiallyClosedLoop
@@ -455,6 +456,8 @@ BENCHMARKS = {
     "loop_1khz": loop_1khz,
     "wakeup_study": wakeup_study,
     "telemetry_records_per_s": telemetry_records_per_s,
+    "fuzz_frames": lambda: _emit(**link.fuzz_frames()),
+    "serial_latency": lambda: _emit(**link.serial_latency()),
 }
 
 

@@ -146,7 +146,9 @@ class Board:
             self.power_tripped = True
             out.append(self._fault(t_ns, "power_stage_trip", "power stage overtemperature"))
             self.log({"event": "power_stage_trip", "t": t_ns / 1e9})
-        dev.advance_to(t_ns)
+        due = dev.quiet_until_ns
+        # an event due: advance to it alone and report it before the work that follows it
+        dev.advance_to(due if dev.now_ns < due <= t_ns else t_ns)
         impacts, faults, (times, i_ant, i_post) = dev.drain()
         for f in faults:
             if f.code == "watchdog_trip":

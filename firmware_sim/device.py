@@ -391,6 +391,8 @@ class SimDevice:
                 return
             self._move_to(t_imp_ns)
             self._impact(plan, t_imp_ns)
+            if t_imp_ns == t_ns:  # advanced to the impact itself: the next cycle's plan (the
+                return  # costly part) waits for the next call, so a real-time shell reports first
 
     def _move_to(self, t_ns: int) -> None:
         """Device time to t_ns within the plan in force: its current samples and laser edges."""
