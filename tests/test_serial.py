@@ -5,6 +5,7 @@ killed board is a lost link; injected faults are reported and never leave a coil
 
 from __future__ import annotations
 
+import asyncio
 import json
 import signal
 import subprocess
@@ -16,6 +17,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+
+from estimator.params import HammerParams
+from firmware_sim.serial_board import SerialBoard, board_thread
+from hal.serial import LinkSettings, SerialHal
+from hal.types import FaultEvent, ReflexPolicy
 
 REPO = Path(__file__).resolve().parents[1]
 WARM_UP_S = 240.0  # numba compiles the plant in each new process (10–30 s here, more on CI)
@@ -232,3 +238,37 @@ def test_injected_faults_are_reported_and_no_coil_is_left_on(board: Board, tmp_p
     assert doc["coils_off_at_exit"]
     tail = [d for d in board.lines[mark:] if d.get("event") == "mode"]
     assert tail[-1]["mode"] == "off"
+
+
+def test_a_silent_link_is_lost_after_link_timeout_and_comes_back() -> None:
+    """The port stays open but nothing arrives (every byte dropped): link_lost after
+    link_timeout_s, not before; when bytes flow again the driver reconnects."""
+    async def go(board: SerialBoard) -> list[tuple[float, FaultEvent]]:
+        hal = SerialHal(board.link.name, link=LinkSettings(link_timeout_s=0.1))
+        await hal.open()
+        await hal.command(ReflexPolicy("partial", 0.03))
+        seen: list[tuple[float, FaultEvent]] = []
+        silent_at = 0.0
+        for k in range(1500):  # 1.5 s at 1 kHz
+            await asyncio.sleep(0.001)
+            if k % 10 == 0:
+                await hal.heartbeat()
+            if k == 300:
+                board.board.inject("drop_rate", 1.0, board.device_ns())
+                silent_at = time.monotonic()
+            if k == 700:
+                board.board.inject("drop_rate", 0.0, board.device_ns())
+            for e in hal.drain():
+                if isinstance(e, FaultEvent):
+                    seen.append((time.monotonic() - silent_at, e))
+        await hal.close()
+        assert hal.counters()["reconnects"] == 1
+        return seen
+
+    with board_thread(HammerParams()) as board:
+        seen = asyncio.run(go(board))
+    codes = [e.code for _, e in seen]
+    assert codes[:2] == ["link_lost", "link_restored"], codes
+    lost_after = seen[0][0]
+    # the timeout runs from the last frame, which came at most one ack period (10 ms) before
+    assert 0.1 - 0.01 <= lost_after <= 2 * 0.1, lost_after
