@@ -1,0 +1,145 @@
+"""The CAN framing of the board protocol against its DBC (cantools decodes what we encode and
+we decode what cantools encodes), round trips within the cuts it makes (µs, u8 sequence
+numbers), wrap-around of the µs counts, and fuzzed frames."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cantools
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from firmware_sim import can_protocol as c
+from firmware_sim import protocol as p
+
+DBC = cantools.database.load_file(Path(c.__file__).with_name("hammer.dbc"))
+NOW_NS = 5_000 * 10**9  # the receiver's estimate of device time in these tests
+u8 = st.integers(0, 0xFF)
+u16 = st.integers(0, 0xFFFF)
+near_ns = st.integers(NOW_NS - 10**9, NOW_NS + 10**9).map(lambda t: t - t % 1000)
+speed = st.one_of(st.just(math.nan), st.integers(0, 65_534).map(lambda x: x / 1e3))
+
+MESSAGES = st.one_of(
+    st.builds(p.Hello, u8, u8),
+    st.builds(p.Heartbeat, u8),
+    st.builds(p.SetReflex, u8, st.just(1), st.integers(1, 2**24 - 1).map(lambda u: u * 1000), u16),
+    st.builds(p.SetReflex, u8, st.sampled_from([0, 2]), st.just(0), u16),
+    st.builds(p.SetCurrents, u8, u16, u16, st.one_of(st.just(0), near_ns)),
+    st.builds(p.Restart, u8, st.integers(0, 2**32 - 1)),
+    st.builds(p.Inject, u8, st.integers(0, len(p.INJECTIONS) - 1), st.floats(0, 1e6, width=32)),
+    st.builds(p.Ack, u8, u8, near_ns, u8),
+    st.builds(p.Nack, u8, u8, st.integers(0, len(p.NACK_CODES) - 1), st.just("")),
+    st.builds(p.Fault, st.just(0), near_ns, st.integers(0, len(p.FAULT_CODES) - 1), st.just("")),
+    st.builds(
+        p.Impact,
+        u8,
+        near_ns,
+        u8,
+        st.one_of(st.just(-1), st.integers(0, 10**6).map(lambda u: u * 1000)),
+        st.integers(0, 2**24 - 1).map(lambda u: u * 1000),
+        speed,
+        speed,
+    ),
+)
+
+
+def _decode_all(frames: list[c.Frame]) -> list[p.Message]:
+    decoder = c.CanDecoder()
+    out = [decoder.decode(i, d, NOW_NS) for i, d in frames]
+    assert decoder.errors == {}
+    return [m for m in out if m is not None]
+
+
+def _equal(a: p.Message, b: p.Message) -> bool:
+    for name in a.__dataclass_fields__:
+        if name == "seq":
+            continue  # the sender's frame counter: not on CAN (the bus has its own)
+        x, y = getattr(a, name), getattr(b, name)
+        if not (x == y or (isinstance(x, float) and math.isnan(x) and math.isnan(y))):
+            return False
+    return True
+
+
+@given(MESSAGES)
+def test_every_message_round_trips_through_its_frames(msg: p.Message) -> None:
+    (back,) = _decode_all(c.to_frames(msg))
+    assert type(back) is type(msg) and _equal(msg, back), (msg, back)
+
+
+@given(MESSAGES)
+def test_cantools_decodes_what_we_encode_with_the_dbc(msg: p.Message) -> None:
+    for can_id, data in c.to_frames(msg):
+        frame = DBC.get_message_by_frame_id(can_id)
+        assert frame.name == c.FRAMES[can_id][0] and frame.length == len(data)
+        values = DBC.decode_message(can_id, data, decode_choices=False, scaling=False)
+        assert c.FRAMES[can_id][1].pack(*_ours(frame.name, values)) == data
+
+
+def _ours(name: str, v: dict[str, int | float]) -> tuple[int | float, ...]:
+    """The DBC's signals in the order and split of our struct formats."""
+
+    def split(x: int | float) -> tuple[int, int]:
+        return int(x) & 0xFFFF, int(x) >> 16
+
+    table = {
+        "Fault": lambda: (v["t_us"], v["code"]),
+        "ImpactTime": lambda: (v["t_us"], v["dt_us"]),
+        "ImpactInfo": lambda: (v["impact_seq"], *split(v["t_s_us"]), v["v_pre"], v["v_post_prev"]),
+        "Ack": lambda: (v["ref"], v["flags"], v["device_us"]),
+        "Nack": lambda: (v["ref"], v["code"]),
+        "HelloReply": lambda: (v["ref"], v["version"], v["capabilities"], v["i_max"]),
+        "Sample": lambda: (v["t_us"], v["i_ant"], v["i_post"]),
+        "Hello": lambda: (v["seq"], v["version"]),
+        "Heartbeat": lambda: (v["seq"],),
+        "SetReflex": lambda: (v["seq"], v["mode"], *split(v["t_s_us"]), v["current"]),
+        "SetCurrents": lambda: (v["seq"], v["i_ant"], v["i_post"], *split(v["at_us"])),
+        "Restart": lambda: (v["seq"], v["since_seq"]),
+        "Inject": lambda: (v["seq"], v["kind"], v["value"]),
+    }
+    return tuple(table[name]())
+
+
+def test_physical_values_in_the_dbc_are_the_messages_units() -> None:
+    impact = p.Impact(3, NOW_NS + 123_456_000, 77, 250_000_000, 30_500_000, 1.234, 0.987)
+    time_frame, info_frame = c.to_frames(impact)
+    info = DBC.decode_message(*info_frame)
+    assert info["v_pre"] == pytest.approx(1.234) and info["v_post_prev"] == pytest.approx(0.987)
+    assert info["t_s_us"] == 30_500 and info["impact_seq"] == 77
+    assert DBC.decode_message(*time_frame)["dt_us"] == 250_000
+    sample = c.to_frames(p.Samples(0, NOW_NS, 1_000_000, (15_000,), (-250,)))[0]
+    decoded = DBC.decode_message(*sample)
+    assert decoded["i_ant"] == pytest.approx(15.0) and decoded["i_post"] == pytest.approx(-0.25)
+    reflex = DBC.decode_message(*c.to_frames(p.SetReflex(1, 1, 30_000_000, 15_000))[0])
+    assert reflex["mode"] == "partial" and reflex["current"] == pytest.approx(15.0)
+    # and the other way: a frame cantools built decodes to our message
+    data = DBC.encode_message("SetCurrents", {"seq": 9, "i_ant": 12.5, "i_post": 0.0, "at_us": 0})
+    msg = c.CanDecoder().decode(c.ID["SetCurrents"], data, NOW_NS)
+    assert msg == p.SetCurrents(9, 12_500, 0, 0)
+
+
+@pytest.mark.parametrize("offset_s", [-2.0, -0.001, 0.0, 0.001, 2.0])
+def test_wrapped_microseconds_unwrap_to_the_nearest_device_time(offset_s: float) -> None:
+    for now_ns in (10**9, 4_294 * 10**9, 4_295 * 10**9 + 10**6, 3 * 2**32 * 1000 + 5):
+        t_ns = max(now_ns + round(offset_s * 1e9), 0) // 1000 * 1000
+        assert c.unwrap_us(c._us(t_ns), now_ns) == t_ns
+    # the 24-bit time tag of SetCurrents: 16.7 s either side
+    t_ns = NOW_NS + 3_000_000_000
+    assert c.unwrap_us(c._us(t_ns) % (1 << 24), NOW_NS, bits=24) == t_ns // 1000 * 1000
+
+
+@given(st.one_of(st.sampled_from(sorted(c.FRAMES)), st.integers(0, 0x7FF)), st.binary(max_size=8))
+def test_random_frames_never_escape_the_decoder(can_id: int, data: bytes) -> None:
+    decoder = c.CanDecoder()
+    for _ in range(2):  # twice: an ImpactTime then anything
+        msg = decoder.decode(can_id, data, NOW_NS)
+        assert msg is None or isinstance(msg, p.Message)
+
+
+def test_an_impact_info_without_its_time_is_counted_not_guessed() -> None:
+    decoder = c.CanDecoder()
+    _, info = c.to_frames(p.Impact(1, NOW_NS, 1, -1, 0, math.nan, math.nan))
+    assert decoder.decode(*info, NOW_NS) is None
+    assert decoder.errors == {"length": 1}
