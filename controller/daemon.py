@@ -307,7 +307,7 @@ def _backend_args(cfg: DaemonConfig, clock: VirtualClock | RealClock) -> dict[st
     """What the configured backend is built from: the in-process board takes the plant and
     the sensor settings; a real link takes its port (the board has its own settings)."""
     if cfg.hal.backend == "serial":
-        from hal.serial import LinkSettings
+        from hal.link import LinkSettings
 
         assert cfg.hal.port is not None  # the config's validator saw to it
         link = LinkSettings(

@@ -121,8 +121,9 @@ def test_hal_contract(backend: str) -> None:
         # and off means off: no force, the sphere only loses energy
         n_before = len(bench.device.true_speeds)
         await bench.run_for(0.5, heartbeats=False)
-        coasting = bench.device.true_speeds[n_before - 1 :]
-        assert len(coasting) >= 3 and np.all(np.diff(coasting) < 0)  # each bounce slower by e
+        # from the impact that ended the cycle the close cut short: each bounce slower
+        coasting = bench.device.true_speeds[n_before:]
+        assert len(coasting) >= 3 and np.all(np.diff(coasting) < 0)
 
     with _bench(backend) as bench:
         asyncio.run(go(bench))

@@ -20,7 +20,8 @@ import pytest
 
 from estimator.params import HammerParams
 from firmware_sim.serial_board import SerialBoard, board_thread
-from hal.serial import LinkSettings, SerialHal
+from hal.link import LinkSettings
+from hal.serial import SerialHal
 from hal.types import FaultEvent, ReflexPolicy
 
 REPO = Path(__file__).resolve().parents[1]

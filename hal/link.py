@@ -1,0 +1,319 @@
+"""The host's side of the board protocol (docs/protocol.md), over any transport: serial
+(hal/serial.py) or CAN (hal/can.py). A transport turns messages into its frames and back and
+hands received messages to the link on the event loop's thread as they arrive; `drain`
+hands over the events among them. Commands wait for their ack (retransmitted with the same sequence
+number, which the board answers without executing twice); heartbeats do not. Device time is
+the board's: `now()` is the host clock plus the largest (device time − receipt time) of the
+recent acks, the estimate with the least transport delay in it.
+
+A link silent for `link_timeout_s` (or a port that fails) becomes a `link_lost` fault; the
+driver then reopens the transport with exponential backoff and, when the board answers its hello,
+reports `link_restored`. Whether the daemon stops or waits meanwhile is the supervisor's
+call (`[hal] on_link_loss`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from firmware_sim import protocol as p
+from hal.types import (
+    CoilCommand,
+    Command,
+    CurrentSamples,
+    DeviceInfo,
+    Event,
+    FaultEvent,
+    ImpactEvent,
+    ReflexPolicy,
+)
+
+WATCHDOG_S = 0.05  # the board zeroes its coils this long after the last heartbeat
+
+
+class LinkError(ConnectionError):
+    """The board cannot be reached (the message names the port or bus)."""
+
+
+Deliver = Callable[[p.Message, int], None]  # a message and its host receipt time (monotonic ns)
+Lost = Callable[[str], None]  # the transport failed, and why
+
+
+class Transport(Protocol):
+    name: str  # "serial port /dev/ttyACM0", "CAN virtual:hammer"
+
+    def open(self, deliver: Deliver, lost: Lost, device_now: Callable[[], int]) -> None:
+        """Connect (raises LinkError or OSError); from then on call deliver() on the event
+        loop's thread for every message, lost() once if the transport fails."""
+        ...
+
+    def send(self, msg: p.Message) -> None:
+        """Raises LinkError if it cannot."""
+        ...
+
+    def close(self) -> None: ...
+
+    def counters(self) -> dict[str, int]:
+        """The transport's own: frames, bad frames by reason, bus errors, …"""
+        ...
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    link_timeout_s: float = 0.1
+    ack_timeout_s: float = 0.02
+    retries: int = 3  # retransmissions of an unacknowledged command
+    open_timeout_s: float = 5.0  # open(): keep trying this long
+    backoff_s: tuple[float, float] = (0.02, 1.0)  # reconnect: first and longest wait
+
+
+class LinkHal:
+    """The HAL contract over a transport to a board."""
+
+    def __init__(self, transport: Transport, link: LinkSettings | None = None) -> None:
+        self.transport = transport
+        self.port = transport.name
+        self.link = link or LinkSettings()
+        self.frames_lost = self.retransmits = self.reconnects = self.nacks = self.unsent = 0
+        self._up = False
+        self._events: list[Event] = []
+        self._seq = 0
+        self._rx_seq: int | None = None
+        self._waiting: dict[int, asyncio.Future[p.Message]] = {}
+        self._offsets: deque[int] = deque(maxlen=64)
+        self._offset = 0
+        self._last_rx_ns = self._last_heartbeat_ns = time.monotonic_ns()
+        self._coils_off = True
+        self._reconnect: asyncio.Task[None] | None = None
+        self._info: DeviceInfo | None = None
+
+    # --- the HAL contract -------------------------------------------------------------------
+
+    async def open(self) -> DeviceInfo:
+        deadline = time.monotonic() + self.link.open_timeout_s
+        delay, last = self.link.backoff_s[0], "no attempt"
+        while True:
+            try:
+                return await self._connect()
+            except OSError as err:  # LinkError among them
+                last = str(err)
+            if time.monotonic() + delay > deadline:
+                raise LinkError(f"{self.port}: no board answered in "
+                                f"{self.link.open_timeout_s:g} s ({last})")  # fmt: skip
+            await asyncio.sleep(delay)
+            delay = min(2 * delay, self.link.backoff_s[1])
+
+    def drain(self) -> list[Event]:
+        if self._up and time.monotonic_ns() - self._last_rx_ns > self.link.link_timeout_s * 1e9:
+            silent = (time.monotonic_ns() - self._last_rx_ns) / 1e9
+            self._lose_link(f"nothing from the board for {silent * 1e3:.0f} ms")
+        if not self._events:
+            return []
+        events, self._events = self._events, []
+        return sorted(events, key=lambda e: e.t_ns)
+
+    async def command(self, command: Command) -> None:
+        if isinstance(command, CoilCommand):
+            msg: p.Message = p.SetCurrents(
+                self._next_seq(), _mA(command.i_ant_A), _mA(command.i_post_A), command.at_ns or 0
+            )
+        else:
+            mode = p.MODES.index(command.mode)
+            t_s_ns = round(command.t_s * 1e9) if command.mode == "partial" else 0
+            msg = p.SetReflex(self._next_seq(), mode, t_s_ns, _mA(command.current_A))
+        await self._transact(msg)
+
+    async def restart(self, since_seq: int) -> bool:
+        reply = await self._transact(p.Restart(self._next_seq(), since_seq & 0xFFFFFFFF))
+        return isinstance(reply, p.Ack) and reply.result
+
+    async def heartbeat(self) -> None:
+        if self._up:
+            self._write(p.Heartbeat(self._next_seq()))
+            self._last_heartbeat_ns = time.monotonic_ns()
+
+    async def inject(self, kind: str, value: float) -> None:
+        """Fault injection on a firmware_sim board (tests)."""
+        await self._transact(p.Inject(self._next_seq(), p.INJECTIONS.index(kind), value))
+
+    def now(self) -> int:
+        return time.monotonic_ns() + self._offset
+
+    async def close(self) -> None:
+        if self._reconnect is not None:
+            self._reconnect.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._reconnect
+        if self._up:
+            await self.command(ReflexPolicy("off"))
+        if not self._up:  # no one to tell: the board's watchdog zeroes the coils, wait it out
+            wait_ns = self._last_heartbeat_ns + round(WATCHDOG_S * 1e9) - time.monotonic_ns()
+            await asyncio.sleep(max(wait_ns, 0) / 1e9 + 0.005)
+        self._disconnect()
+
+    @property
+    def coils_off(self) -> bool:
+        """The board said so in its last ack, or the link is down and the last heartbeat is
+        older than the board's watchdog, which zeroes the coils without the host."""
+        since_s = (time.monotonic_ns() - self._last_heartbeat_ns) / 1e9
+        return self._coils_off or (not self._up and since_s > WATCHDOG_S)
+
+    def counters(self) -> dict[str, int]:
+        return {
+            **self.transport.counters(), "frames_lost": self.frames_lost,
+            "retransmits": self.retransmits, "reconnects": self.reconnects,
+            "nacks": self.nacks, "unsent": self.unsent,
+        }  # fmt: skip
+
+    # --- the link ---------------------------------------------------------------------------
+
+    async def _connect(self) -> DeviceInfo:
+        self._disconnect()
+        self._rx_seq = None
+        self._offsets.clear()
+        self.transport.open(self._on_message, self._lose_link, self.now)
+        self._up = True
+        self._last_rx_ns = time.monotonic_ns()
+        try:
+            reply = await self._transact(p.Hello(self._next_seq()))
+        except LinkError:
+            self._disconnect()
+            raise
+        if not isinstance(reply, p.HelloReply):
+            self._disconnect()
+            raise LinkError(f"{self.port}: the board refused the hello")
+        if reply.version != p.PROTOCOL_VERSION:
+            self._disconnect()
+            raise LinkError(f"{self.port}: protocol version {reply.version}, "
+                            f"this host speaks {p.PROTOCOL_VERSION}")  # fmt: skip
+        self._last_heartbeat_ns = time.monotonic_ns()  # a hello feeds the board's watchdog
+        caps = frozenset(c for i, c in enumerate(p.CAPABILITIES) if reply.capabilities >> i & 1)
+        self._info = DeviceInfo(f"board on {self.port}", reply.version, caps, reply.i_max_mA / 1e3)
+        await self._transact(p.Heartbeat(self._next_seq()))  # its ack sets the device time
+        return self._info
+
+    def _disconnect(self) -> None:
+        if self._up:
+            self.transport.close()
+        self._up = False
+        for future in self._waiting.values():
+            if not future.done():
+                future.set_exception(LinkError(f"{self.port}: link lost"))
+        self._waiting.clear()
+
+    def _lose_link(self, why: str) -> None:
+        if not self._up:
+            return
+        self._disconnect()
+        self._events.append(FaultEvent(self.now(), "link_lost", f"{self.port}: {why}"))
+        if self._reconnect is None or self._reconnect.done():
+            self._reconnect = asyncio.get_running_loop().create_task(self._reconnect_loop())
+
+    async def _reconnect_loop(self) -> None:
+        delay, attempts = self.link.backoff_s[0], 0
+        while True:
+            await asyncio.sleep(delay)
+            attempts += 1
+            try:
+                await self._connect()
+            except OSError:
+                delay = min(2 * delay, self.link.backoff_s[1])
+                continue
+            self.reconnects += 1
+            self._coils_off = True  # a hello leaves the board's coils off
+            self._events.append(
+                FaultEvent(self.now(), "link_restored", f"{self.port}: after {attempts} attempts")
+            )
+            return
+
+    def _next_seq(self) -> int:
+        self._seq = (self._seq + 1) & 0xFFFF
+        return self._seq
+
+    def _write(self, msg: p.Message) -> None:
+        if not self._up:
+            self.unsent += 1
+            return
+        try:
+            self.transport.send(msg)
+        except OSError as err:
+            self._lose_link(f"send failed: {err}")
+
+    async def _transact(self, msg: p.Message) -> p.Message | None:
+        """Send and wait for the reply (None: the link is down, or no reply came)."""
+        if not self._up:
+            self.unsent += 1
+            return None
+        future: asyncio.Future[p.Message] = asyncio.get_running_loop().create_future()
+        self._waiting[msg.seq] = future
+        try:
+            for attempt in range(self.link.retries + 1):
+                if attempt:
+                    self.retransmits += 1
+                self._write(msg)
+                try:
+                    reply = await asyncio.wait_for(asyncio.shield(future), self.link.ack_timeout_s)
+                except TimeoutError:
+                    continue
+                if isinstance(reply, p.Nack):
+                    self.nacks += 1
+                    what = f"{type(msg).__name__} refused: {p.NACK_CODES[reply.code]}"
+                    self._events.append(FaultEvent(self.now(), "nack", f"{what}: {reply.detail}"))
+                return reply
+        except LinkError:
+            if isinstance(msg, p.Hello):
+                raise
+            return None
+        finally:
+            self._waiting.pop(msg.seq, None)
+        if isinstance(msg, p.Hello):
+            raise LinkError(f"{self.port}: no answer to the hello")
+        self._events.append(FaultEvent(self.now(), "unacked",
+                                       f"{type(msg).__name__}: no ack after "
+                                       f"{self.link.retries + 1} tries"))  # fmt: skip
+        return None
+
+    def _on_message(self, msg: p.Message, t_rx: int) -> None:
+        self._last_rx_ns = t_rx
+        if self._rx_seq is not None:
+            self.frames_lost += (msg.seq - self._rx_seq - 1) & 0xFFFF
+        self._rx_seq = msg.seq
+        if isinstance(msg, p.Ack):  # (a CAN hello reply carries no time)
+            self._offsets.append(msg.device_ns - t_rx)
+            self._offset = max(self._offsets)
+        if isinstance(msg, p.Ack):
+            self._coils_off = msg.coils_off
+        if isinstance(msg, p.Ack | p.HelloReply | p.Nack):
+            future = self._waiting.get(msg.ref)
+            if future is not None and not future.done():
+                future.set_result(msg)
+        elif isinstance(msg, p.Impact):
+            self._events.append(
+                ImpactEvent(msg.t_ns, msg.impact_seq, None if msg.dt_ns < 0 else msg.dt_ns,
+                            msg.t_s_ns / 1e9, _speed(msg.v_pre), _speed(msg.v_post_prev))
+            )  # fmt: skip
+        elif isinstance(msg, p.Samples):
+            n = len(msg.i_ant_mA)
+            times = msg.t0_ns + msg.period_ns * np.arange(n, dtype=np.int64)
+            self._events.append(
+                CurrentSamples(times, np.array(msg.i_ant_mA) / 1e3, np.array(msg.i_post_mA) / 1e3)
+            )
+        elif isinstance(msg, p.Fault):
+            self._events.append(FaultEvent(msg.t_ns, p.FAULT_CODES[msg.code], msg.detail))
+
+
+def _mA(current_A: float) -> int:
+    return max(0, min(0xFFFF, round(current_A * 1e3)))
+
+
+def _speed(v: float) -> float | None:
+    return None if math.isnan(v) else float(v)
