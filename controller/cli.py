@@ -841,9 +841,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="the bench daemon (also installed as hammerd)")
     p.add_argument("--config", type=Path, metavar="FILE", help="daemon TOML (deploy/hammerd.toml)")
-    p.add_argument("--hal", choices=("sim", "serial"), help="HAL backend ([hal] backend)")
+    p.add_argument("--hal", choices=("sim", "serial", "can"), help="HAL backend ([hal] backend)")
     p.add_argument("--port", metavar="PORT", help="serial: the board's port ([hal] port)")
     p.add_argument("--baud", type=COUNT, metavar="N", help="serial: baud rate ([hal] baud, 115200)")
+    p.add_argument("--can-interface", metavar="NAME", help="can: python-can interface")
+    p.add_argument("--can-channel", metavar="CH", help="can: channel ([hal] can_channel)")
+    p.add_argument("--bitrate", type=COUNT, metavar="N", help="can: bit rate ([hal] bitrate)")
+    p.add_argument("--can-log", metavar="FILE", help="can: capture every frame (.blf, .asc)")
     p.add_argument("--clock", choices=("real", "virtual"), help="[loop] clock (real)")
     p.add_argument(
         "--strategy", choices=("ideal", "partial", "auto", "open-square", "open-sine"),

@@ -78,11 +78,18 @@ class SafetyConfig(BaseModel):
     watchdog_ms: Annotated[float, Field(gt=0, le=1000)] = 50.0
 
 
+_CAN_LOGS = (".blf", ".asc", ".log", ".csv", ".trc")  # python-can's loggers, picked by suffix
+
+
 class HalConfig(BaseModel):
     model_config = _Strict
-    backend: Literal["sim", "serial"] = "sim"
+    backend: Literal["sim", "serial", "can"] = "sim"
     port: str | None = None  # serial: the board's port (a path, or a pyserial URL)
     baud: Annotated[int, Field(ge=1200, le=12_000_000)] = 115200
+    can_interface: str | None = None  # can: python-can interface (socketcan, virtual, …)
+    can_channel: str | None = None  # can: its channel (can0, 127.0.0.1:PORT for hammer_tcp)
+    bitrate: Annotated[int, Field(ge=10_000, le=1_000_000)] = 500_000
+    can_log: Path | None = None  # can: capture every frame (.blf, .asc, … by suffix)
     link_timeout_s: Annotated[float, Field(ge=0.02, le=10)] = 0.1
     on_link_loss: Literal["stop", "wait"] = "stop"
     open_timeout_s: Annotated[float, Field(gt=0, le=600)] = 5.0
@@ -91,6 +98,15 @@ class HalConfig(BaseModel):
     def _port_for_serial(self) -> HalConfig:
         if self.backend == "serial" and not self.port:
             raise ValueError("hal.port: backend 'serial' needs a port (--port PORT)")
+        if self.backend == "can" and not (self.can_interface and self.can_channel):
+            raise ValueError(
+                "hal.can_interface, hal.can_channel: backend 'can' needs both "
+                "(--can-interface NAME --can-channel CH)"
+            )
+        if self.can_log is not None and self.can_log.suffix.lower() not in _CAN_LOGS:
+            raise ValueError(
+                f"hal.can_log = '{self.can_log}': choose a suffix of {', '.join(_CAN_LOGS)}"
+            )
         return self
 
 
@@ -135,6 +151,10 @@ RUN_FLAGS = {
     "hal": ("hal", "backend"),
     "port": ("hal", "port"),
     "baud": ("hal", "baud"),
+    "can_interface": ("hal", "can_interface"),
+    "can_channel": ("hal", "can_channel"),
+    "bitrate": ("hal", "bitrate"),
+    "can_log": ("hal", "can_log"),
     "bench_id": ("telemetry", "bench_id"),
     "zenoh_listen": ("telemetry", "listen"),
     "zenoh_connect": ("telemetry", "connect"),
@@ -306,14 +326,18 @@ async def run_daemon(
 def _backend_args(cfg: DaemonConfig, clock: VirtualClock | RealClock) -> dict[str, Any]:
     """What the configured backend is built from: the in-process board takes the plant and
     the sensor settings; a real link takes its port (the board has its own settings)."""
-    if cfg.hal.backend == "serial":
+    if cfg.hal.backend in ("serial", "can"):
         from hal.link import LinkSettings
 
-        assert cfg.hal.port is not None  # the config's validator saw to it
         link = LinkSettings(
             link_timeout_s=cfg.hal.link_timeout_s, open_timeout_s=cfg.hal.open_timeout_s
         )
-        return {"port": cfg.hal.port, "baud": cfg.hal.baud, "link": link}
+        if cfg.hal.backend == "serial":
+            return {"port": cfg.hal.port, "baud": cfg.hal.baud, "link": link}
+        return {
+            "interface": cfg.hal.can_interface, "channel": cfg.hal.can_channel,
+            "bitrate": cfg.hal.bitrate, "link": link, "log_path": cfg.hal.can_log,
+        }  # fmt: skip
     device = DeviceSettings(
         timing_noise_s=cfg.sensors.timing_noise_s,
         lost_rate=cfg.sensors.lost_rate,

@@ -1,8 +1,11 @@
-"""`python -m firmware_sim --serial-pty [--symlink PATH]`: the simulated board as a device.
+"""`python -m firmware_sim --serial-pty [--symlink PATH]` or `python -m firmware_sim
+--can-interface NAME --can-channel CH`: the simulated board as a device.
 
-The first stdout line is `{"port": "/dev/pts/N"}`; then JSON log lines (host_hello, mode,
-watchdog_trip, inject, disconnect, port, exit). Stdin takes JSON lines
-`{"inject": NAME, "value": X}` (NAME one of firmware_sim.protocol.INJECTIONS).
+The first stdout line says where it is: `{"port": …, "pty": …}` on a pty, `{"can_interface":
+…, "can_channel": …}` on a bus (with `hammer_tcp` the board serves the bus; channel port 0
+picks a free one, and the line names it), with `protocol_version` and `t0_monotonic_ns`. Then
+JSON log lines (host_hello, mode, watchdog_trip, inject, disconnect, port, exit). Stdin takes
+JSON lines `{"inject": NAME, "value": X}` (NAME one of firmware_sim.protocol.INJECTIONS).
 """
 
 from __future__ import annotations
@@ -33,11 +36,16 @@ def _nonneg(text: str) -> float:
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m firmware_sim", description=__doc__)
-    ap.add_argument("--serial-pty", action="store_true", required=True,
-                    help="be the board on the far end of a new pty")  # fmt: skip
+    where = ap.add_mutually_exclusive_group(required=True)
+    where.add_argument(
+        "--serial-pty", action="store_true", help="be the board on the far end of a new pty"
+    )
+    where.add_argument("--can-interface", metavar="NAME", help="python-can interface")
     ap.add_argument(
         "--symlink", type=Path, help="a stable name for the pty (kept across reconnects)"
     )
+    ap.add_argument("--can-channel", metavar="CH", help="python-can channel (with --can-interface)")
+    ap.add_argument("--bitrate", type=int, default=500_000, help="CAN bit rate (500000)")
     ap.add_argument("--params", type=Path, metavar="FILE", help="TOML file with a [robot] section")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timing-noise-s", type=_nonneg, default=0.0)
@@ -45,7 +53,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--watchdog-ms", type=_nonneg, default=50.0)
     g = ap.add_argument_group("fault injection (also over the link, or on stdin)")
     g.add_argument("--corrupt-rate", type=_rate, default=0.0, help="per byte, both directions")
-    g.add_argument("--drop-rate", type=_rate, default=0.0, help="per byte, both directions")
+    g.add_argument("--drop-rate", type=_rate, default=0.0, help="per byte (CAN: frame)")
     g.add_argument("--delay-ms", type=_nonneg, default=0.0, help="hold every frame to the host")
     g.add_argument("--miss-rate", type=_rate, default=0.0, help="impacts not detected")
     g.add_argument("--stuck-laser", action="store_true", help="the beam reads blocked")
@@ -53,11 +61,14 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parser().parse_args(argv)
+    ap = parser()
+    args = ap.parse_args(argv)
+    if args.can_interface and not args.can_channel:
+        ap.error("--can-interface needs --can-channel")
     from controller.config import ConfigError, robot_config
     from firmware_sim.board import Board, Injection
     from firmware_sim.device import DeviceSettings
-    from firmware_sim.serial_board import PtyLink, SerialBoard
+    from firmware_sim.shell import BoardShell
 
     try:
         params = robot_config(args.params, {}).params()
@@ -79,16 +90,13 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     board = Board(params, settings, injection, emit)
     board.device.warm_up()  # before the port exists: a host that finds it finds it ready
-    link = PtyLink(args.symlink)
+    shell: BoardShell
     try:
-        port = link.open()
+        shell, where, close = _open(args, board, emit)
     except OSError as err:
-        print(f"firmware_sim: cannot create the pty or --symlink {args.symlink}: {err}",
-              file=sys.stderr)  # fmt: skip
+        print(f"firmware_sim: {err}", file=sys.stderr)
         return 2
-    shell = SerialBoard(board, link, args.seed, emit)
-    emit({"port": str(args.symlink) if args.symlink else port, "pty": port,
-          "protocol_version": p.PROTOCOL_VERSION, "t0_monotonic_ns": shell.t0})  # fmt: skip
+    emit({**where, "protocol_version": p.PROTOCOL_VERSION, "t0_monotonic_ns": shell.t0})
     stopping: list[str] = []
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda s, _f: stopping.append(signal.Signals(s).name))
@@ -96,11 +104,38 @@ def main(argv: list[str] | None = None) -> int:
         control = None if sys.stdin.isatty() else sys.stdin.fileno()
         shell.run(lambda: bool(stopping), stdin_fd=control)
     finally:
-        link.remove()
+        close()
     emit({"event": "exit", "reason": stopping[0] if stopping else "done",
-          "coils_off": board.device.mode == "off", "tx_dropped_bytes": shell.tx_dropped,
-          "rx_errors": shell.decoder.errors})  # fmt: skip
+          "coils_off": board.device.mode == "off", **shell.stats()})  # fmt: skip
     return 0
+
+
+def _open(args: argparse.Namespace, board: Any, emit: Any) -> tuple[Any, dict[str, Any], Any]:
+    """The shell on its transport, where it is, and how to close it."""
+    if args.serial_pty:
+        from firmware_sim.serial_board import PtyLink, SerialBoard
+
+        link = PtyLink(args.symlink)
+        try:
+            port = link.open()
+        except OSError as err:
+            raise OSError(f"cannot create the pty or --symlink {args.symlink}: {err}") from None
+        where = {"port": str(args.symlink) if args.symlink else port, "pty": port}
+        return SerialBoard(board, link, args.seed, emit), where, link.remove
+
+    import can
+
+    from firmware_sim.can_board import CanBoard
+
+    extra: dict[str, Any] = {"serve": True} if args.can_interface == "hammer_tcp" else {}
+    try:
+        bus = can.Bus(interface=args.can_interface, channel=args.can_channel,
+                      bitrate=args.bitrate, **extra)  # fmt: skip
+    except (can.CanError, ValueError, ImportError) as err:
+        raise OSError(f"--can-interface {args.can_interface} --can-channel "
+                      f"{args.can_channel}: {err}") from None  # fmt: skip
+    where = {"can_interface": args.can_interface, "can_channel": bus.channel_info}
+    return CanBoard(board, bus, args.seed, emit), where, bus.shutdown
 
 
 if __name__ == "__main__":

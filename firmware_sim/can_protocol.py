@@ -6,13 +6,15 @@ Why classic CAN and not CAN FD: every controller and adapter speaks it, and the 
 (docs/protocol.md): one current sample per frame at 1 kHz is the bulk of the load. What does
 not fit eight bytes is cut to fit: device time is a wrapping u32 of µs (71.6 minutes), which
 the receiver unwraps to the value nearest its own estimate of device time; sequence numbers
-are u8; an impact takes two frames (time, then the rest); fault and nack texts are left out.
+are u8 (impact counts too: the receiver keeps the full count); an impact takes two frames
+(time, then the rest); fault and nack texts are left out.
 """
 
 from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from firmware_sim import protocol as p
@@ -101,12 +103,35 @@ def to_frames(msg: p.Message) -> list[Frame]:
 
 
 def unwrap_us(wrapped: int, near_ns: int, bits: int = 32) -> int:
-    """The device time (ns) whose wrapped µs count is `wrapped`, nearest to near_ns."""
+    """The device time (ns) whose wrapped µs count is `wrapped`, nearest to near_ns (< 0: no
+    estimate yet, the count taken as it is)."""
+    if near_ns < 0:
+        return wrapped * US
     span = 1 << bits
     near_us = near_ns // US
     base = near_us - (near_us % span)
     candidates = (base - span + wrapped, base + wrapped, base + span + wrapped)
     return max(0, min(candidates, key=lambda c: abs(c - near_us))) * US
+
+
+def replay(frames: Iterable[tuple[int, bytes | bytearray]]) -> list[p.Message]:
+    """The messages of a capture, in order (both directions); device time is unwrapped
+    against the latest time decoded so far (the first count taken as it is)."""
+    decoder = CanDecoder()
+    latest = -1
+    out = []
+    for can_id, data in frames:
+        msg = decoder.decode(can_id, data, latest)
+        if msg is None:
+            continue
+        out.append(msg)
+        if isinstance(msg, p.Impact | p.Fault):
+            latest = msg.t_ns
+        elif isinstance(msg, p.Ack):
+            latest = msg.device_ns
+        elif isinstance(msg, p.Samples):
+            latest = msg.t0_ns
+    return out
 
 
 @dataclass
@@ -118,8 +143,9 @@ class CanDecoder:
     errors: dict[str, int] = field(default_factory=dict)
     frames: int = 0
     _impact_time: tuple[int, int] | None = None  # (t_ns, dt_ns) waiting for its ImpactInfo
+    _impact_seq: int = 0  # the last impact's full count (the frame carries its low byte)
 
-    def decode(self, can_id: int, data: bytes, now_ns: int) -> p.Message | None:
+    def decode(self, can_id: int, data: bytes | bytearray, now_ns: int) -> p.Message | None:
         try:
             msg = self._decode(can_id, bytes(data), now_ns)
         except p.ProtocolError as err:
@@ -144,9 +170,10 @@ class CanDecoder:
             if self._impact_time is None:
                 raise p.ProtocolError("length", "ImpactInfo without its ImpactTime")
             (t_ns, dt_ns), self._impact_time = self._impact_time, None
-            seq, t_lo, t_hi, v_pre, v_post = v
+            low, t_lo, t_hi, v_pre, v_post = v
+            seq = self._impact_seq = self._impact_seq + ((low - self._impact_seq) & 0xFF)
             speeds = [math.nan if x == NONE_U16 else x / 1e3 for x in (v_pre, v_post)]
-            return p.Impact(seq, t_ns, seq, dt_ns, (t_lo | t_hi << 16) * US, *speeds)
+            return p.Impact(low, t_ns, seq, dt_ns, (t_lo | t_hi << 16) * US, *speeds)
         return self._message(name, v, now_ns)
 
     def _message(self, name: str, v: tuple[int, ...], now_ns: int) -> p.Message:

@@ -52,7 +52,8 @@ class Hal(Protocol):
 
 
 BACKENDS: dict[str, Callable[..., Hal]] = {}
-_MODULES = {"sim": "hal.sim", "serial": "hal.serial"}  # imported when first asked for
+# imported when first asked for
+_MODULES = {"sim": "hal.sim", "serial": "hal.serial", "can": "hal.can"}
 
 
 def register(name: str) -> Callable[[Callable[..., Hal]], Callable[..., Hal]]:

@@ -50,6 +50,8 @@ Lost = Callable[[str], None]  # the transport failed, and why
 
 class Transport(Protocol):
     name: str  # "serial port /dev/ttyACM0", "CAN virtual:hammer"
+    seq_mask: int  # sequence numbers wrap at this (serial u16, CAN u8)
+    counts_frames: bool  # the board numbers every frame it sends (gaps: lost frames)
 
     def open(self, deliver: Deliver, lost: Lost, device_now: Callable[[], int]) -> None:
         """Connect (raises LinkError or OSError); from then on call deliver() on the event
@@ -91,6 +93,7 @@ class LinkHal:
         self._waiting: dict[int, asyncio.Future[p.Message]] = {}
         self._offsets: deque[int] = deque(maxlen=64)
         self._offset = 0
+        self._synced = False  # an ack has set _offset (kept across reconnects: same board)
         self._last_rx_ns = self._last_heartbeat_ns = time.monotonic_ns()
         self._coils_off = True
         self._reconnect: asyncio.Task[None] | None = None
@@ -148,6 +151,10 @@ class LinkHal:
     def now(self) -> int:
         return time.monotonic_ns() + self._offset
 
+    def _device_estimate(self) -> int:
+        """now(), or −1 before the first ack has said what device time is."""
+        return self.now() if self._synced else -1
+
     async def close(self) -> None:
         if self._reconnect is not None:
             self._reconnect.cancel()
@@ -180,7 +187,7 @@ class LinkHal:
         self._disconnect()
         self._rx_seq = None
         self._offsets.clear()
-        self.transport.open(self._on_message, self._lose_link, self.now)
+        self.transport.open(self._on_message, self._lose_link, self._device_estimate)
         self._up = True
         self._last_rx_ns = time.monotonic_ns()
         try:
@@ -236,7 +243,7 @@ class LinkHal:
             return
 
     def _next_seq(self) -> int:
-        self._seq = (self._seq + 1) & 0xFFFF
+        self._seq = (self._seq + 1) & self.transport.seq_mask
         return self._seq
 
     def _write(self, msg: p.Message) -> None:
@@ -284,12 +291,13 @@ class LinkHal:
 
     def _on_message(self, msg: p.Message, t_rx: int) -> None:
         self._last_rx_ns = t_rx
-        if self._rx_seq is not None:
-            self.frames_lost += (msg.seq - self._rx_seq - 1) & 0xFFFF
-        self._rx_seq = msg.seq
+        if self.transport.counts_frames:
+            if self._rx_seq is not None:
+                self.frames_lost += (msg.seq - self._rx_seq - 1) & self.transport.seq_mask
+            self._rx_seq = msg.seq
         if isinstance(msg, p.Ack):  # (a CAN hello reply carries no time)
             self._offsets.append(msg.device_ns - t_rx)
-            self._offset = max(self._offsets)
+            self._offset, self._synced = max(self._offsets), True
         if isinstance(msg, p.Ack):
             self._coils_off = msg.coils_off
         if isinstance(msg, p.Ack | p.HelloReply | p.Nack):

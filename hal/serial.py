@@ -17,6 +17,9 @@ from hal.link import Deliver, LinkHal, LinkSettings, Lost
 
 
 class SerialTransport:
+    seq_mask = 0xFFFF
+    counts_frames = True
+
     def __init__(self, port: str, baud: int = 115200) -> None:
         self.port, self.baud = port, baud
         self.name = f"serial port {port}"

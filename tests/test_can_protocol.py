@@ -4,16 +4,22 @@ numbers), wrap-around of the µs counts, and fuzzed frames."""
 
 from __future__ import annotations
 
+import asyncio
 import math
 from pathlib import Path
 
+import can
 import cantools
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from estimator.params import HammerParams
 from firmware_sim import can_protocol as c
 from firmware_sim import protocol as p
+from firmware_sim.can_board import CanBoard, can_board_thread
+from hal.can import CanHal
+from hal.types import CurrentSamples, Event, ImpactEvent, ReflexPolicy
 
 DBC = cantools.database.load_file(Path(c.__file__).with_name("hammer.dbc"))
 NOW_NS = 5_000 * 10**9  # the receiver's estimate of device time in these tests
@@ -143,3 +149,50 @@ def test_an_impact_info_without_its_time_is_counted_not_guessed() -> None:
     _, info = c.to_frames(p.Impact(1, NOW_NS, 1, -1, 0, math.nan, math.nan))
     assert decoder.decode(*info, NOW_NS) is None
     assert decoder.errors == {"length": 1}
+
+
+def test_impact_counts_past_255_come_out_whole() -> None:
+    """The frame carries the count's low byte; the host's Restart needs the full count."""
+    decoder = c.CanDecoder()
+    seen = []
+    for k in range(1, 900, 7):  # gaps (lost records) of up to 254 are fine
+        out = [decoder.decode(i, d, NOW_NS) for i, d in c.to_frames(
+            p.Impact(0, NOW_NS, k, 1_000_000, 0, math.nan, math.nan))]  # fmt: skip
+        assert isinstance(out[1], p.Impact)
+        seen.append(out[1].impact_seq)
+    assert seen == list(range(1, 900, 7))
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_a_run_captured_by_python_can_replays_through_the_decoder(
+    suffix: str, tmp_path: Path
+) -> None:
+    """A CAN session to an in-process board on the virtual bus, every frame in both directions
+    written by python-can's logger; the capture read back with can.LogReader decodes to the
+    impacts and samples the host received, and to the host's own commands."""
+    capture = tmp_path / f"run{suffix}"
+
+    async def session(board: CanBoard) -> list[Event]:
+        hal = CanHal("virtual", f"capture-{suffix}", log_path=capture)
+        await hal.open()
+        await hal.command(ReflexPolicy("partial", 0.03))
+        events: list[Event] = []
+        for k in range(1200):
+            await asyncio.sleep(0.001)
+            if k % 10 == 0:
+                await hal.heartbeat()
+            events += hal.drain()
+        await hal.close()
+        return events + hal.drain()  # what came in before the close
+
+    with can_board_thread(HammerParams(), "virtual", f"capture-{suffix}") as board:
+        events = asyncio.run(session(board))
+    replayed = c.replay((m.arbitration_id, m.data) for m in can.LogReader(str(capture)))
+    live = [(e.seq, e.t_ns, e.dt_ns) for e in events if isinstance(e, ImpactEvent)]
+    again = [(m.impact_seq, m.t_ns, m.dt_ns) for m in replayed if isinstance(m, p.Impact)]
+    assert len(live) >= 3 and again == live
+    n_samples = sum(e.times_ns.size for e in events if isinstance(e, CurrentSamples))
+    assert sum(isinstance(m, p.Samples) for m in replayed) == n_samples
+    commands = [m for m in replayed if isinstance(m, p.SetReflex)]
+    assert [m.mode for m in commands] == [1, 0]  # partial, then off at close
+    assert sum(isinstance(m, p.Hello) for m in replayed) == 1

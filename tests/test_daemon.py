@@ -33,18 +33,20 @@ from controller.simulation import default_t_s
 from controller.tune_sim import impacts_to_fraction
 from controller.tuner import Tuner, TunerSettings
 from estimator.params import HammerParams
+from firmware_sim.can_board import can_board_thread
 from firmware_sim.device import DeviceSettings, SimDevice
 from firmware_sim.plant import Start, simulate_exact
 from firmware_sim.policies import OpenLoopSine, OpenLoopSquare
 from firmware_sim.serial_board import board_thread
 from hal.base import open_backend
+from hal.can import CanHal
 from hal.clock import Clock, RealClock, VirtualClock
 from hal.serial import SerialHal
 from hal.types import CoilCommand, CurrentSamples, Event, ImpactEvent, ReflexPolicy
 
 REPO = Path(__file__).resolve().parents[1]
 PARAMS = HammerParams()
-BACKENDS = ["sim", "serial"]
+BACKENDS = ["sim", "serial", "can"]
 
 
 def _samples(t0_ms: int, i_ant: list[float], i_post: list[float]) -> CurrentSamples:
@@ -88,12 +90,19 @@ def _bench(backend: str) -> Iterator[Bench]:
         hal = _hal("sim", clock)
         yield Bench(hal, clock, hal.device, clock.now_ns)  # type: ignore[attr-defined]
         return
-    with board_thread(PARAMS) as shell:  # the board on a pty, in a thread of this process
-        clock = RealClock()
-        try:
-            yield Bench(SerialHal(shell.link.name), clock, shell.board.device, shell.device_ns)
-        finally:
-            clock.close()
+    clock = RealClock()
+    try:
+        if backend == "serial":  # the board on a pty, in a thread of this process
+            with board_thread(PARAMS) as shell:
+                hal = SerialHal(shell.link.name)
+                yield Bench(hal, clock, shell.board.device, shell.device_ns)
+        else:  # the board on python-can's virtual bus, in a thread of this process
+            channel = f"contract-{os.getpid()}"
+            with can_board_thread(PARAMS, "virtual", channel) as can_shell:
+                hal = CanHal("virtual", channel)
+                yield Bench(hal, clock, can_shell.board.device, can_shell.device_ns)
+    finally:
+        clock.close()
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

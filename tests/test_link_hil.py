@@ -1,4 +1,6 @@
-"""HIL over a real pty: `hammer run --hal serial` against a separate firmware_sim process.
+"""HIL over real links: `hammer run --hal serial` on a pty and `hammer run --hal can` on a bus
+between processes (python-can interface hammer_tcp, loopback), each against a separate
+firmware_sim process. The same tests on both links.
 
 The board keeps running across host sessions; a killed daemon leaves it to its watchdog; a
 killed board is a lost link; injected faults are reported and never leave a coil on."""
@@ -6,6 +8,7 @@ killed board is a lost link; injected faults are reported and never leave a coil
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import signal
 import subprocess
@@ -18,6 +21,7 @@ from typing import Any
 
 import pytest
 
+from controller.daemon import load_config, run_daemon
 from estimator.params import HammerParams
 from firmware_sim.serial_board import SerialBoard, board_thread
 from hal.link import LinkSettings
@@ -73,18 +77,31 @@ class Process:
 
 
 class Board(Process):
-    """`python -m firmware_sim --serial-pty --symlink PATH`."""
+    """`python -m firmware_sim` on a pty (with a stable symlink) or serving a hammer_tcp bus."""
 
-    def __init__(self, symlink: Path, *args: str) -> None:
-        argv = [sys.executable, "-m", "firmware_sim", "--serial-pty", "--symlink", str(symlink)]
+    def __init__(self, link: str, symlink: Path, *args: str) -> None:
+        argv = [sys.executable, "-m", "firmware_sim"]
+        if link == "serial":
+            argv += ["--serial-pty", "--symlink", str(symlink)]
+        else:
+            argv += ["--can-interface", "hammer_tcp", "--can-channel", "127.0.0.1:0"]
         super().__init__([*argv, *args], "stdout", stdin=True)
-        self.port = str(symlink)
+        self.link = link
         self.first: dict[str, Any] | None = None
 
     def ready(self) -> Board:
-        self.first = self.wait_for(lambda d: "port" in d, WARM_UP_S)
-        assert self.first is self.lines[0] and self.first["port"] == self.port
+        key = "port" if self.link == "serial" else "can_channel"
+        self.first = self.wait_for(lambda d: key in d, WARM_UP_S)
+        assert self.first is self.lines[0]
         return self
+
+    def hal_args(self) -> list[str]:
+        """How a daemon reaches this board."""
+        assert self.first is not None
+        if self.link == "serial":
+            return ["--hal", "serial", "--port", self.first["port"]]
+        return ["--hal", "can", "--can-interface", "hammer_tcp",
+                "--can-channel", self.first["can_channel"]]  # fmt: skip
 
     def device_s(self, host_ns: int) -> float:
         """A host monotonic time on the board's clock (the same machine: one CLOCK_MONOTONIC)."""
@@ -114,39 +131,52 @@ class Daemon(Process):
         return self.proc.returncode, json.loads(out)
 
 
-def _serial(board: Board, *args: str) -> Daemon:
-    return Daemon("--hal", "serial", "--port", board.port, *args)
+def _host(board: Board, *args: str) -> Daemon:
+    return Daemon(*board.hal_args(), *args)
 
 
-@pytest.fixture(scope="module")
-def board(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Board]:
-    """One board for the module's host sessions, as a powered bench keeps its board."""
-    b = Board(tmp_path_factory.mktemp("board") / "hammer-board")
+LINKS = ["serial", "can"]
+
+
+@pytest.fixture(scope="module", params=LINKS)
+def board(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[Board]:
+    """One board per link for the module's host sessions, as a powered bench keeps its board."""
+    b = Board(request.param, tmp_path_factory.mktemp("board") / "hammer-board")
     try:
         yield b.ready()
     finally:
         b.stop()
 
 
-def test_serial_auto_reaches_the_in_process_run_over_300_impacts(board: Board) -> None:
-    in_process = Daemon("--hal", "sim", "--clock", "virtual", "--strategy", "auto",
-                        "--impacts", "300", "--seed", "0")  # fmt: skip
+@functools.cache
+def _in_process_auto_300() -> dict[str, Any]:
+    """`hammer run --hal sim --clock virtual --strategy auto --impacts 300 --seed 0`, in this
+    process (the same code as the command; the plant is compiled once per test worker)."""
+    cfg = load_config(None, {"hal": "sim", "clock": "virtual", "strategy": "auto", "seed": 0,
+                             "telemetry": False})  # fmt: skip
+    return asyncio.run(run_daemon(cfg, duration_s=None, impacts=300))
+
+
+def test_auto_over_the_link_reaches_the_in_process_run_over_300_impacts(board: Board) -> None:
     mark = len(board.lines)
-    rc, serial = _serial(board, "--strategy", "auto", "--impacts", "300").finish(timeout=300)
-    rc_sim, sim = in_process.finish(timeout=300)
-    assert (rc, rc_sim) == (0, 0), (serial, sim)
-    assert serial["exit_reason"] == sim["exit_reason"] == "impacts"
-    assert serial["impacts"] >= 300 and serial["coils_off_at_exit"]
-    ratio = serial["v_avg_last100"] / sim["v_avg_last100"]
-    assert ratio >= 0.97, (serial["v_avg_last100"], sim["v_avg_last100"])
-    link = serial["link"]
-    assert link["crc_errors"] == link["frames_lost"] == 0 and link["frames"] > 3000
+    host = _host(board, "--strategy", "auto", "--impacts", "300")
+    sim = _in_process_auto_300()  # meanwhile
+    rc, remote = host.finish(timeout=300)
+    assert rc == 0, remote
+    assert remote["exit_reason"] == sim["exit_reason"] == "impacts"
+    assert remote["impacts"] >= 300 and remote["coils_off_at_exit"]
+    ratio = remote["v_avg_last100"] / sim["v_avg_last100"]
+    assert ratio >= 0.97, (remote["v_avg_last100"], sim["v_avg_last100"])
+    link = remote["link"]
+    assert link["bad_frames"] == link["frames_lost"] == 0 and link["frames"] > 3000
     board.wait_for(lambda d: d.get("event") == "mode" and d["mode"] == "off", 5.0, after=mark)
 
 
 def test_a_killed_daemon_leaves_the_board_to_its_watchdog_and_ready(board: Board) -> None:
     mark = len(board.lines)
-    daemon = _serial(board, "--strategy", "partial", "--duration", "60")
+    daemon = _host(board, "--strategy", "partial", "--duration", "60")
     try:
         board.wait_for(lambda d: d.get("mode") == "partial", 60.0, after=mark)
         time.sleep(0.5)
@@ -158,7 +188,7 @@ def test_a_killed_daemon_leaves_the_board_to_its_watchdog_and_ready(board: Board
     assert trip["since_heartbeat_s"] <= 0.055
     board.wait_for(lambda d: d.get("mode") == "off", 1.0, after=killed)
     # a new host session finds the board ready
-    rc, doc = _serial(board, "--strategy", "partial", "--impacts", "10").finish(timeout=120)
+    rc, doc = _host(board, "--strategy", "partial", "--impacts", "10").finish(timeout=120)
     assert rc == 0 and doc["exit_reason"] == "impacts" and doc["impacts"] >= 10
 
 
@@ -168,14 +198,15 @@ def _config(tmp_path: Path, on_link_loss: str) -> str:
     return str(path)
 
 
-def test_a_killed_board_is_a_lost_link_the_daemon_stops_or_waits(tmp_path: Path) -> None:
-    boards = {m: Board(tmp_path / f"board-{m}") for m in ("stop", "wait")}
+@pytest.mark.parametrize("link", LINKS)
+def test_a_killed_board_is_a_lost_link_the_daemon_stops_or_waits(link: str, tmp_path: Path) -> None:
+    boards = {m: Board(link, tmp_path / f"board-{m}") for m in ("stop", "wait")}
     daemons: dict[str, Daemon] = {}
     try:
         for mode, b in boards.items():
             b.ready()
-            daemons[mode] = _serial(b, "--config", _config(tmp_path, mode), "--strategy",
-                                    "partial", "--duration", "60")  # fmt: skip
+            daemons[mode] = _host(b, "--config", _config(tmp_path, mode), "--strategy",
+                                  "partial", "--duration", "60")  # fmt: skip
         kill_s = {}
         for mode, b in boards.items():
             b.wait_for(lambda d: d.get("mode") == "partial", 60.0)
@@ -206,7 +237,7 @@ def test_a_killed_board_is_a_lost_link_the_daemon_stops_or_waits(tmp_path: Path)
 
 def test_injected_faults_are_reported_and_no_coil_is_left_on(board: Board, tmp_path: Path) -> None:
     mark = len(board.lines)
-    daemon = _serial(board, "--config", _config(tmp_path, "wait"), "--strategy", "auto",
+    daemon = _host(board, "--config", _config(tmp_path, "wait"), "--strategy", "auto",
                      "--duration", "120")  # fmt: skip
     try:
         board.wait_for(lambda d: d.get("mode") == "partial", 60.0, after=mark)
@@ -222,8 +253,9 @@ def test_injected_faults_are_reported_and_no_coil_is_left_on(board: Board, tmp_p
             time.sleep(seconds)
             assert daemon.proc.poll() is None, "".join(daemon.raw[-20:])
         back = len(board.lines)
-        board.inject("disconnect_s", 0.5)  # the port goes away and comes back
-        board.wait_for(lambda d: d.get("event") == "port", 5.0, after=back)
+        board.inject("disconnect_s", 0.5)  # the port goes away (CAN: bus-off) and comes back
+        if board.link == "serial":
+            board.wait_for(lambda d: d.get("event") == "port", 5.0, after=back)
         board.wait_for(lambda d: d.get("event") == "host_hello", 10.0, after=back)
         board.wait_for(lambda d: d.get("mode") == "partial", 10.0, after=back)  # driving again
         time.sleep(1.0)
@@ -235,7 +267,8 @@ def test_injected_faults_are_reported_and_no_coil_is_left_on(board: Board, tmp_p
     for code in ("laser_stuck", "link_lost", "link_restored", "power_stage_trip"):
         assert code in codes, codes
     assert rc == 1 and doc["exit_reason"] == "fault: power_stage_trip"
-    assert doc["link"]["bad_frames"] > 0 and doc["link"]["reconnects"] == 1
+    link = doc["link"]
+    assert link["bad_frames"] + link.get("error_frames", 0) > 0 and link["reconnects"] == 1
     assert doc["coils_off_at_exit"]
     tail = [d for d in board.lines[mark:] if d.get("event") == "mode"]
     assert tail[-1]["mode"] == "off"
@@ -244,6 +277,7 @@ def test_injected_faults_are_reported_and_no_coil_is_left_on(board: Board, tmp_p
 def test_a_silent_link_is_lost_after_link_timeout_and_comes_back() -> None:
     """The port stays open but nothing arrives (every byte dropped): link_lost after
     link_timeout_s, not before; when bytes flow again the driver reconnects."""
+
     async def go(board: SerialBoard) -> list[tuple[float, FaultEvent]]:
         hal = SerialHal(board.link.name, link=LinkSettings(link_timeout_s=0.1))
         await hal.open()

@@ -1,0 +1,89 @@
+"""The board on a CAN bus (python-can): frames of firmware_sim/can_protocol.py. A corrupted
+frame is what the bus makes of one, an error frame; dropped frames are gone; a disconnect is
+a bus-off: nothing sent or heard for that long."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import can
+
+from estimator.params import HammerParams
+from firmware_sim import can_protocol as cp
+from firmware_sim import protocol as p
+from firmware_sim.board import Board, Injection, Log
+from firmware_sim.device import DeviceSettings
+from firmware_sim.shell import BoardShell
+
+
+class CanBoard(BoardShell):
+    def __init__(self, board: Board, bus: can.BusABC, seed: int, emit: Log) -> None:
+        super().__init__(board, seed, emit)
+        self.bus = bus
+        self.decoder = cp.CanDecoder()
+        self.error_frames = 0
+
+    def receive(self, timeout_s: float) -> list[p.Message]:
+        out: list[p.Message] = []
+        frame = self.bus.recv(timeout_s)
+        while frame is not None:
+            if frame.is_error_frame:
+                self.error_frames += 1
+            elif self.rng.random() >= self.board.injection.drop_rate:
+                msg = self.decoder.decode(frame.arbitration_id, frame.data, self.device_ns())
+                if msg is not None:
+                    out.append(msg)
+            frame = self.bus.recv(0.0)
+        return out
+
+    def transmit(self, messages: list[p.Message]) -> None:
+        inj = self.board.injection
+        for msg in messages:
+            for can_id, data in cp.to_frames(msg):
+                if inj.drop_rate > 0 and self.rng.random() < inj.drop_rate:
+                    continue
+                corrupt = inj.corrupt_rate > 0 and self.rng.random() < inj.corrupt_rate * 8 * len(
+                    data
+                )
+                frame = (
+                    can.Message(is_error_frame=True, arbitration_id=can_id)
+                    if corrupt  # the receivers' CRC check fails: the bus signals an error frame
+                    else can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+                )
+                try:
+                    self.bus.send(frame)
+                except can.CanError:
+                    self.tx_dropped += 1
+
+    def stats(self) -> dict[str, object]:
+        return {"tx_dropped_frames": self.tx_dropped, "rx_errors": self.decoder.errors,
+                "error_frames": self.error_frames}  # fmt: skip
+
+
+@contextmanager
+def can_board_thread(
+    params: HammerParams,
+    interface: str,
+    channel: str,
+    settings: DeviceSettings | None = None,
+    log: list[dict[str, Any]] | None = None,
+) -> Iterator[CanBoard]:
+    """A board on a python-can bus, run by a thread of this process (tests, benchmarks)."""
+    settings = settings or DeviceSettings()
+    records = log if log is not None else []
+    board = Board(params, settings, Injection(), records.append)
+    board.device.warm_up()
+    bus = can.Bus(interface=interface, channel=channel)
+    shell = CanBoard(board, bus, settings.seed, records.append)
+    done = threading.Event()
+    thread = threading.Thread(target=shell.run, args=(done.is_set,), daemon=True)
+    thread.start()
+    try:
+        yield shell
+    finally:
+        done.set()
+        thread.join(5.0)
+        bus.shutdown()

@@ -1,0 +1,124 @@
+"""The board's real-time loop, common to its transports (serial_board.py, can_board.py): device
+time from the monotonic clock, host messages handled as they come, the device stepped to each
+of its events, the injected faults that belong to the link (delay, disconnect), and control
+lines on stdin (`{"inject": NAME, "value": X}`)."""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from firmware_sim import protocol as p
+from firmware_sim.board import Board, Log
+
+_MAX_IDLE_S = 0.005  # look at the link and stdin at least this often
+
+
+class BoardShell:
+    """Runs `board` until `stop()` returns True; subclasses move the frames."""
+
+    def __init__(self, board: Board, seed: int, emit: Log) -> None:
+        self.board, self.emit = board, emit
+        self.rng = np.random.default_rng(seed + 1)
+        self.t0 = time.monotonic_ns()
+        self.tx_dropped = 0  # frames (CAN) or bytes (serial) that found no way out
+        self._delayed: deque[tuple[int, list[p.Message]]] = deque()
+        self._down_until_ns = 0
+        self._stdin: int | None = None
+        self._control: list[tuple[str, float]] = []
+
+    def device_ns(self) -> int:
+        return time.monotonic_ns() - self.t0
+
+    # --- what a transport provides ------------------------------------------------------------
+
+    def receive(self, timeout_s: float) -> list[p.Message]:
+        """Wait up to timeout_s for host messages."""
+        raise NotImplementedError
+
+    def transmit(self, messages: list[p.Message]) -> None:
+        raise NotImplementedError
+
+    def link_down(self) -> None:
+        """The injected disconnect begins."""
+
+    def link_up(self) -> None:
+        """…and ends."""
+
+    def stats(self) -> dict[str, object]:
+        return {}
+
+    # --- the loop ------------------------------------------------------------------------------
+
+    def run(self, stop: Callable[[], bool], stdin_fd: int | None = None) -> None:
+        board = self.board
+        self._stdin = stdin_fd
+        board.device.power_on(0)
+        while not stop():
+            now = self.device_ns()
+            self._poll_control(now)
+            if self._down_until_ns and now >= self._down_until_ns:
+                self._down_until_ns = 0
+                self.link_up()
+            wake = board.next_wakeup_ns()
+            if self._delayed:
+                wake = min(wake, self._delayed[0][0])
+            timeout = min(max(wake - now, 0) / 1e9, _MAX_IDLE_S)
+            if self._down_until_ns:
+                time.sleep(timeout)
+            else:
+                for msg in self.receive(timeout):
+                    now = self.device_ns()
+                    self.send(board.handle(msg, now), now)
+            now = self.device_ns()
+            self.send(board.step(now), now)
+            self._flush_delayed(now)
+        board.device.coils_off()
+
+    def send(self, messages: list[p.Message], now: int) -> None:
+        if not messages:
+            return
+        delay_ns = round(self.board.injection.delay_ms * 1e6)
+        if delay_ns > 0:
+            self._delayed.append((now + delay_ns, messages))
+        elif not self._down_until_ns:
+            self.transmit(messages)
+
+    def _flush_delayed(self, now: int) -> None:
+        while self._delayed and self._delayed[0][0] <= now:
+            messages = self._delayed.popleft()[1]
+            if not self._down_until_ns:
+                self.transmit(messages)
+
+    # --- control lines on stdin -------------------------------------------------------------
+
+    def _poll_control(self, now: int) -> None:
+        fd = self._stdin
+        if fd is not None and select.select([fd], [], [], 0)[0]:
+            data = os.read(fd, 4096)
+            if not data:
+                self._stdin = None  # end of file: no more control lines
+            for line in data.decode(errors="replace").splitlines():
+                try:
+                    doc = json.loads(line)
+                    name, value = str(doc["inject"]), float(doc.get("value", 1.0))
+                    if name not in p.INJECTIONS:
+                        raise KeyError(name)
+                except (ValueError, KeyError, TypeError) as err:
+                    self.emit({"event": "bad_control", "line": line, "error": str(err)})
+                    continue
+                self._control.append((name, value))
+        while self._control:
+            self.board.inject(*self._control.pop(0), now)
+        inj = self.board.injection
+        if inj.disconnect_s > 0 and not self._down_until_ns:
+            self.emit({"event": "disconnect", "for_s": inj.disconnect_s, "t": now / 1e9})
+            self._down_until_ns = now + round(inj.disconnect_s * 1e9)
+            inj.disconnect_s = 0.0
+            self.link_down()

@@ -1,0 +1,140 @@
+"""Backend `can`: the board on a CAN bus (python-can), frames of firmware_sim/can_protocol.py,
+described in firmware_sim/hammer.dbc. A python-can Notifier hands received frames to the event
+loop's thread; error frames and bus errors are counted; a failing bus is a lost link. With
+`log_path` every frame in both directions goes to a python-can logger (.blf, .asc, …, by
+suffix) for replay."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import can
+
+from firmware_sim import can_protocol as cp
+from firmware_sim import protocol as p
+from hal.base import register
+from hal.link import Deliver, LinkHal, LinkSettings, Lost
+
+
+class CanTransport:
+    seq_mask = 0xFF
+    counts_frames = False  # the bus acknowledges every frame itself
+
+    def __init__(
+        self, interface: str, channel: str, bitrate: int = 500_000, log_path: Path | None = None
+    ) -> None:
+        self.interface, self.channel, self.bitrate = interface, channel, bitrate
+        self.name = f"CAN {interface}:{channel}"
+        self.log_path = log_path
+        self.decoder = cp.CanDecoder()
+        self.error_frames = self.bus_errors = 0
+        self._bus: can.BusABC | None = None
+        self._notifier: can.Notifier | None = None
+        self._logger: can.Listener | None = None
+        self._deliver: Deliver | None = None
+        self._lost: Lost | None = None
+        self._device_now: Callable[[], int] = time.monotonic_ns
+
+    def open(self, deliver: Deliver, lost: Lost, device_now: Callable[[], int]) -> None:
+        self.close()
+        try:
+            bus = can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate)
+        except (can.CanError, OSError, ValueError) as err:
+            raise ConnectionError(f"{self.name}: {err}") from None
+        self._deliver, self._lost, self._device_now = deliver, lost, device_now
+        if self.log_path is not None and self._logger is None:  # one capture across reconnects
+            self._logger = can.Logger(str(self.log_path))
+        listeners: list[Any] = [self._on_frame]  # (not the logger: a notifier stops those)
+        self._bus = bus
+        self._notifier = can.Notifier(bus, listeners, timeout=0.05,
+                                      loop=asyncio.get_running_loop())  # fmt: skip
+        self._notifier.add_listener(_ErrorListener(self))
+
+    def send(self, msg: p.Message) -> None:
+        bus = self._bus
+        if bus is None:
+            raise ConnectionError(f"{self.name}: not open")
+        for can_id, data in cp.to_frames(msg):
+            frame = can.Message(
+                arbitration_id=can_id, data=data, is_extended_id=False, timestamp=time.time()
+            )
+            try:
+                bus.send(frame)
+            except can.CanError as err:
+                self.bus_errors += 1
+                raise ConnectionError(f"{self.name}: {err}") from None
+            if self._logger is not None:
+                self._logger(frame)
+
+    def close(self) -> None:
+        notifier, self._notifier = self._notifier, None
+        bus, self._bus = self._bus, None
+        if notifier is not None:
+            with contextlib.suppress(Exception):
+                notifier.stop(timeout=0.2)
+        if bus is not None:
+            with contextlib.suppress(Exception):
+                bus.shutdown()
+
+    def finish(self) -> None:
+        """The capture's last frames to disk (at the end of the run)."""
+        logger, self._logger = self._logger, None
+        if logger is not None:
+            logger.stop()
+
+    def counters(self) -> dict[str, int]:
+        return {
+            "frames": self.decoder.frames, "bad_frames": sum(self.decoder.errors.values()),
+            "error_frames": self.error_frames, "bus_errors": self.bus_errors,
+        }  # fmt: skip
+
+    def _on_frame(self, frame: can.Message) -> None:
+        t_rx = time.monotonic_ns()
+        if self._logger is not None:
+            self._logger(frame)
+        if frame.is_error_frame:
+            self.error_frames += 1
+            return
+        msg = self.decoder.decode(frame.arbitration_id, frame.data, self._device_now())
+        if msg is not None and self._deliver is not None:
+            self._deliver(msg, t_rx)
+
+    def on_bus_error(self, exc: Exception) -> None:
+        self.bus_errors += 1
+        if self._lost is not None:
+            self._lost(f"bus failed: {exc}")
+
+
+class _ErrorListener(can.Listener):
+    """A bus that raises in the Notifier's reader is a lost link."""
+
+    def __init__(self, transport: CanTransport) -> None:
+        self.transport = transport
+
+    def on_message_received(self, msg: can.Message) -> None:
+        pass
+
+    def on_error(self, exc: Exception) -> None:
+        self.transport.on_bus_error(exc)
+
+
+@register("can")
+class CanHal(LinkHal):
+    """The board on CAN: python-can `interface` and `channel` (e.g. socketcan can0; virtual;
+    hammer_tcp 127.0.0.1:PORT between processes on one machine)."""
+
+    def __init__(
+        self, interface: str, channel: str, bitrate: int = 500_000,
+        link: LinkSettings | None = None, log_path: Path | None = None,
+    ) -> None:  # fmt: skip
+        self.can = CanTransport(interface, channel, bitrate, log_path)
+        super().__init__(self.can, link)
+
+    async def close(self) -> None:
+        await super().close()
+        self.can.finish()
