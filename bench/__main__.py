@@ -458,6 +458,7 @@ BENCHMARKS = {
     "telemetry_records_per_s": telemetry_records_per_s,
     "fuzz_frames": lambda: _emit(**link.fuzz_frames()),
     "serial_latency": lambda: _emit(**link.serial_latency()),
+    "can_link": lambda: _emit(**link.can_link()),
 }
 
 

@@ -11,16 +11,20 @@ import select
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import tty
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 
 from firmware_sim import protocol as p
+from hal.can import CanHal
+from hal.link import LinkHal
 from hal.serial import SerialHal
-from hal.types import ReflexPolicy
+from hal.types import ImpactEvent, ReflexPolicy
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -85,20 +89,22 @@ def fuzz_frames(n: int = 1_000_000, seed: int = 1) -> dict[str, Any]:
     }  # fmt: skip
 
 
-class _TimedSerialHal(SerialHal):
-    """Notes each event frame's device time and host receipt time."""
+def _timed(hal: LinkHal) -> list[tuple[str, int, int]]:
+    """Notes each event message's device time and host receipt time, as it arrives."""
+    receipts: list[tuple[str, int, int]] = []
+    deliver = hal._on_message
 
-    def __init__(self, port: str) -> None:
-        super().__init__(port)
-        self.receipts: list[tuple[str, int, int]] = []
-
-    def _on_message(self, msg: p.Message, t_rx: int) -> None:
+    def note(msg: p.Message, t_rx: int) -> None:
         if isinstance(msg, p.Impact):
-            self.receipts.append(("impact", msg.t_ns, t_rx))
-        elif isinstance(msg, p.Samples):  # sent once its last sample is taken
+            receipts.append(("impact", msg.t_ns, t_rx))
+        elif isinstance(msg, p.Samples):  # a batch goes out when its tenth sample is taken
             last = msg.t0_ns + msg.period_ns * (len(msg.i_ant_mA) - 1)
-            self.receipts.append(("samples", last, t_rx))
-        super()._on_message(msg, t_rx)
+            if (last + msg.period_ns) % 10_000_000 == 0:  # (on CAN: the frame of that sample)
+                receipts.append(("samples", last, t_rx))
+        deliver(msg, t_rx)
+
+    hal._on_message = note  # type: ignore[method-assign]
+    return receipts
 
 
 def _pcts(values_ns: list[int]) -> dict[str, float]:
@@ -114,33 +120,87 @@ def _pcts(values_ns: list[int]) -> dict[str, float]:
     }
 
 
+def _board(*args: str) -> tuple[subprocess.Popen[str], dict[str, Any]]:
+    board = subprocess.Popen(
+        [sys.executable, "-m", "firmware_sim", *args],
+        cwd=REPO, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
+    )  # fmt: skip
+    assert board.stdout is not None
+    return board, json.loads(board.stdout.readline())
+
+
 def serial_latency(seconds: float = 10.0, commands: int = 1000) -> dict[str, Any]:
-    """A firmware_sim process on a pty, the partial reflex for `seconds`, then `commands`
-    reflex commands one after the other, each awaited until its ack."""
+    """A firmware_sim process on a pty, the partial reflex for `seconds` (a new t_s after
+    every impact, as auto sends), then `commands` reflex commands one after the other, each
+    awaited until its ack."""
     with tempfile.TemporaryDirectory() as tmp:
-        link = Path(tmp) / "board"
-        board = subprocess.Popen(
-            [sys.executable, "-m", "firmware_sim", "--serial-pty", "--symlink", str(link)],
-            cwd=REPO, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
-        )  # fmt: skip
+        board, first = _board("--serial-pty", "--symlink", str(Path(tmp) / "board"))
         try:
-            assert board.stdout is not None
-            first = json.loads(board.stdout.readline())
-            return asyncio.run(_measure(str(link), first["t0_monotonic_ns"], seconds, commands))
+            hal = SerialHal(first["port"])
+            doc = asyncio.run(_measure(hal, first["t0_monotonic_ns"], seconds, commands))
         finally:
             board.terminate()
             board.wait(10)
+    return {"name": "serial_latency", "value": doc["event_to_host"]["impact"].get("p99_us"),
+            "unit": "us", **doc, "pty_floor_round_trip": _pty_floor(),
+            "detail": f"over a pty to a firmware_sim process; cpus {os.cpu_count()}"}  # fmt: skip
 
 
-async def _measure(port: str, t0_board_ns: int, seconds: float, commands: int) -> dict[str, Any]:
-    hal = _TimedSerialHal(port)
+def can_link(seconds: float = 10.0, commands: int = 1000, bitrate: int = 500_000) -> dict[str, Any]:
+    """The same over CAN (hammer_tcp on loopback) to a firmware_sim process, and the bus
+    load: every frame on the bus counted by a third node, at (47 + 8·dlc) bits plus
+    worst-case stuffing, over `seconds` at `bitrate`."""
+    board, first = _board("--can-interface", "hammer_tcp", "--can-channel", "127.0.0.1:0")
+    channel = first["can_channel"]
+    frames: list[int] = []
+    done = threading.Event()
+
+    def listen() -> None:
+        monitor = can.Bus(interface="hammer_tcp", channel=channel)
+        while not done.is_set():
+            msg = monitor.recv(0.05)
+            if msg is not None and started.is_set():
+                frames.append(msg.dlc)
+        monitor.shutdown()
+
+    started = threading.Event()
+    listener = threading.Thread(target=listen, daemon=True)
+    listener.start()
+    try:
+        hal = CanHal("hammer_tcp", channel, bitrate)
+        doc = asyncio.run(_measure(hal, first["t0_monotonic_ns"], seconds, commands, started))
+    finally:
+        done.set()
+        listener.join(5)
+        board.terminate()
+        board.wait(10)
+    dlc = np.array(frames, dtype=np.int64)
+    bits = 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4  # stuffing: one bit per four, at worst
+    return {
+        "name": "can_link", "value": float(bits.sum() / seconds / bitrate * 100.0),
+        "unit": "% bus load", "bitrate": bitrate, "frames_per_s": dlc.size / seconds, **doc,
+        "detail": "python-can hammer_tcp on loopback to a firmware_sim process",
+    }  # fmt: skip
+
+
+async def _measure(
+    hal: LinkHal, t0_board_ns: int, seconds: float, commands: int,
+    started: threading.Event | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    receipts = _timed(hal)
     await hal.open()
     await hal.command(ReflexPolicy("partial", 0.0305))
+    if started is not None:
+        started.set()
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         await asyncio.sleep(0.01)
         await hal.heartbeat()
-        hal.drain()
+        for event in hal.drain():
+            if isinstance(event, ImpactEvent):
+                await hal.command(ReflexPolicy("partial", 0.0305))
+    if started is not None:
+        started.clear()
     round_trips = []
     for _ in range(commands):
         t = time.monotonic_ns()
@@ -149,15 +209,10 @@ async def _measure(port: str, t0_board_ns: int, seconds: float, commands: int) -
         await hal.heartbeat()
     await hal.close()
     late: dict[str, list[int]] = {"impact": [], "samples": []}
-    for kind, t_dev, t_rx in hal.receipts:
+    for kind, t_dev, t_rx in receipts:
         late[kind].append(t_rx - (t0_board_ns + t_dev))
-    return {
-        "name": "serial_latency", "value": _pcts(late["impact"]).get("p99_us"), "unit": "us",
-        "event_to_host": {k: _pcts(v) for k, v in late.items()},
-        "command_to_ack": _pcts(round_trips), "pty_floor_round_trip": _pty_floor(),
-        "link": hal.counters(),
-        "detail": f"over a pty to a firmware_sim process; cpus {os.cpu_count()}",
-    }  # fmt: skip
+    return {"event_to_host": {k: _pcts(v) for k, v in late.items()},
+            "command_to_ack": _pcts(round_trips), "link": hal.counters()}  # fmt: skip
 
 
 _ECHO = """

@@ -15,38 +15,21 @@ POSTERIOR = -1.0
 ANTERIOR = 1.0
 
 
-@jitclass([("level", float64)])
-class IdealClosedLoop:
-    """Force along the motion (thesis §4.1): posterior at each impact, anterior at reversal."""
-
-    def __init__(self) -> None:
-        self.level = POSTERIOR
-
-    def drive(self, t: float) -> tuple[float, float, float, float]:
-        return self.level, 0.0, 0.0, 0.0
-
-    def next_scheduled(self) -> float:
-        return math.inf
-
-    def on_impact(self, t: float, speed_before: float, speed_after: float) -> None:
-        self.level = POSTERIOR
-
-    def on_reversal(self, t: float, x: float) -> None:
-        # the sphere was moving along the force; it now moves the other way
-        self.level = -self.level
-
-    def on_scheduled(self, t: float) -> None:
-        pass
+_CONSTANT, _PARTIAL, _IDEAL = 0, 1, 2
 
 
-@jitclass([("level", float64), ("t_s", float64), ("t_switch", float64)])
-class PartiallyClosedLoop:
-    """Posterior at every impact, anterior t_s after it (thesis §4.2); t = 0 acts as an impact."""
+@jitclass([("mode", int64), ("level", float64), ("t_s", float64), ("t_switch", float64)])
+class Reflex:
+    """The policies that switch at the sphere's own events, as one compiled type: the ideal
+    closed loop (§4.1), the partially closed loop (§4.2) and a constant level. One type means
+    one compile of the plant per process for all three (numba cannot cache a kernel that takes
+    a jitclass, and each compile costs seconds). Made by the three constructors below."""
 
-    def __init__(self, t_s: float) -> None:
+    def __init__(self, mode: int, level: float, t_s: float) -> None:
+        self.mode = mode
+        self.level = level
         self.t_s = t_s
-        self.level = POSTERIOR
-        self.t_switch = t_s
+        self.t_switch = t_s if mode == _PARTIAL else math.inf
 
     def drive(self, t: float) -> tuple[float, float, float, float]:
         return self.level, 0.0, 0.0, 0.0
@@ -55,15 +38,34 @@ class PartiallyClosedLoop:
         return self.t_switch
 
     def on_impact(self, t: float, speed_before: float, speed_after: float) -> None:
-        self.level = POSTERIOR
-        self.t_switch = t + self.t_s
+        if self.mode != _CONSTANT:
+            self.level = POSTERIOR
+        if self.mode == _PARTIAL:
+            self.t_switch = t + self.t_s
 
     def on_reversal(self, t: float, x: float) -> None:
-        pass
+        if self.mode == _IDEAL:  # the sphere was moving along the force; now the other way
+            self.level = -self.level
 
     def on_scheduled(self, t: float) -> None:
-        self.level = ANTERIOR
-        self.t_switch = math.inf
+        if self.mode == _PARTIAL:
+            self.level = ANTERIOR
+            self.t_switch = math.inf
+
+
+def IdealClosedLoop() -> Reflex:
+    """Force along the motion (thesis §4.1): posterior at each impact, anterior at reversal."""
+    return Reflex(_IDEAL, POSTERIOR, 0.0)
+
+
+def PartiallyClosedLoop(t_s: float) -> Reflex:
+    """Posterior at every impact, anterior t_s after it (thesis §4.2); t = 0 acts as an impact."""
+    return Reflex(_PARTIAL, POSTERIOR, t_s)
+
+
+def ConstantLevel(level: float) -> Reflex:
+    """A fixed drive level that ignores every event: a device whose reflex did not fire."""
+    return Reflex(_CONSTANT, level, 0.0)
 
 
 @jitclass([("freq", float64), ("n_next", int64), ("level", float64)])
@@ -103,29 +105,6 @@ class OpenLoopSine:
     def drive(self, t: float) -> tuple[float, float, float, float]:
         cycles = self.freq * t
         return 0.0, -1.0, 2.0 * math.pi * self.freq, 2.0 * math.pi * (cycles - math.floor(cycles))
-
-    def next_scheduled(self) -> float:
-        return math.inf
-
-    def on_impact(self, t: float, speed_before: float, speed_after: float) -> None:
-        pass
-
-    def on_reversal(self, t: float, x: float) -> None:
-        pass
-
-    def on_scheduled(self, t: float) -> None:
-        pass
-
-
-@jitclass([("level", float64)])
-class ConstantLevel:
-    """A fixed drive level that ignores every event: a device whose reflex did not fire."""
-
-    def __init__(self, level: float) -> None:
-        self.level = level
-
-    def drive(self, t: float) -> tuple[float, float, float, float]:
-        return self.level, 0.0, 0.0, 0.0
 
     def next_scheduled(self) -> float:
         return math.inf

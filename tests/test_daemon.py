@@ -271,6 +271,13 @@ def test_the_annotated_example_config_loads() -> None:
         ("[robot]\nk = -1\n", [], "robot.k"),
         ("", ["--rate", "1e9"], "--rate"),
         ("", ["--strategy", "fast"], "--strategy"),
+        ("[hal]\nbackend = 'serial'\n", [], "hal.port"),
+        ("[hal]\nbackend = 'serial'\nport = '/dev/null'\n", [], "loop.clock = 'virtual'"),
+        ("[hal]\nbackend = 'can'\ncan_interface = 'virtual'\n", [], "hal.can_channel"),
+        ("[hal]\nbitrate = 5\n", [], "hal.bitrate"),
+        ("[hal]\non_link_loss = 'pray'\n", [], "hal.on_link_loss"),
+        ("", ["--can-log", "run.txt"], "hal.can_log"),
+        ("", ["--hal", "serial", "--port", "/nonexistent/tty", "--clock", "real"], "/nonexistent"),
     ],
 )
 def test_bad_config_and_flags_exit_2_naming_the_field(
