@@ -83,7 +83,7 @@ class LinkHal:
 
     def __init__(self, transport: Transport, link: LinkSettings | None = None) -> None:
         self.transport = transport
-        self.port = transport.name
+        self.name = transport.name
         self.link = link or LinkSettings()
         self.frames_lost = self.retransmits = self.reconnects = self.nacks = self.unsent = 0
         self._up = False
@@ -97,7 +97,6 @@ class LinkHal:
         self._last_rx_ns = self._last_heartbeat_ns = time.monotonic_ns()
         self._coils_off = True
         self._reconnect: asyncio.Task[None] | None = None
-        self._info: DeviceInfo | None = None
 
     # --- the HAL contract -------------------------------------------------------------------
 
@@ -110,7 +109,7 @@ class LinkHal:
             except OSError as err:  # LinkError among them
                 last = str(err)
             if time.monotonic() + delay > deadline:
-                raise LinkError(f"{self.port}: no board answered in "
+                raise LinkError(f"{self.name}: no board answered in "
                                 f"{self.link.open_timeout_s:g} s ({last})")  # fmt: skip
             await asyncio.sleep(delay)
             delay = min(2 * delay, self.link.backoff_s[1])
@@ -197,16 +196,15 @@ class LinkHal:
             raise
         if not isinstance(reply, p.HelloReply):
             self._disconnect()
-            raise LinkError(f"{self.port}: the board refused the hello")
+            raise LinkError(f"{self.name}: the board refused the hello")
         if reply.version != p.PROTOCOL_VERSION:
             self._disconnect()
-            raise LinkError(f"{self.port}: protocol version {reply.version}, "
+            raise LinkError(f"{self.name}: protocol version {reply.version}, "
                             f"this host speaks {p.PROTOCOL_VERSION}")  # fmt: skip
         self._last_heartbeat_ns = time.monotonic_ns()  # a hello feeds the board's watchdog
         caps = frozenset(c for i, c in enumerate(p.CAPABILITIES) if reply.capabilities >> i & 1)
-        self._info = DeviceInfo(f"board on {self.port}", reply.version, caps, reply.i_max_mA / 1e3)
         await self._transact(p.Heartbeat(self._next_seq()))  # its ack sets the device time
-        return self._info
+        return DeviceInfo(f"board on {self.name}", reply.version, caps, reply.i_max_mA / 1e3)
 
     def _disconnect(self) -> None:
         if self._up:
@@ -214,14 +212,14 @@ class LinkHal:
         self._up = False
         for future in self._waiting.values():
             if not future.done():
-                future.set_exception(LinkError(f"{self.port}: link lost"))
+                future.set_exception(LinkError(f"{self.name}: link lost"))
         self._waiting.clear()
 
     def _lose_link(self, why: str) -> None:
         if not self._up:
             return
         self._disconnect()
-        self._events.append(FaultEvent(self.now(), "link_lost", f"{self.port}: {why}"))
+        self._events.append(FaultEvent(self.now(), "link_lost", f"{self.name}: {why}"))
         if self._reconnect is None or self._reconnect.done():
             self._reconnect = asyncio.get_running_loop().create_task(self._reconnect_loop())
 
@@ -238,7 +236,7 @@ class LinkHal:
             self.reconnects += 1
             self._coils_off = True  # a hello leaves the board's coils off
             self._events.append(
-                FaultEvent(self.now(), "link_restored", f"{self.port}: after {attempts} attempts")
+                FaultEvent(self.now(), "link_restored", f"{self.name}: after {attempts} attempts")
             )
             return
 
@@ -283,7 +281,7 @@ class LinkHal:
         finally:
             self._waiting.pop(msg.seq, None)
         if isinstance(msg, p.Hello):
-            raise LinkError(f"{self.port}: no answer to the hello")
+            raise LinkError(f"{self.name}: no answer to the hello")
         self._events.append(FaultEvent(self.now(), "unacked",
                                        f"{type(msg).__name__}: no ack after "
                                        f"{self.link.retries + 1} tries"))  # fmt: skip
