@@ -88,8 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         corrupt_rate=args.corrupt_rate, drop_rate=args.drop_rate, delay_ms=args.delay_ms,
         stuck_laser=args.stuck_laser, miss_rate=args.miss_rate,
     )  # fmt: skip
-    board = Board(params, settings, injection, emit)
-    board.device.warm_up()  # before the port exists: a host that finds it finds it ready
+    board = Board.warmed_up(params, settings, injection, emit)  # before the port exists
     shell: BoardShell
     try:
         shell, where, close = _open(args, board, emit)

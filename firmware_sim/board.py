@@ -52,9 +52,14 @@ class Board:
         self._laser_flagged = False
         self._mode = "off"
 
-    def power_on(self, t_ns: int) -> None:
-        self.device.warm_up()
-        self.device.power_on(t_ns)
+    @classmethod
+    def warmed_up(
+        cls, params: HammerParams, settings: DeviceSettings, injection: Injection, log: Log
+    ) -> Board:
+        """A board whose plant is compiled: ready before any host can reach it."""
+        board = cls(params, settings, injection, log)
+        board.device.warm_up()
+        return board
 
     def inject(self, name: str, value: float, t_ns: int) -> None:
         """Fault injection: one of protocol.INJECTIONS from now on."""

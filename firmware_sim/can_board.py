@@ -4,7 +4,6 @@ a bus-off: nothing sent or heard for that long."""
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -16,7 +15,7 @@ from firmware_sim import can_protocol as cp
 from firmware_sim import protocol as p
 from firmware_sim.board import Board, Injection, Log
 from firmware_sim.device import DeviceSettings
-from firmware_sim.shell import BoardShell
+from firmware_sim.shell import BoardShell, in_thread
 
 
 class CanBoard(BoardShell):
@@ -74,16 +73,11 @@ def can_board_thread(
     """A board on a python-can bus, run by a thread of this process (tests, benchmarks)."""
     settings = settings or DeviceSettings()
     records = log if log is not None else []
-    board = Board(params, settings, Injection(), records.append)
-    board.device.warm_up()
+    board = Board.warmed_up(params, settings, Injection(), records.append)
     bus = can.Bus(interface=interface, channel=channel)
     shell = CanBoard(board, bus, settings.seed, records.append)
-    done = threading.Event()
-    thread = threading.Thread(target=shell.run, args=(done.is_set,), daemon=True)
-    thread.start()
     try:
-        yield shell
+        with in_thread(shell):
+            yield shell
     finally:
-        done.set()
-        thread.join(5.0)
         bus.shutdown()

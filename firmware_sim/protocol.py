@@ -210,22 +210,39 @@ class Ack(Message):
 
 
 @dataclass(frozen=True)
-class Nack(Message):
+class _CodeAndText(Message):
+    """FORMAT's fields, the last a code from CODES, then `detail` as UTF-8 (cut to TEXT_MAX)."""
+
+    CODES: ClassVar[tuple[str, ...]]
+    TEXT_MAX: ClassVar[int]
+    def _parts(self) -> tuple[tuple[object, ...], str]:
+        """The head's fields and the text."""
+        raise NotImplementedError
+
+    def pack(self) -> bytes:
+        head, text = self._parts()
+        return self.FORMAT.pack(*head) + text.encode()[: self.TEXT_MAX]
+
+    @classmethod
+    def unpack(cls, seq: int, body: bytes) -> Message:
+        head = _head(cls, body)
+        if head[-1] >= len(cls.CODES):
+            raise ProtocolError("value", f"{cls.__name__} code {head[-1]}")
+        return cls(seq, *head, _text(body[cls.FORMAT.size :]))  # type: ignore[call-arg]
+
+
+@dataclass(frozen=True)
+class Nack(_CodeAndText):
     TYPE = 0x83
     FORMAT = struct.Struct("<HB")
+    CODES = NACK_CODES
+    TEXT_MAX = 64
     ref: int = 0
     code: int = 0  # NACK_CODES
     detail: str = ""
 
-    def pack(self) -> bytes:
-        return self.FORMAT.pack(self.ref, self.code) + self.detail.encode()[:64]
-
-    @classmethod
-    def unpack(cls, seq: int, body: bytes) -> Message:
-        ref, code = _head(cls, body)
-        if code >= len(NACK_CODES):
-            raise ProtocolError("value", f"Nack code {code}")
-        return cls(seq, ref, code, _text(body[cls.FORMAT.size :]))
+    def _parts(self) -> tuple[tuple[object, ...], str]:
+        return (self.ref, self.code), self.detail
 
 
 @dataclass(frozen=True)
@@ -285,22 +302,17 @@ class Samples(Message):
 
 
 @dataclass(frozen=True)
-class Fault(Message):
+class Fault(_CodeAndText):
     TYPE = 0x86
     FORMAT = struct.Struct("<QB")
+    CODES = FAULT_CODES
+    TEXT_MAX = 128
     t_ns: int = 0
     code: int = 0  # FAULT_CODES
     detail: str = ""
 
-    def pack(self) -> bytes:
-        return self.FORMAT.pack(self.t_ns, self.code) + self.detail.encode()[:128]
-
-    @classmethod
-    def unpack(cls, seq: int, body: bytes) -> Message:
-        t_ns, code = _head(cls, body)
-        if code >= len(FAULT_CODES):
-            raise ProtocolError("value", f"Fault code {code}")
-        return cls(seq, t_ns, code, _text(body[cls.FORMAT.size :]))
+    def _parts(self) -> tuple[tuple[object, ...], str]:
+        return (self.t_ns, self.code), self.detail
 
 
 MESSAGES: dict[int, type[Message]] = {

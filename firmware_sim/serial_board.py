@@ -12,7 +12,6 @@ import contextlib
 import errno
 import os
 import select
-import threading
 import time
 import tty
 from collections.abc import Iterator
@@ -26,7 +25,7 @@ from estimator.params import HammerParams
 from firmware_sim import protocol as p
 from firmware_sim.board import Board, Injection, Log
 from firmware_sim.device import DeviceSettings
-from firmware_sim.shell import BoardShell
+from firmware_sim.shell import BoardShell, in_thread
 
 
 class PtyLink:
@@ -129,17 +128,12 @@ def board_thread(
     """A board on a fresh pty, run by a thread of this process (tests, benchmarks)."""
     settings = settings or DeviceSettings()
     records = log if log is not None else []
-    board = Board(params, settings, injection or Injection(), records.append)
-    board.device.warm_up()
+    board = Board.warmed_up(params, settings, injection or Injection(), records.append)
     link = PtyLink(None)
     link.open()
     shell = SerialBoard(board, link, settings.seed, records.append)
-    done = threading.Event()
-    thread = threading.Thread(target=shell.run, args=(done.is_set,), daemon=True)
-    thread.start()
     try:
-        yield shell
+        with in_thread(shell):
+            yield shell
     finally:
-        done.set()
-        thread.join(5.0)
         link.remove()

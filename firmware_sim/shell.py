@@ -8,9 +8,11 @@ from __future__ import annotations
 import json
 import os
 import select
+import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -122,3 +124,16 @@ class BoardShell:
             self._down_until_ns = now + round(inj.disconnect_s * 1e9)
             inj.disconnect_s = 0.0
             self.link_down()
+
+
+@contextmanager
+def in_thread(shell: BoardShell) -> Iterator[None]:
+    """`shell` runs in a thread of this process meanwhile (tests, benchmarks)."""
+    done = threading.Event()
+    thread = threading.Thread(target=shell.run, args=(done.is_set,), daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join(5.0)
