@@ -57,6 +57,12 @@ class CanBoard(BoardShell):
                 except can.CanError:
                     self.tx_dropped += 1
 
+    def link_down(self) -> None:
+        """Bus-off: the node stays on the bus, silent (the shell sees to that)."""
+
+    def link_up(self) -> None:
+        """Back from bus-off."""
+
     def stats(self) -> dict[str, object]:
         return {"tx_dropped_frames": self.tx_dropped, "rx_errors": self.decoder.errors,
                 "error_frames": self.error_frames}  # fmt: skip

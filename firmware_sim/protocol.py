@@ -16,6 +16,7 @@ from __future__ import annotations
 import binascii
 import math
 import struct
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -210,14 +211,15 @@ class Ack(Message):
 
 
 @dataclass(frozen=True)
-class _CodeAndText(Message):
+class _CodeAndText(Message, ABC):
     """FORMAT's fields, the last a code from CODES, then `detail` as UTF-8 (cut to TEXT_MAX)."""
 
     CODES: ClassVar[tuple[str, ...]]
     TEXT_MAX: ClassVar[int]
+
+    @abstractmethod
     def _parts(self) -> tuple[tuple[object, ...], str]:
         """The head's fields and the text."""
-        raise NotImplementedError
 
     def pack(self) -> bytes:
         head, text = self._parts()

@@ -10,6 +10,7 @@ import os
 import select
 import threading
 import time
+from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -22,7 +23,7 @@ from firmware_sim.board import Board, Log
 _MAX_IDLE_S = 0.005  # look at the link and stdin at least this often
 
 
-class BoardShell:
+class BoardShell(ABC):
     """Runs `board` until `stop()` returns True; subclasses move the frames."""
 
     def __init__(self, board: Board, seed: int, emit: Log) -> None:
@@ -40,16 +41,19 @@ class BoardShell:
 
     # --- what a transport provides ------------------------------------------------------------
 
+    @abstractmethod
     def receive(self, timeout_s: float) -> list[p.Message]:
         """Wait up to timeout_s for host messages."""
-        raise NotImplementedError
 
+    @abstractmethod
     def transmit(self, messages: list[p.Message]) -> None:
-        raise NotImplementedError
+        """Send to the host (never blocks: what finds no way out is counted)."""
 
+    @abstractmethod
     def link_down(self) -> None:
-        """The injected disconnect begins."""
+        """The injected disconnect begins (the shell sends and hears nothing until link_up)."""
 
+    @abstractmethod
     def link_up(self) -> None:
         """…and ends."""
 
