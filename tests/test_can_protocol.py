@@ -195,4 +195,6 @@ def test_a_run_captured_by_python_can_replays_through_the_decoder(
     assert sum(isinstance(m, p.Samples) for m in replayed) == n_samples
     commands = [m for m in replayed if isinstance(m, p.SetReflex)]
     assert [m.mode for m in commands] == [1, 0]  # partial, then off at close
-    assert sum(isinstance(m, p.Hello) for m in replayed) == 1
+    first_command = next(k for k, m in enumerate(replayed) if isinstance(m, p.SetReflex))
+    assert any(isinstance(m, p.Hello) for m in replayed[:first_command])  # (retransmitted
+    assert any(isinstance(m, p.HelloReply) for m in replayed[:first_command])  # when late)

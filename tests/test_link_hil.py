@@ -126,9 +126,11 @@ class Daemon(Process):
         super().__init__([*argv, "--summary-json", "-", *args], "stderr")
 
     def finish(self, timeout: float) -> tuple[int, dict[str, Any]]:
-        out, _ = self.proc.communicate(timeout=timeout)
+        """Wait for the exit; the summary from stdout (stderr is the reader thread's)."""
+        self.proc.wait(timeout=timeout)
         self._reader.join(5)
-        return self.proc.returncode, json.loads(out)
+        assert self.proc.stdout is not None
+        return self.proc.returncode, json.loads(self.proc.stdout.read())
 
 
 def _host(board: Board, *args: str) -> Daemon:
