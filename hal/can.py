@@ -45,7 +45,7 @@ class CanTransport:
         try:
             bus = can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate)
         except (can.CanError, OSError, ValueError) as err:
-            raise ConnectionError(f"{self.name}: {err}") from None
+            raise ConnectionError(str(err)) from None
         self._deliver, self._lost, self._device_now = deliver, lost, device_now
         if self.log_path is not None and self._logger is None:  # one capture across reconnects
             self._logger = can.Logger(str(self.log_path))
@@ -58,7 +58,7 @@ class CanTransport:
     def send(self, msg: p.Message) -> None:
         bus = self._bus
         if bus is None:
-            raise ConnectionError(f"{self.name}: not open")
+            raise ConnectionError("not open")
         for can_id, data in cp.to_frames(msg):
             frame = can.Message(
                 arbitration_id=can_id, data=data, is_extended_id=False, timestamp=time.time()
@@ -67,7 +67,7 @@ class CanTransport:
                 bus.send(frame)
             except can.CanError as err:
                 self.bus_errors += 1
-                raise ConnectionError(f"{self.name}: {err}") from None
+                raise ConnectionError(str(err)) from None
             if self._logger is not None:
                 self._logger(frame)
 

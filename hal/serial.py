@@ -38,11 +38,11 @@ class SerialTransport:
 
     def send(self, msg: p.Message) -> None:
         if self._ser is None:
-            raise ConnectionError(f"{self.name}: not open")
+            raise ConnectionError("not open")
         try:
             self._ser.write(p.encode(msg))
         except serial.SerialException as err:
-            raise ConnectionError(f"{self.name}: {err}") from None
+            raise ConnectionError(str(err)) from None
 
     def close(self) -> None:
         ser, self._ser = self._ser, None
