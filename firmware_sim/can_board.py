@@ -44,9 +44,10 @@ class CanBoard(BoardShell):
             for can_id, data in cp.to_frames(msg):
                 if inj.drop_rate > 0 and self.rng.random() < inj.drop_rate:
                     continue
-                corrupt = inj.corrupt_rate > 0 and self.rng.random() < inj.corrupt_rate * 8 * len(
-                    data
-                )
+                # corrupt_rate is per byte, as on the serial link: a frame of n bytes is hit
+                # with 1 − (1 − rate)^n
+                hit = 1.0 - (1.0 - inj.corrupt_rate) ** len(data)
+                corrupt = inj.corrupt_rate > 0 and self.rng.random() < hit
                 frame = (
                     can.Message(is_error_frame=True, arbitration_id=can_id)
                     if corrupt  # the receivers' CRC check fails: the bus signals an error frame
