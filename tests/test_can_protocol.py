@@ -18,7 +18,9 @@ from estimator.params import HammerParams
 from firmware_sim import can_protocol as c
 from firmware_sim import protocol as p
 from firmware_sim.can_board import CanBoard, can_board_thread
+from firmware_sim.device import DeviceSettings
 from hal.can import CanHal
+from hal.link import LinkSettings
 from hal.types import CurrentSamples, Event, ImpactEvent, ReflexPolicy
 
 DBC = cantools.database.load_file(Path(c.__file__).with_name("hammer.dbc"))
@@ -173,7 +175,10 @@ def test_a_run_captured_by_python_can_replays_through_the_decoder(
     capture = tmp_path / f"run{suffix}"
 
     async def session(board: CanBoard) -> list[Event]:
-        hal = CanHal("virtual", f"capture-{suffix}", log_path=capture)
+        # the board is a thread of this busy test process: a generous link timeout (and
+        # watchdog, below), so that the capture under test is of one driven session
+        link = LinkSettings(link_timeout_s=2.0)
+        hal = CanHal("virtual", f"capture-{suffix}", link=link, log_path=capture)
         await hal.open()
         await hal.command(ReflexPolicy("partial", 0.03))
         events: list[Event] = []
@@ -183,9 +188,11 @@ def test_a_run_captured_by_python_can_replays_through_the_decoder(
                 await hal.heartbeat()
             events += hal.drain()
         await hal.close()
+        assert hal.counters()["reconnects"] == 0, events
         return events + hal.drain()  # what came in before the close
 
-    with can_board_thread(HammerParams(), "virtual", f"capture-{suffix}") as board:
+    patient = DeviceSettings(watchdog_ns=500_000_000)
+    with can_board_thread(HammerParams(), "virtual", f"capture-{suffix}", patient) as board:
         events = asyncio.run(session(board))
     replayed = c.replay((m.arbitration_id, m.data) for m in can.LogReader(str(capture)))
     live = [(e.seq, e.t_ns, e.dt_ns) for e in events if isinstance(e, ImpactEvent)]

@@ -41,8 +41,16 @@ from firmware_sim.serial_board import board_thread
 from hal.base import open_backend
 from hal.can import CanHal
 from hal.clock import Clock, RealClock, VirtualClock
+from hal.link import LinkSettings
 from hal.serial import SerialHal
-from hal.types import CoilCommand, CurrentSamples, Event, ImpactEvent, ReflexPolicy
+from hal.types import (
+    CoilCommand,
+    CurrentSamples,
+    Event,
+    FaultEvent,
+    ImpactEvent,
+    ReflexPolicy,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 PARAMS = HammerParams()
@@ -91,15 +99,20 @@ def _bench(backend: str) -> Iterator[Bench]:
         yield Bench(hal, clock, hal.device, clock.now_ns)  # type: ignore[attr-defined]
         return
     clock = RealClock()
+    # the board is a thread of this (busy) test process: a watchdog and a link timeout that a
+    # starved thread does not trip, since either stops the drive under test (both are tested
+    # on their own: the device watchdog below, the links in test_link_hil.py)
+    link = LinkSettings(link_timeout_s=2.0)
+    patient = DeviceSettings(watchdog_ns=500_000_000)
     try:
         if backend == "serial":  # the board on a pty, in a thread of this process
-            with board_thread(PARAMS) as shell:
-                hal = SerialHal(shell.link.name)
+            with board_thread(PARAMS, patient) as shell:
+                hal = SerialHal(shell.link.name, link=link)
                 yield Bench(hal, clock, shell.board.device, shell.device_ns)
         else:  # the board on python-can's virtual bus, in a thread of this process
             channel = f"contract-{os.getpid()}"
-            with can_board_thread(PARAMS, "virtual", channel) as can_shell:
-                hal = CanHal("virtual", channel)
+            with can_board_thread(PARAMS, "virtual", channel, patient) as can_shell:
+                hal = CanHal("virtual", channel, link=link)
                 yield Bench(hal, clock, can_shell.board.device, can_shell.device_ns)
     finally:
         clock.close()
@@ -117,7 +130,9 @@ def test_hal_contract(backend: str) -> None:
             times = [e.t_ns for e in events if isinstance(e, kind)]
             assert times == sorted(times)
         impacts = [e for e in events if isinstance(e, ImpactEvent)]
-        assert len(impacts) >= 4 and [e.seq for e in impacts] == list(range(1, len(impacts) + 1))
+        faults = [e for e in events if isinstance(e, FaultEvent)]
+        assert len(impacts) >= 4, faults
+        assert [e.seq for e in impacts] == list(range(1, len(impacts) + 1))
         assert all(e.dt_ns is not None and e.dt_ns > 0 for e in impacts)
         batches = [e for e in events if isinstance(e, CurrentSamples)]
         i_post = np.concatenate([b.i_post_A for b in batches])
@@ -134,8 +149,14 @@ def test_hal_contract(backend: str) -> None:
         coasting = bench.device.true_speeds[n_before:]
         assert len(coasting) >= 3 and np.all(np.diff(coasting) < 0)
 
+    async def closing(bench: Bench) -> None:
+        try:
+            await go(bench)
+        finally:
+            await bench.hal.close()  # again, or for the first time if an assertion failed
+
     with _bench(backend) as bench:
-        asyncio.run(go(bench))
+        asyncio.run(closing(bench))
 
 
 def test_open_backend_names_the_choices() -> None:
