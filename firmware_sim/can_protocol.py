@@ -184,7 +184,6 @@ class CanDecoder:
             msg = p.Heartbeat(v[0])
         elif name == "SetReflex":
             msg = p.SetReflex(v[0], v[1], (v[2] | v[3] << 16) * US, v[4])
-            p.SetReflex.unpack(msg.seq, msg.pack())  # the serial decoder's value checks
         elif name == "SetCurrents":
             at = v[3] | v[4] << 16
             at_ns = 0 if at == 0 else unwrap_us(at, now_ns, bits=24)
@@ -193,19 +192,14 @@ class CanDecoder:
             msg = p.Restart(v[0], v[1])
         elif name == "Inject":
             msg = p.Inject(v[0], v[1], v[2])
-            p.Inject.unpack(msg.seq, msg.pack())
         elif name == "HelloReply":
             msg = p.HelloReply(v[0], v[0], v[1], v[2], v[3], now_ns)
         elif name == "Ack":
             msg = p.Ack(v[0], v[0], unwrap_us(v[2], now_ns), v[1])
         elif name == "Nack":
-            if v[1] >= len(p.NACK_CODES):
-                raise p.ProtocolError("value", f"Nack code {v[1]}")
             msg = p.Nack(v[0], v[0], v[1])
         elif name == "Fault":
-            if v[1] >= len(p.FAULT_CODES):
-                raise p.ProtocolError("value", f"Fault code {v[1]}")
             msg = p.Fault(0, unwrap_us(v[0], now_ns), v[1], "")
         else:  # Sample
             msg = p.Samples(0, unwrap_us(v[0], now_ns), 1_000_000, (v[1],), (v[2],))
-        return msg
+        return msg.checked()  # the same value checks as the serial decoder

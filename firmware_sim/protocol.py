@@ -67,13 +67,24 @@ class Message:
     def _fields(self) -> tuple[object, ...]:
         return ()
 
+    def invalid(self) -> str | None:
+        """What is wrong with the values (None: nothing): every decoder, serial or CAN, asks."""
+        return None
+
+    def checked(self) -> Message:
+        """Self, or the value ProtocolError naming what `invalid` found."""
+        problem = self.invalid()
+        if problem is not None:
+            raise ProtocolError("value", f"{type(self).__name__} {problem}")
+        return self
+
     @classmethod
     def unpack(cls, seq: int, body: bytes) -> Message:
         if len(body) != cls.FORMAT.size:
             raise ProtocolError(
                 "length", f"{cls.__name__}: {len(body)} bytes, {cls.FORMAT.size} expected"
             )
-        return cls(seq, *cls.FORMAT.unpack(body))
+        return cls(seq, *cls.FORMAT.unpack(body)).checked()
 
 
 # --- host → device ------------------------------------------------------------------------------
@@ -112,15 +123,10 @@ class SetReflex(Message):
     def _fields(self) -> tuple[object, ...]:
         return (self.mode, self.t_s_ns, self.current_mA)
 
-    @classmethod
-    def unpack(cls, seq: int, body: bytes) -> Message:
-        msg = super().unpack(seq, body)
-        assert isinstance(msg, SetReflex)
-        if msg.mode >= len(MODES):
-            raise ProtocolError("value", f"SetReflex mode {msg.mode}")
-        if msg.mode == 1 and msg.t_s_ns == 0:
-            raise ProtocolError("value", "SetReflex partial with t_s 0")
-        return msg
+    def invalid(self) -> str | None:
+        if self.mode >= len(MODES):
+            return f"mode {self.mode}"
+        return "partial with t_s 0" if self.mode == 1 and self.t_s_ns == 0 else None
 
 
 @dataclass(frozen=True)
@@ -161,13 +167,10 @@ class Inject(Message):
     def _fields(self) -> tuple[object, ...]:
         return (self.kind, self.value)
 
-    @classmethod
-    def unpack(cls, seq: int, body: bytes) -> Message:
-        msg = super().unpack(seq, body)
-        assert isinstance(msg, Inject)
-        if msg.kind >= len(INJECTIONS) or not (math.isfinite(msg.value) and msg.value >= 0):
-            raise ProtocolError("value", f"Inject kind {msg.kind} value {msg.value}")
-        return msg
+    def invalid(self) -> str | None:
+        if self.kind >= len(INJECTIONS) or not (math.isfinite(self.value) and self.value >= 0):
+            return f"kind {self.kind} value {self.value}"
+        return None
 
 
 # --- device → host ------------------------------------------------------------------------------
@@ -225,12 +228,15 @@ class _CodeAndText(Message, ABC):
         head, text = self._parts()
         return self.FORMAT.pack(*head) + text.encode()[: self.TEXT_MAX]
 
+    def invalid(self) -> str | None:
+        code = self._parts()[0][-1]  # the head's last field
+        return None if isinstance(code, int) and 0 <= code < len(self.CODES) else f"code {code}"
+
     @classmethod
     def unpack(cls, seq: int, body: bytes) -> Message:
         head = _head(cls, body)
-        if head[-1] >= len(cls.CODES):
-            raise ProtocolError("value", f"{cls.__name__} code {head[-1]}")
-        return cls(seq, *head, _text(body[cls.FORMAT.size :]))  # type: ignore[call-arg]
+        msg = cls(seq, *head, _text(body[cls.FORMAT.size :]))  # type: ignore[call-arg]
+        return msg.checked()
 
 
 @dataclass(frozen=True)
@@ -263,13 +269,8 @@ class Impact(Message):
     def _fields(self) -> tuple[object, ...]:
         return (self.t_ns, self.impact_seq, self.dt_ns, self.t_s_ns, self.v_pre, self.v_post_prev)
 
-    @classmethod
-    def unpack(cls, seq: int, body: bytes) -> Message:
-        msg = super().unpack(seq, body)
-        assert isinstance(msg, Impact)
-        if msg.dt_ns < -1:
-            raise ProtocolError("value", f"Impact dt_ns {msg.dt_ns}")
-        return msg
+    def invalid(self) -> str | None:
+        return f"dt_ns {self.dt_ns}" if self.dt_ns < -1 else None
 
 
 @dataclass(frozen=True)
