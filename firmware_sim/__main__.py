@@ -14,10 +14,15 @@ import argparse
 import json
 import signal
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from firmware_sim import protocol as p
+
+if TYPE_CHECKING:  # the board and the plant load numba: not for --help
+    from firmware_sim.board import Board
+    from firmware_sim.shell import BoardShell
 
 
 def _rate(text: str) -> float:
@@ -68,7 +73,6 @@ def main(argv: list[str] | None = None) -> int:
     from controller.config import ConfigError, robot_config
     from firmware_sim.board import Board, Injection
     from firmware_sim.device import DeviceSettings
-    from firmware_sim.shell import BoardShell
 
     try:
         params = robot_config(args.params, {}).params()
@@ -91,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     board = Board.warmed_up(params, settings, injection, emit)  # before the port exists
     shell: BoardShell
     try:
-        shell, where, close = _open(args, board, emit)
+        shell, where, close = _open(args, board)
     except OSError as err:
         print(f"firmware_sim: {err}", file=sys.stderr)
         return 2
@@ -109,7 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _open(args: argparse.Namespace, board: Any, emit: Any) -> tuple[Any, dict[str, Any], Any]:
+def _open(
+    args: argparse.Namespace, board: Board
+) -> tuple[BoardShell, dict[str, Any], Callable[[], None]]:
     """The shell on its transport, where it is, and how to close it."""
     if args.serial_pty:
         from firmware_sim.serial_board import PtyLink, SerialBoard
@@ -120,7 +126,7 @@ def _open(args: argparse.Namespace, board: Any, emit: Any) -> tuple[Any, dict[st
         except OSError as err:
             raise OSError(f"cannot create the pty or --symlink {args.symlink}: {err}") from None
         where = {"port": str(args.symlink) if args.symlink else port, "pty": port}
-        return SerialBoard(board, link, args.seed, emit), where, link.remove
+        return SerialBoard(board, link), where, link.remove
 
     import can
 
@@ -134,7 +140,7 @@ def _open(args: argparse.Namespace, board: Any, emit: Any) -> tuple[Any, dict[st
         raise OSError(f"--can-interface {args.can_interface} --can-channel "
                       f"{args.can_channel}: {err}") from None  # fmt: skip
     where = {"can_interface": args.can_interface, "can_channel": bus.channel_info}
-    return CanBoard(board, bus, args.seed, emit), where, bus.shutdown
+    return CanBoard(board, bus), where, bus.shutdown
 
 
 if __name__ == "__main__":

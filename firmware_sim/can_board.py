@@ -13,14 +13,14 @@ import can
 from estimator.params import HammerParams
 from firmware_sim import can_protocol as cp
 from firmware_sim import protocol as p
-from firmware_sim.board import Board, Injection, Log
+from firmware_sim.board import Board, Injection
 from firmware_sim.device import DeviceSettings
 from firmware_sim.shell import BoardShell, in_thread
 
 
 class CanBoard(BoardShell):
-    def __init__(self, board: Board, bus: can.BusABC, seed: int, emit: Log) -> None:
-        super().__init__(board, seed, emit)
+    def __init__(self, board: Board, bus: can.BusABC) -> None:
+        super().__init__(board)
         self.bus = bus
         self.decoder = cp.CanDecoder()
         self.error_frames = 0
@@ -82,7 +82,7 @@ def can_board_thread(
     records = log if log is not None else []
     board = Board.warmed_up(params, settings, Injection(), records.append)
     bus = can.Bus(interface=interface, channel=channel)
-    shell = CanBoard(board, bus, settings.seed, records.append)
+    shell = CanBoard(board, bus)
     try:
         with in_thread(shell):
             yield shell

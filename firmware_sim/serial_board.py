@@ -12,7 +12,6 @@ import contextlib
 import errno
 import os
 import select
-import time
 import tty
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -23,7 +22,7 @@ import numpy as np
 
 from estimator.params import HammerParams
 from firmware_sim import protocol as p
-from firmware_sim.board import Board, Injection, Log
+from firmware_sim.board import Board, Injection
 from firmware_sim.device import DeviceSettings
 from firmware_sim.shell import BoardShell, in_thread
 
@@ -64,15 +63,12 @@ class SerialBoard(BoardShell):
     """The board on the master side of `link`: COBS frames, bytes corrupted and dropped at
     the injected rates (both directions); a disconnect closes the pty and opens a new one."""
 
-    def __init__(self, board: Board, link: PtyLink, seed: int, emit: Log) -> None:
-        super().__init__(board, seed, emit)
+    def __init__(self, board: Board, link: PtyLink) -> None:
+        super().__init__(board)
         self.link = link
         self.decoder = p.FrameDecoder()
 
     def receive(self, timeout_s: float) -> list[p.Message]:
-        if self.link.master < 0:
-            time.sleep(timeout_s)
-            return []
         if not select.select([self.link.master], [], [], timeout_s)[0]:
             return []
         try:
@@ -87,9 +83,6 @@ class SerialBoard(BoardShell):
 
     def transmit(self, messages: list[p.Message]) -> None:
         data = self._mangle(b"".join(p.encode(m) for m in messages))
-        if self.link.master < 0:
-            self.tx_dropped += len(data)
-            return
         try:
             sent = os.write(self.link.master, data)
         except BlockingIOError:
@@ -131,7 +124,7 @@ def board_thread(
     board = Board.warmed_up(params, settings, injection or Injection(), records.append)
     link = PtyLink(None)
     link.open()
-    shell = SerialBoard(board, link, settings.seed, records.append)
+    shell = SerialBoard(board, link)
     try:
         with in_thread(shell):
             yield shell

@@ -18,7 +18,7 @@ from contextlib import contextmanager
 import numpy as np
 
 from firmware_sim import protocol as p
-from firmware_sim.board import Board, Log
+from firmware_sim.board import Board
 
 _MAX_IDLE_S = 0.005  # look at the link and stdin at least this often
 
@@ -26,9 +26,9 @@ _MAX_IDLE_S = 0.005  # look at the link and stdin at least this often
 class BoardShell(ABC):
     """Runs `board` until `stop()` returns True; subclasses move the frames."""
 
-    def __init__(self, board: Board, seed: int, emit: Log) -> None:
-        self.board, self.emit = board, emit
-        self.rng = np.random.default_rng(seed + 1)
+    def __init__(self, board: Board) -> None:
+        self.board, self.emit = board, board.log
+        self.rng = np.random.default_rng(board.device.settings.seed + 1)  # the injections' own
         self.t0 = time.monotonic_ns()
         self.tx_dropped = 0  # frames (CAN) or bytes (serial) that found no way out
         self._delayed: deque[tuple[int, list[p.Message]]] = deque()

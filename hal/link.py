@@ -88,6 +88,7 @@ class LinkHal:
         self.frames_lost = self.retransmits = self.reconnects = self.nacks = self.unsent = 0
         self._up = False
         self._events: list[Event] = []
+        self._samples: list[p.Samples] = []  # current samples since the last drain
         self._seq = 0
         self._rx_seq: int | None = None
         self._waiting: dict[int, asyncio.Future[p.Message]] = {}
@@ -115,9 +116,12 @@ class LinkHal:
             delay = min(2 * delay, self.link.backoff_s[1])
 
     def drain(self) -> list[Event]:
-        if self._up and time.monotonic_ns() - self._last_rx_ns > self.link.link_timeout_s * 1e9:
-            silent = (time.monotonic_ns() - self._last_rx_ns) / 1e9
-            self._lose_link(f"nothing from the board for {silent * 1e3:.0f} ms")
+        silent_ns = time.monotonic_ns() - self._last_rx_ns
+        if self._up and silent_ns > self.link.link_timeout_s * 1e9:
+            self._lose_link(f"nothing from the board for {silent_ns / 1e6:.0f} ms")
+        if self._samples:  # one batch of what came since the last drain (CAN: one per frame)
+            self._events.append(_batch(self._samples))
+            self._samples = []
         if not self._events:
             return []
         events, self._events = self._events, []
@@ -191,16 +195,14 @@ class LinkHal:
         self._last_rx_ns = time.monotonic_ns()
         try:
             reply = await self._transact(p.Hello(self._next_seq()))
+            if not isinstance(reply, p.HelloReply):
+                raise LinkError(f"{self.name}: the board refused the hello")
+            if reply.version != p.PROTOCOL_VERSION:
+                raise LinkError(f"{self.name}: protocol version {reply.version}, "
+                                f"this host speaks {p.PROTOCOL_VERSION}")  # fmt: skip
         except LinkError:
             self._disconnect()
             raise
-        if not isinstance(reply, p.HelloReply):
-            self._disconnect()
-            raise LinkError(f"{self.name}: the board refused the hello")
-        if reply.version != p.PROTOCOL_VERSION:
-            self._disconnect()
-            raise LinkError(f"{self.name}: protocol version {reply.version}, "
-                            f"this host speaks {p.PROTOCOL_VERSION}")  # fmt: skip
         self._last_heartbeat_ns = time.monotonic_ns()  # a hello feeds the board's watchdog
         caps = frozenset(c for i, c in enumerate(p.CAPABILITIES) if reply.capabilities >> i & 1)
         await self._transact(p.Heartbeat(self._next_seq()))  # its ack sets the device time
@@ -234,7 +236,6 @@ class LinkHal:
                 delay = min(2 * delay, self.link.backoff_s[1])
                 continue
             self.reconnects += 1
-            self._coils_off = True  # a hello leaves the board's coils off
             self._events.append(
                 FaultEvent(self.now(), "link_restored", f"{self.name}: after {attempts} attempts")
             )
@@ -293,10 +294,9 @@ class LinkHal:
             if self._rx_seq is not None:
                 self.frames_lost += (msg.seq - self._rx_seq - 1) & self.transport.seq_mask
             self._rx_seq = msg.seq
-        if isinstance(msg, p.Ack):  # (a CAN hello reply carries no time)
+        if isinstance(msg, p.Ack):  # (device time from acks only: a CAN hello reply has none)
             self._offsets.append(msg.device_ns - t_rx)
             self._offset, self._synced = max(self._offsets), True
-        if isinstance(msg, p.Ack):
             self._coils_off = msg.coils_off
         if isinstance(msg, p.Ack | p.HelloReply | p.Nack):
             future = self._waiting.get(msg.ref)
@@ -308,13 +308,19 @@ class LinkHal:
                             msg.t_s_ns / 1e9, _speed(msg.v_pre), _speed(msg.v_post_prev))
             )  # fmt: skip
         elif isinstance(msg, p.Samples):
-            n = len(msg.i_ant_mA)
-            times = msg.t0_ns + msg.period_ns * np.arange(n, dtype=np.int64)
-            self._events.append(
-                CurrentSamples(times, np.array(msg.i_ant_mA) / 1e3, np.array(msg.i_post_mA) / 1e3)
-            )
+            self._samples.append(msg)
         elif isinstance(msg, p.Fault):
             self._events.append(FaultEvent(msg.t_ns, p.FAULT_CODES[msg.code], msg.detail))
+
+
+def _batch(frames: list[p.Samples]) -> CurrentSamples:
+    """The samples of several frames (in the order they came) as one batch."""
+    times = np.concatenate(
+        [m.t0_ns + m.period_ns * np.arange(len(m.i_ant_mA), dtype=np.int64) for m in frames]
+    )
+    i_ant = np.fromiter((i for m in frames for i in m.i_ant_mA), dtype=np.float64) / 1e3
+    i_post = np.fromiter((i for m in frames for i in m.i_post_mA), dtype=np.float64) / 1e3
+    return CurrentSamples(times, i_ant, i_post)
 
 
 def _mA(current_A: float) -> int:
