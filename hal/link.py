@@ -86,7 +86,8 @@ class LinkHal:
         self.name = transport.name
         self.link = link or LinkSettings()
         self.frames_lost = self.retransmits = self.reconnects = self.nacks = self.unsent = 0
-        self._up = False
+        self._up = False  # the transport is open
+        self._handshaking = False  # …and a hello is under way: not a link to lose yet
         self._events: list[Event] = []
         self._samples: list[p.Samples] = []  # current samples since the last drain
         self._seq = 0
@@ -117,7 +118,7 @@ class LinkHal:
 
     def drain(self) -> list[Event]:
         silent_ns = time.monotonic_ns() - self._last_rx_ns
-        if self._up and silent_ns > self.link.link_timeout_s * 1e9:
+        if self._up and not self._handshaking and silent_ns > self.link.link_timeout_s * 1e9:
             self._lose_link(f"nothing from the board for {silent_ns / 1e6:.0f} ms")
         if self._samples:  # one batch of what came since the last drain (CAN: one per frame)
             self._events.append(_batch(self._samples))
@@ -191,7 +192,7 @@ class LinkHal:
         self._rx_seq = None
         self._offsets.clear()
         self.transport.open(self._on_message, self._lose_link, self._device_estimate)
-        self._up = True
+        self._up = self._handshaking = True
         self._last_rx_ns = time.monotonic_ns()
         try:
             reply = await self._transact(p.Hello(self._next_seq()))
@@ -200,12 +201,16 @@ class LinkHal:
             if reply.version != p.PROTOCOL_VERSION:
                 raise LinkError(f"{self.name}: protocol version {reply.version}, "
                                 f"this host speaks {p.PROTOCOL_VERSION}")  # fmt: skip
+            self._last_heartbeat_ns = time.monotonic_ns()  # a hello feeds the board's watchdog
+            await self._transact(p.Heartbeat(self._next_seq()))  # its ack sets the device time
+            if not self._up:
+                raise LinkError(f"{self.name}: the link failed during the hello")
         except LinkError:
             self._disconnect()
             raise
-        self._last_heartbeat_ns = time.monotonic_ns()  # a hello feeds the board's watchdog
+        finally:
+            self._handshaking = False
         caps = frozenset(c for i, c in enumerate(p.CAPABILITIES) if reply.capabilities >> i & 1)
-        await self._transact(p.Heartbeat(self._next_seq()))  # its ack sets the device time
         return DeviceInfo(f"board on {self.name}", reply.version, caps, reply.i_max_mA / 1e3)
 
     def _disconnect(self) -> None:
@@ -219,6 +224,9 @@ class LinkHal:
 
     def _lose_link(self, why: str) -> None:
         if not self._up:
+            return
+        if self._handshaking:  # an attempt to connect fails (it reports that itself)
+            self._disconnect()
             return
         self._disconnect()
         self._events.append(FaultEvent(self.now(), "link_lost", f"{self.name}: {why}"))
