@@ -23,6 +23,7 @@ import pytest
 
 from controller.daemon import load_config, run_daemon
 from estimator.params import HammerParams
+from firmware_sim.device import DeviceSettings
 from firmware_sim.serial_board import SerialBoard, board_thread
 from hal.link import LinkSettings
 from hal.serial import SerialHal
@@ -302,7 +303,8 @@ def test_a_silent_link_is_lost_after_link_timeout_and_comes_back() -> None:
         assert hal.counters()["reconnects"] == 1
         return seen
 
-    with board_thread(HammerParams()) as board:
+    patient = DeviceSettings(watchdog_ns=500_000_000)  # a thread of this busy process: the
+    with board_thread(HammerParams(), patient) as board:  # watchdog is not what is tested here
         seen = asyncio.run(go(board))
     codes = [e.code for _, e in seen]
     assert codes[:2] == ["link_lost", "link_restored"], codes
