@@ -90,6 +90,7 @@ class Board:
         if isinstance(msg, p.Hello):
             dev.coils_off()
             dev.heartbeat()
+            dev.new_session()  # (CAN carries the count's low byte: both ends start from 0)
             self.power_tripped = False
             self.log({"event": "host_hello", "t": t_ns / 1e9, "host_version": msg.host_version})
             caps = sum(1 << i for i, _ in enumerate(p.CAPABILITIES))

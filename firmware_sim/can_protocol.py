@@ -145,6 +145,10 @@ class CanDecoder:
     _impact_time: tuple[int, int] | None = None  # (t_ns, dt_ns) waiting for its ImpactInfo
     _impact_seq: int = 0  # the last impact's full count (the frame carries its low byte)
 
+    def new_session(self) -> None:
+        """The board's impact count starts again (after a hello); the frame counts stay."""
+        self._impact_time, self._impact_seq = None, 0
+
     def decode(self, can_id: int, data: bytes | bytearray, now_ns: int) -> p.Message | None:
         try:
             msg = self._decode(can_id, bytes(data), now_ns)

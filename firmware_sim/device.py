@@ -135,6 +135,11 @@ class SimDevice:
         self.last_heartbeat_ns = self.now_ns
         self.tripped = False
 
+    def new_session(self) -> None:
+        """A new host: impact counts start again at 1, Δt from the next start."""
+        self.seq = 0
+        self._last_detected_ns = None
+
     def set_reflex(self, mode: str, t_s: float, current_A: float) -> None:
         """A new reflex from now on; a new t_s re-plans the cycle if its switch is ahead."""
         if self.tripped:

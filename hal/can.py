@@ -42,6 +42,7 @@ class CanTransport:
 
     def open(self, deliver: Deliver, lost: Lost, device_now: Callable[[], int]) -> None:
         self.close()
+        self.decoder.new_session()  # the hello that follows restarts the board's impact count
         try:
             bus = can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate)
         except (can.CanError, OSError, ValueError) as err:
