@@ -20,6 +20,7 @@ import numpy as np
 
 from controller.tuner import ImpactRecord, Tuner
 from estimator.partial_loop import Plant
+from estimator.thermal import i2t_heat
 from estimator.velocity import estimate_v0
 from hal.base import Hal
 from hal.clock import Clock
@@ -243,6 +244,11 @@ class Supervisor:
     def estop(self, t_ns: int, why: str = "operator") -> None:
         self.fault(t_ns, "estop", why, stop=True)
 
+    def warm_up(self) -> None:
+        """Load the compiled I²t kernel before the loop runs (a first load inside a tick
+        holds it up for tens of ms, a first compile for a second)."""
+        i2t_heat(np.zeros(1, np.int64), np.zeros(1), 0, 0.0, 1.0, 1.0)
+
     def rearm(self) -> None:
         """The explicit step back after an e-stop or a safety stop."""
         self.stopped_reason = None
@@ -262,28 +268,20 @@ class Supervisor:
             self._on_samples(event)
 
     def _on_samples(self, batch: CurrentSamples) -> None:
-        times = batch.times_ns.tolist()  # ten samples: plain floats beat numpy's call overhead
-        coils = (("anterior", batch.i_ant_A.tolist()), ("posterior", batch.i_post_A.tolist()))
+        times = batch.times_ns
+        prev = int(times[0]) if self._last_sample_ns is None else self._last_sample_ns
         tau, limit = self.limits.thermal_tau_s, self.limits.i2t_limit_A**2
-        prev = times[0] if self._last_sample_ns is None else self._last_sample_ns
-        weights = []
-        for t in times:
-            weights.append(-math.expm1(-(t - prev) / NS / tau))
-            prev = t
-        for c, (coil, currents) in enumerate(coils):
-            worst = max(currents, key=abs)
+        for c, (coil, currents) in enumerate(
+            (("anterior", batch.i_ant_A), ("posterior", batch.i_post_A))
+        ):
+            heat, hot_at, worst = i2t_heat(times, currents, prev, self.heat_A2[c], tau, limit)
             if abs(worst) > 1.05 * self.limits.i_max_A:
-                self.fault(times[0], "overcurrent", f"{coil} coil at {worst:.3g} A", stop=True)
-            heat, hot_at = self.heat_A2[c], None
-            for t, w, i in zip(times, weights, currents, strict=True):
-                heat += w * (i * i - heat)  # θ ← θ + w·(i² − θ), w = 1 − e^(−Δt/τ)
-                if hot_at is None and heat > limit:
-                    hot_at = t
+                self.fault(int(times[0]), "overcurrent", f"{coil} coil at {worst:.3g} A", stop=True)
             self.heat_A2[c] = heat
-            if hot_at is not None:
+            if hot_at >= 0:
                 rms = math.sqrt(heat)
                 self.fault(hot_at, "i2t", f"{coil} coil at {rms:.3g} A rms", stop=True)
-        self._last_sample_ns = times[-1]
+        self._last_sample_ns = int(times[-1])
 
     def on_overrun(self, t_ns: int, rate_hz: float) -> None:
         """One more late tick; too many of them within a second stops the run."""
@@ -306,6 +304,9 @@ class GuardedHal:
         self.hal, self.supervisor = hal, supervisor
         self.refused = 0
         self._clamped = False
+        # reading needs no guard: the tick's calls go straight to the HAL
+        self.drain: Callable[[], list[Event]] = hal.drain
+        self.now: Callable[[], int] = hal.now
 
     def _clamp(self, current_A: float) -> float:
         limit = self.supervisor.limits.i_max_A
@@ -340,14 +341,8 @@ class GuardedHal:
     async def open(self) -> DeviceInfo:
         return await self.hal.open()
 
-    def drain(self) -> list[Event]:
-        return self.hal.drain()
-
     async def heartbeat(self) -> None:
         await self.hal.heartbeat()
-
-    def now(self) -> int:
-        return self.hal.now()
 
     async def close(self) -> None:
         await self.hal.close()
@@ -596,6 +591,7 @@ class BenchLoop:
     ) -> RunSummary:  # fmt: skip
         hal, clock = self.hal, self.clock
         self.strategy.warm_up()
+        self.supervisor.warm_up()
         await hal.open()
         t0 = self._t0 = clock.now_ns()
         dev0 = self.supervisor._last_impact_ns = hal.now()  # device time: events, deadlines

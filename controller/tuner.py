@@ -75,12 +75,12 @@ class TunerSettings:
 
 
 class Tuner:
-    """The t_s tuner; `params` holds the identified model."""
+    """The t_s tuner; `params` holds the identified model, `plant` its plant."""
 
     def __init__(self, nominal: HammerParams, t_s0: float, settings: TunerSettings) -> None:
         if not (math.isfinite(t_s0) and t_s0 > 0):
             raise ValueError(f"t_s0 = {t_s0!r}: must be > 0 s")
-        self.params = nominal
+        self._use(nominal)
         self.settings = settings
         self.t_s = t_s0
         self._v0_now = 0.0  # the predicted outbound speed of the cycle under way
@@ -98,10 +98,10 @@ class Tuner:
 
     # --- the model --------------------------------------------------------------------------
 
-    @property
-    def plant(self) -> Plant:
-        p = self.params
-        return Plant(p.k, p.force, p.length, p.mass, min(p.friction, 0.9 * p.force))
+    def _use(self, params: HammerParams) -> None:
+        """The model from now on, and its plant (the kernels' arguments)."""
+        p = self.params = params
+        self.plant = Plant(p.k, p.force, p.length, p.mass, min(p.friction, 0.9 * p.force))
 
     def _carry(self, v_beam: float | None, inbound: bool, anterior: bool) -> float | None:
         """A laser speed (2·r_s/t_i) carried to the plate along the model's force: the exact
@@ -174,13 +174,11 @@ class Tuner:
 
     def _identify(self) -> None:
         p = self.params
-        e = (
-            fit_restitution(*zip(*self._e_pairs, strict=True))
-            if len(self._e_pairs) >= _MIN_FIT_RECORDS
-            else None
-        )
-        if e is not None:
-            p = dataclasses.replace(p, e=e)
+        found: dict[str, float] = {}
+        if len(self._e_pairs) >= _MIN_FIT_RECORDS:
+            e = fit_restitution(*zip(*self._e_pairs, strict=True))
+            if e is not None:
+                found["e"] = e
         if self.settings.identify_force and len(self._cycles) >= _MIN_FIT_RECORDS:
             ts, v0, dt, vi = (np.array(c) for c in zip(*self._cycles, strict=True))
             # a full fit with restarts once per window, a short polish from the last one between
@@ -192,8 +190,9 @@ class Tuner:
                 restarts=full, max_nfev=100 if full else 20,
             )  # fmt: skip
             if fit is not None and fit.friction < 0.9 * fit.force:
-                p = dataclasses.replace(p, force=fit.force, friction=fit.friction)
-        self.params = p
+                found.update(force=fit.force, friction=fit.friction)
+        if found:
+            self._use(dataclasses.replace(p, **found))
 
     def _extremum_seeking(self, v_impact: float, consecutive: bool) -> None:
         """Square dither of ±amplitude on t_s; the impact speed it produced, high-passed
@@ -207,11 +206,11 @@ class Tuner:
         settled = len(recent) >= 6 and all(
             abs(b / a - 1.0) < s.es_settle for a, b in zip(recent[-6:-1], recent[-5:], strict=True)
         )
-        if settled and len(self._es_trace) >= 4:
-            signs = np.array([t[0] for t in self._es_trace])
-            speeds = np.array([t[1] for t in self._es_trace])
-            gradient = float(np.mean(signs * (speeds / np.mean(speeds) - 1.0)))
-            self._es_offset = float(np.clip(self._es_offset + s.es_gain * gradient, -0.2, 0.2))
+        if settled and len(self._es_trace) >= 4:  # eight numbers: plain floats, not numpy
+            trace = self._es_trace
+            mean = sum(v for _, v in trace) / len(trace)
+            gradient = sum(sign * (v / mean - 1.0) for sign, v in trace) / len(trace)
+            self._es_offset = min(max(self._es_offset + s.es_gain * gradient, -0.2), 0.2)
         self._es_sign = -self._es_sign
 
     def warm_up(self) -> None:

@@ -34,10 +34,10 @@ def fit_restitution(v_pre: npt.ArrayLike, v_post: npt.ArrayLike) -> float | None
     """e = Σ v_pre·v_post / Σ v_pre², or None without data."""
     pre = np.asarray(v_pre, dtype=np.float64)
     post = np.asarray(v_post, dtype=np.float64)
-    den = float(np.sum(pre * pre))
+    den = float(pre @ pre)
     if pre.size == 0 or den <= 0.0:
         return None
-    return float(np.clip(np.sum(pre * post) / den, 0.0, 0.999))
+    return min(max(float(pre @ post) / den, 0.0), 0.999)
 
 
 @dataclass(frozen=True)
@@ -164,7 +164,8 @@ def fit_force_friction(
     n = ts_a.size
     if n < (2 if fit_friction else 1):
         return None
-    scale_v = float(np.mean(dt_a)) / max(float(np.mean(vi_a)), 1e-9)
+    mean_dt = float(dt_a.sum()) / n  # not np.mean: its dispatch costs ~5 µs a call, per impact
+    scale_v = mean_dt / max(float(vi_a.sum()) / n, 1e-9)
     f0 = max(guess[0], 1e-9)
     fr0 = min(max(guess[1], 0.0), 0.9 * f0)
     if fit_friction:
@@ -175,7 +176,7 @@ def fit_force_friction(
     else:
         starts, lower, upper = [(f0, f0)], np.array([1e-3 * f0]), np.array([1e3 * f0])
     best: tuple[Array, float] | None = None
-    good = (1e-6 * float(np.mean(dt_a))) ** 2 * n  # cost of a 1 ppm fit: no more starts
+    good = (1e-6 * mean_dt) ** 2 * n  # cost of a 1 ppm fit: no more starts
     for start in starts:
         x, cost = _levenberg_marquardt(
             np.array(start[: lower.size]), lower, upper, max_nfev, fit_friction, fr0,
@@ -193,4 +194,4 @@ def fit_force_friction(
     r = np.empty(2 * n)
     _residual(best[0], fit_friction, fr0, ts_a, v0_a, dt_a, vi_a, scale_v, float(k),
               float(length), float(mass), r)  # fmt: skip
-    return ForceFit(force, friction, float(np.sqrt(np.mean(r[:n] ** 2))), n)
+    return ForceFit(force, friction, math.sqrt(float(r[:n] @ r[:n]) / n), n)

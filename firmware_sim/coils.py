@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
+import numpy.typing as npt
 from numba.extending import register_jitable
 
 from estimator._jit import njit
@@ -194,6 +195,25 @@ def saturated_response(
             i = max(-i_drive + (i + i_drive) * decay, sp)
         out[k] = i
     return out
+
+
+@njit
+def saturated_samples(
+    first_ns: int, n: int, step_ns: int, cycle_start_ns: int, switch_s: float, i0_ant: float,
+    i0_post: float,
+    before_ant: float, before_post: float, after_ant: float, after_post: float, decay: float,
+    i_drive: float,
+) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray]:  # fmt: skip
+    """`saturated_response` of both coils at the n sample times first_ns + k·step_ns, the
+    setpoints switching from `before` to `after` at the first sample switch_s or more into
+    the cycle (may be inf): (times_ns, i_ant_A, i_post_A) in one compiled call."""
+    times = first_ns + step_ns * np.arange(n)
+    split = 0
+    while split < n and (times[split] - cycle_start_ns) / 1e9 < switch_s:
+        split += 1
+    ant = saturated_response(i0_ant, before_ant, after_ant, split, n, decay, i_drive)
+    post = saturated_response(i0_post, before_post, after_post, split, n, decay, i_drive)
+    return times, ant, post
 
 
 @dataclass

@@ -29,7 +29,7 @@ import numpy.typing as npt
 
 from estimator.bench_coils import DRIVER_V, I_MAX_A, Bench
 from estimator.params import HammerParams
-from firmware_sim.coils import saturated_response
+from firmware_sim.coils import saturated_samples
 from firmware_sim.plant import (
     EndReason,
     EventKind,
@@ -49,6 +49,9 @@ _SAMPLE_NS = 1_000_000  # one current sample per ms
 _BATCH_NS = 10_000_000  # sent ten at a time
 _NEVER = 2**62
 _NO_SAMPLES = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+# the event kinds as plain ints: an IntEnum member costs an enum lookup at every comparison
+_REVERSAL, _BLOCK, _CLEAR = (int(k) for k in (EventKind.REVERSAL, EventKind.BEAM_BLOCK,
+                                               EventKind.BEAM_CLEAR))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -102,12 +105,15 @@ class SimDevice:
         self._reversal_s = math.inf  # the plan's first velocity reversal, s into the cycle
         self._impacts: list[DeviceImpact] = []
         self._faults: list[DeviceFault] = []
-        self._samples: list[tuple[Ints, Floats, Floats]] = []  # computed, not yet sent
+        # current samples computed, not yet sent: times (ns), i_ant, i_post (A)
+        self._samples: tuple[list[int], list[float], list[float]] = ([], [], [])
         self._sent_until_ns = 0  # samples before this batch boundary may go out
         self._batch_ready = False
         bench = Bench()
-        self._rl = (bench.resistance, bench.self_inductance(16), DRIVER_V)
-        self._i = [0.0, 0.0]
+        r, ind = bench.resistance, bench.self_inductance(16)
+        self._decay = math.exp(-r * (_SAMPLE_NS / NS) / ind)  # of the RL current per sample
+        self._i_drive = DRIVER_V / r  # where the full driver voltage would take the current
+        self._i = (0.0, 0.0)  # the coil currents at the last sample, A
         self._next_sample_ns = 0
         self._next_batch_ns = 0
         self._quiet_until_ns = 0
@@ -115,15 +121,18 @@ class SimDevice:
         self._pending: list[tuple[int, float, float]] = []  # time-tagged coil commands
         self._hold = False  # an undetected impact: the force stays anterior, no reflex
         self.true_speeds: list[float] = []
+        self._scaled = (math.nan, params)  # (reflex current, the params at its force)
 
     # --- host commands ----------------------------------------------------------------------
 
     def warm_up(self) -> None:
-        """Compile the plant for each reflex before the loop runs (seconds of numba, once per
-        process): a first plan compiled inside a 1 ms tick would stall the loop."""
+        """Compile the plant for each reflex, and load the sample kernel, before the loop runs
+        (seconds of numba, once per process): a first plan compiled inside a 1 ms tick would
+        stall the loop."""
         start = Start.rest_on_plate(self.params)
         for policy in (PartiallyClosedLoop(0.03), IdealClosedLoop(), ConstantLevel(0.0)):
             simulate_exact(self.params, policy, 1, start=start, beams=(self.beam_x,), t_max=0.2)
+        saturated_samples(0, 1, _SAMPLE_NS, 0, math.inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5, 1.0)
 
     def power_on(self, t_ns: int) -> None:
         """The board comes up at device time t_ns: at rest, coils off, watchdog fed."""
@@ -202,7 +211,8 @@ class SimDevice:
 
     def advance_to(self, t_ns: int) -> None:
         if t_ns < self._quiet_until_ns:  # nothing happens before then
-            self.now_ns = max(self.now_ns, t_ns)
+            if t_ns > self.now_ns:
+                self.now_ns = t_ns
             return
         while True:
             trip_ns = self.last_heartbeat_ns + self.settings.watchdog_ns
@@ -249,12 +259,13 @@ class SimDevice:
 
     def _drain_samples(self) -> tuple[Ints, Floats, Floats]:
         self._batch_ready = False
-        if not self._samples or self._samples[0][0][0] >= self._sent_until_ns:
+        (times, ant, post), until = self._samples, self._sent_until_ns
+        if not times or times[0] >= until:
             return _NO_SAMPLES
-        t, a, p = (np.concatenate(c) for c in zip(*self._samples, strict=True))
-        k = int(np.searchsorted(t, self._sent_until_ns))
-        self._samples = [(t[k:], a[k:], p[k:])] if k < t.size else []
-        return t[:k], a[:k], p[:k]
+        k = len(times) if times[-1] < until else bisect.bisect_left(times, until)
+        batch = (np.array(times[:k], np.int64), np.array(ant[:k]), np.array(post[:k]))
+        del times[:k], ant[:k], post[:k]
+        return batch
 
     # --- the plant ------------------------------------------------------------------------
 
@@ -323,8 +334,11 @@ class SimDevice:
         scale in its level)."""
         if self.mode == "direct":
             return self.params
-        scale = max((self.current_A / I_MAX_A) ** 2, 1e-12)
-        return dataclasses.replace(self.params, force=self.params.force * scale)
+        if self._scaled[0] != self.current_A:  # once per reflex current, not per cycle
+            scale = max((self.current_A / I_MAX_A) ** 2, 1e-12)
+            scaled = dataclasses.replace(self.params, force=self.params.force * scale)
+            self._scaled = (self.current_A, scaled)
+        return self._scaled[1]
 
     def _planned(self) -> Trajectory:
         if self._plan is None:
@@ -339,12 +353,12 @@ class SimDevice:
                 )
             self._plan = plan
             kinds = plan.event_kinds
-            rev = plan.event_times[kinds == EventKind.REVERSAL]
+            rev = plan.event_times[kinds == _REVERSAL]
             self._reversal_s = float(rev[0]) if rev.size else math.inf
-            beam = (kinds == EventKind.BEAM_BLOCK) | (kinds == EventKind.BEAM_CLEAR)
+            beam = (kinds == _BLOCK) | (kinds == _CLEAR)
             start_s = self._cycle_start_ns / NS
             self._edges = [
-                (start_s + t, k == EventKind.BEAM_BLOCK)
+                (start_s + t, k == _BLOCK)
                 for t, k in zip(plan.event_times[beam].tolist(), kinds[beam].tolist(), strict=True)
             ]
             self._edges_next = 0
@@ -438,15 +452,16 @@ class SimDevice:
         if t_ns < self._next_sample_ns:
             return
         n = (t_ns - self._next_sample_ns) // _SAMPLE_NS + 1
-        times = self._next_sample_ns + _SAMPLE_NS * np.arange(n, dtype=np.int64)
         before, after, switch_s = self._setpoints()
-        split = int(np.searchsorted((times - self._cycle_start_ns) / NS, switch_s))
-        r, ind, v = self._rl
-        decay = math.exp(-r * (_SAMPLE_NS / NS) / ind)
-        ant = saturated_response(self._i[0], before[0], after[0], split, n, decay, v / r)
-        post = saturated_response(self._i[1], before[1], after[1], split, n, decay, v / r)
-        self._i = [float(ant[-1]), float(post[-1])]
-        self._samples.append((times, ant, post))
+        times, ant, post = saturated_samples(
+            self._next_sample_ns, n, _SAMPLE_NS, self._cycle_start_ns, switch_s, *self._i,
+            *before, *after, self._decay, self._i_drive,
+        )  # fmt: skip
+        self._i = (float(ant[-1]), float(post[-1]))
+        kept_t, kept_ant, kept_post = self._samples  # lists: each drain cuts a batch off
+        kept_t += times.tolist()
+        kept_ant += ant.tolist()
+        kept_post += post.tolist()
         self._next_sample_ns += n * _SAMPLE_NS
 
     def _setpoints(self) -> tuple[tuple[float, float], tuple[float, float], float]:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from estimator._jit import float64, int64, jitclass
+from estimator._jit import float64, int64, jitclass, njit_generic
 
 POSTERIOR = -1.0
 ANTERIOR = 1.0
@@ -53,19 +53,26 @@ class Reflex:
             self.t_switch = math.inf
 
 
+@njit_generic
+def _reflex(mode: int, level: float, t_s: float) -> Reflex:
+    # made in compiled code: the jitclass's Python constructor costs ~40 µs (argument
+    # binding), this ~1 µs, and the device makes one per planned cycle
+    return Reflex(mode, level, t_s)
+
+
 def IdealClosedLoop() -> Reflex:
     """Force along the motion (thesis §4.1): posterior at each impact, anterior at reversal."""
-    return Reflex(_IDEAL, POSTERIOR, 0.0)
+    return _reflex(_IDEAL, POSTERIOR, 0.0)
 
 
 def PartiallyClosedLoop(t_s: float) -> Reflex:
     """Posterior at every impact, anterior t_s after it (thesis §4.2); t = 0 acts as an impact."""
-    return Reflex(_PARTIAL, POSTERIOR, t_s)
+    return _reflex(_PARTIAL, POSTERIOR, float(t_s))
 
 
 def ConstantLevel(level: float) -> Reflex:
     """A fixed drive level that ignores every event: a device whose reflex did not fire."""
-    return Reflex(_CONSTANT, level, 0.0)
+    return _reflex(_CONSTANT, float(level), 0.0)
 
 
 @jitclass([("freq", float64), ("n_next", int64), ("level", float64)])

@@ -166,6 +166,40 @@ def test_saturated_rise_follows_the_rl_charge_curve_with_mutual_coupling() -> No
     assert single[0][-1] < -0.01
 
 
+def test_device_samples_follow_the_saturated_rl_curve_and_switch_on_time() -> None:
+    """The sim device's samples (1 kHz): each coil charges along V/R·(1 − e^(−tR/L)) at the
+    full 25 V until it holds its setpoint, and discharges at −25 V after the switch, which
+    takes effect at the first sample switch_s or more into the cycle; against solve_ivp of
+    L·di/dt = ±V − R·i."""
+    from firmware_sim.coils import saturated_samples
+
+    r, ind, v, on = COILS.resistance_ohm, COILS.inductance_H, 25.0, 15.0
+    start_ns, switch_s, n = 3_000_000, 0.0105, 30  # switch between the samples at 10 and 11 ms
+    times, ant, post = saturated_samples(
+        start_ns, n, 1_000_000, start_ns, switch_s, 0.0, on, 0.0, on, on, 0.0,
+        math.exp(-r * 1e-3 / ind), v / r,
+    )  # fmt: skip
+    assert times.tolist() == [start_ns + 1_000_000 * k for k in range(n)]
+
+    def charge(i0: float, target: float, t_s: np.ndarray) -> np.ndarray:
+        volts = v if target > i0 else -v
+        hit = solve_ivp(lambda _, i: [(volts - r * i[0]) / ind], (0.0, t_s[-1]), [i0],
+                        t_eval=t_s, rtol=1e-11, atol=1e-12)  # fmt: skip
+        clipped = np.minimum(hit.y[0], target) if volts > 0 else np.maximum(hit.y[0], target)
+        return np.asarray(clipped)
+
+    before = times < start_ns + switch_s * 1e9  # the samples 0..10 ms
+    assert before.sum() == 11
+    t_before = (times[before] - start_ns) / 1e9
+    assert np.allclose(ant[before], charge(0.0, 0.0, t_before + 1e-3), atol=1e-12)
+    assert np.allclose(post[before], on, atol=1e-9)  # held at 15 A from the start
+    # after the switch the sample k ms later has k ms of ±25 V behind it
+    t_after = 1e-3 * np.arange(1, n - 10)
+    assert np.allclose(ant[~before], charge(0.0, on, t_after), rtol=1e-8, atol=1e-9)
+    assert np.allclose(post[~before], charge(on, 0.0, t_after), rtol=1e-8, atol=1e-9)
+    assert ant[-1] == on and post[-1] == 0.0  # reached and held (τ = L/R ≪ 19 ms)
+
+
 def test_discrete_driver_agrees_with_the_continuous_loop() -> None:
     """Zero noise, a fast PID: the board's ZOH loop converges on the continuous one."""
     p = CoilParams.from_bench(BENCH, noise_A=0.0, pid_rate_Hz=400_000.0)
