@@ -585,13 +585,20 @@ class BenchLoop:
 
     # --- the loop ---------------------------------------------------------------------------
 
+    def _warm_up(self) -> None:
+        """Every kernel a tick may call, compiled or loaded before the first tick: a first
+        one inside a tick costs tens of ms to seconds, and a board's watchdog trips at 50."""
+        self.strategy.warm_up()
+        self.supervisor.warm_up()
+        if self.sink is not None and self.plant is not None:  # the impact records' v0 estimate
+            estimate_v0(0.1, 0.03, self.plant)
+
     async def run(
         self, *, duration_s: float | None = None, impacts: int | None = None,
         on_status: Any = None, on_ready: Any = None,
     ) -> RunSummary:  # fmt: skip
         hal, clock = self.hal, self.clock
-        self.strategy.warm_up()
-        self.supervisor.warm_up()
+        self._warm_up()
         await hal.open()
         t0 = self._t0 = clock.now_ns()
         dev0 = self.supervisor._last_impact_ns = hal.now()  # device time: events, deadlines

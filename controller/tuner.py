@@ -226,6 +226,14 @@ class Tuner:
             t_s, v0 = scratch.on_impact(rec), self.params.e * v_imp
         scratch.expected_dt()
         scratch.on_missed()
+        # the force fit needs four cycles the lasers bracket, and from rest the first passes
+        # are too slow to count: fit model cycles at speed here
+        v0s = np.linspace(0.8, 1.2, _MIN_FIT_RECORDS)
+        cycles = [cycle_scalar(self.t_s, v, *self.plant.constants) for v in v0s]
+        p = self.params
+        fit_force_friction(np.full(v0s.size, self.t_s), v0s, [c[0] for c in cycles],
+                           [c[1] for c in cycles], k=p.k, length=p.length, mass=p.mass,
+                           guess=(p.force, p.friction))  # fmt: skip
 
     # --- missed impacts ---------------------------------------------------------------------
 

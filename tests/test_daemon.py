@@ -427,6 +427,70 @@ def test_too_many_late_ticks_stop_the_run() -> None:
     assert sup.stopped_reason == "overrun"
 
 
+_NO_COMPILE_IN_A_TICK = """
+import asyncio, json, sys
+from numba.core.registry import CPUDispatcher
+from controller.loop import AutoStrategy, BenchLoop, FixedReflex, OpenLoop, SafetyLimits, Supervisor
+from controller.simulation import default_t_s
+from controller.tuner import Tuner, TunerSettings
+from estimator.params import HammerParams
+from estimator.partial_loop import Plant
+from firmware_sim.device import DeviceSettings
+from firmware_sim.plant import laser_beam_x
+from hal.clock import VirtualClock
+from hal.sim import SimHal
+
+def signatures():
+    return {f"{m}.{n}": len(f.signatures) for m, mod in list(sys.modules.items())
+            if m.split(".")[0] in ("estimator", "firmware_sim", "controller", "hal")
+            for n, f in vars(mod).items() if isinstance(f, CPUDispatcher)}
+
+class Sink:
+    def impact(self, doc): pass
+    def fault(self, doc): pass
+    def state(self, doc): pass
+    def samples(self, doc): pass
+    def loop_stats(self, doc): pass
+
+p = HammerParams()
+make = {
+    "auto": lambda: AutoStrategy(Tuner(p, default_t_s(p), TunerSettings(laser_x=laser_beam_x(p)))),
+    "partial": lambda: FixedReflex("partial", default_t_s(p)),
+    "ideal": lambda: FixedReflex("ideal"),
+    "open-square": lambda: OpenLoop("square", 7.8),
+}[sys.argv[1]]
+clock = VirtualClock()
+# only auto restarts after a missed impact: the others stall on one, as they should
+missed = 0.03 if sys.argv[1] == "auto" else 0.0
+device = DeviceSettings(timing_noise_s=1e-5, lost_rate=0.03, miss_rate=missed, seed=3)
+loop = BenchLoop(clock, SimHal(p, clock, device), make(), Supervisor(SafetyLimits()),
+                 sink=Sink(), plant=Plant(p.k, p.force, p.length, p.mass))
+ready = {}
+summary = asyncio.run(loop.run(impacts=100, on_ready=lambda: ready.update(signatures())))
+after = signatures()
+grown = {k: n - ready.get(k, 0) for k, n in after.items() if n != ready.get(k, 0)}
+print(json.dumps({"impacts": summary.impacts, "ready": len(ready), "why": summary.exit_reason,
+                  "grown": grown}))
+"""
+
+
+@pytest.mark.parametrize("strategy", ["auto", "partial", "ideal", "open-square"])
+def test_no_tick_compiles_or_loads_a_kernel(strategy: str) -> None:
+    """A numba kernel first met inside a tick costs tens of ms (a cache load) to seconds (a
+    compile): a starved heartbeat, a board's watchdog trip. In a fresh process the loop's
+    warm-ups (strategy, supervisor, device, the impact records' estimate) leave the ticks
+    none: 100 impacts with timing noise and lost records (and missed impacts for auto), with
+    a telemetry sink, add no compiled signature to any dispatcher of ours. (The tuner's force
+    fit was first met in the ticks: its warm-up from rest never had four laser-bracketed
+    cycles.)"""
+    out = subprocess.run([sys.executable, "-c", _NO_COMPILE_IN_A_TICK, strategy], cwd=REPO,
+                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    doc = json.loads(out.stdout.splitlines()[-1])
+    assert doc["impacts"] == 100 and doc["ready"] > 0
+    assert doc["grown"] == {}
+
+
 # --- the real clock and the logs ---------------------------------------------------------------
 
 
