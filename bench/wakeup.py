@@ -24,7 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from hal.clock import RealClock
+from hal.clock import RealClock, Wake
 
 HERE = Path(__file__).resolve().parent
 RATE_HZ = 1000.0
@@ -100,21 +100,23 @@ class _ThreadTimerClock:
         pass
 
 
-def _real(spin_us: int, slack_ns: int | None, timerfd: bool) -> Callable[[], _Clock]:
+def _real(spin_us: int, slack_ns: int | None, wake: Wake) -> Callable[[], _Clock]:
     """The daemon's own clock (hal.clock.RealClock), set up one way."""
-    return lambda: RealClock(spin_ns=spin_us * 1000, slack_ns=slack_ns, use_timerfd=timerfd)
+    return lambda: RealClock(wake=wake, spin_ns=spin_us * 1000, slack_ns=slack_ns)
 
 
 VARIANTS: dict[str, tuple[Callable[[], _Clock], bool]] = {
     # name: (clock factory, needs uvloop)
-    "asyncio_sleep": (_real(0, None, False), False),
-    "asyncio_sleep_spin300us": (_real(300, None, False), False),
+    "asyncio_sleep": (_real(0, None, "asyncio"), False),
+    "asyncio_sleep_spin300us": (_real(300, None, "asyncio"), False),
     "thread_timer": (_ThreadTimerClock, False),
-    "timerfd": (_real(0, None, True), False),
-    "timerfd_slack1us": (_real(0, 1000, True), False),
-    "timerfd_slack1us_spin50us": (_real(50, 1000, True), False),
-    "uvloop_sleep": (_real(0, None, False), True),
-    "uvloop_timerfd_slack1us": (_real(0, 1000, True), True),
+    "timerfd": (_real(0, None, "timerfd"), False),
+    "timerfd_slack1us": (_real(0, 1000, "timerfd"), False),
+    "timerfd_slack1us_spin50us": (_real(50, 1000, "timerfd"), False),
+    "clock_nanosleep": (_real(0, None, "sleep"), False),
+    "clock_nanosleep_slack1us": (_real(0, 1000, "sleep"), False),
+    "uvloop_sleep": (_real(0, None, "asyncio"), True),
+    "uvloop_timerfd_slack1us": (_real(0, 1000, "timerfd"), True),
 }
 
 

@@ -59,7 +59,7 @@ class LoopConfig(BaseModel):
     model_config = _Strict
     rate_hz: Annotated[float, Field(ge=1, le=20_000)] = 1000.0
     clock: Literal["real", "virtual"] = "real"
-    wake: Literal["timerfd", "asyncio"] = "timerfd"  # real clock: how the loop is woken
+    wake: Literal["sleep", "timerfd", "asyncio"] = "sleep"  # real clock: how the loop is woken
     spin_us: Annotated[float, Field(ge=0, le=1000)] = 0.0  # real clock: spin before a tick
     strategy: Literal["ideal", "partial", "auto", "open-square", "open-sine"] = "auto"
     t_s: Annotated[float | None, Field(gt=0, le=10)] = None
@@ -222,9 +222,7 @@ async def run_daemon(
     clock: VirtualClock | RealClock = (
         VirtualClock()
         if cfg.loop.clock == "virtual"
-        else RealClock(
-            spin_ns=round(cfg.loop.spin_us * 1e3), use_timerfd=cfg.loop.wake == "timerfd"
-        )
+        else RealClock(wake=cfg.loop.wake, spin_ns=round(cfg.loop.spin_us * 1e3))
     )
     hal = open_backend(cfg.hal.backend, **_backend_args(cfg, clock))
     strategy = make_strategy(cfg, cfg.loop.strategy, cfg.loop.t_s)

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import asyncio
 import time
-from typing import Protocol
+from typing import Literal, Protocol
 
 from hal.timerfd import Timerfd, set_timer_slack
 from hal.timerfd import available as timerfd_available
+
+Wake = Literal["sleep", "timerfd", "asyncio"]
 
 
 class Clock(Protocol):
@@ -42,29 +44,40 @@ class VirtualClock:
 
 
 class RealClock:
-    """time.monotonic_ns, with the loop woken at each deadline by a timerfd (Linux): asyncio's
-    own timers round epoll's timeout up to whole ms, and are 0.5–1 ms late at 1 kHz on these
-    machines (the study: bench/wakeup.py, docs/loop.md). The process's timer slack is taken
-    down to `slack_ns` while the clock is in use. `spin_ns` spins the last stretch before
-    each deadline (costs that share of a core). Off Linux: asyncio.sleep, then the spin."""
+    """time.monotonic_ns, and a loop woken at each deadline one of three ways (the study:
+    bench/wakeup.py, docs/loop.md):
+
+    - "sleep": the event loop first runs what is ready (two passes: the I/O its poll finds,
+      then those callbacks), then the thread blocks in clock_nanosleep until the deadline
+      (`time.sleep`, an absolute CLOCK_MONOTONIC sleep on Linux since Python 3.11). On time
+      to the machine's floor, and no event-loop pass between the deadline and the tick; I/O
+      that arrives while it blocks is read just before the next sleep. A deadline more than
+      `block_ns` ahead is waited for on asyncio up to then, so a slow loop stays responsive.
+    - "timerfd": a timerfd on the loop's epoll (Linux); asyncio's own timers round epoll's
+      timeout up to whole ms, and are 0.5–1 ms late at 1 kHz on these machines.
+    - "asyncio": asyncio.sleep.
+
+    The process's timer slack is taken down to `slack_ns` while the clock is in use. `spin_ns`
+    spins the last stretch before each deadline (costs that share of a core). Off Linux,
+    "timerfd" falls back to "asyncio"."""
 
     def __init__(
-        self, spin_ns: int = 0, slack_ns: int | None = 1000, use_timerfd: bool = True
-    ) -> None:
+        self, wake: Wake = "sleep", spin_ns: int = 0, slack_ns: int | None = 1000,
+        block_ns: int = 2_000_000,
+    ) -> None:  # fmt: skip
+        if wake not in ("sleep", "timerfd", "asyncio"):
+            raise ValueError(f"wake = {wake!r}: choose sleep, timerfd or asyncio")
         self._t0 = time.monotonic_ns()
-        self.spin_ns = spin_ns
-        self._timer = Timerfd() if use_timerfd and timerfd_available() else None
+        self.spin_ns, self.block_ns = spin_ns, block_ns
+        self._timer = Timerfd() if wake == "timerfd" and timerfd_available() else None
+        self.wake: Wake = "asyncio" if wake == "timerfd" and self._timer is None else wake
         # None: leave the process's timer slack as it is
-        wants_slack = self._timer is not None and slack_ns is not None
+        wants_slack = self.wake != "asyncio" and slack_ns is not None
         self._slack_before = set_timer_slack(slack_ns) if wants_slack and slack_ns else -1
         self._waiter: asyncio.Future[None] | None = None
         self._reader_on: asyncio.AbstractEventLoop | None = None
         self._last_target = 0  # monotonic ns
         self._interval = 0  # ns between expiries of the armed timer (0: one-shot)
-
-    @property
-    def wake(self) -> str:
-        return "timerfd" if self._timer is not None else "asyncio"
 
     def now_ns(self) -> int:
         return time.monotonic_ns() - self._t0
@@ -77,7 +90,9 @@ class RealClock:
 
     async def sleep_until(self, t_ns: int) -> None:
         target = self._t0 + t_ns - self.spin_ns  # monotonic ns
-        if target > time.monotonic_ns():
+        if self.wake == "sleep":
+            await self._block_until(target)
+        elif target > time.monotonic_ns():
             if self._timer is None:
                 await asyncio.sleep((target - time.monotonic_ns()) / 1e9)
             else:
@@ -85,6 +100,17 @@ class RealClock:
         deadline = self._t0 + t_ns
         while time.monotonic_ns() < deadline:
             pass
+
+    async def _block_until(self, target: int) -> None:
+        ahead = target - time.monotonic_ns()
+        if ahead > self.block_ns:
+            await asyncio.sleep((ahead - self.block_ns) / 1e9)
+        # the passes come first even when late: a busy loop must not starve the event loop
+        await asyncio.sleep(0)
+        await asyncio.sleep(0)
+        ahead = target - time.monotonic_ns()
+        if ahead > 0:
+            time.sleep(ahead / 1e9)
 
     async def _timerfd_wait(self, target: int) -> None:
         """The timer runs periodically at the step between the last two deadlines, so that a
@@ -112,5 +138,6 @@ class RealClock:
                 self._reader_on.remove_reader(self._timer.fd)
             self._timer.close()
             self._timer = None
-            if self._slack_before > 0:
-                set_timer_slack(self._slack_before)
+        if self._slack_before > 0:
+            set_timer_slack(self._slack_before)
+            self._slack_before = -1

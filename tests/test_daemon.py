@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -40,7 +41,7 @@ from firmware_sim.policies import OpenLoopSine, OpenLoopSquare
 from firmware_sim.serial_board import board_thread
 from hal.base import open_backend
 from hal.can import CanHal
-from hal.clock import Clock, RealClock, VirtualClock
+from hal.clock import Clock, RealClock, VirtualClock, Wake
 from hal.link import LinkSettings
 from hal.serial import SerialHal
 from hal.types import (
@@ -494,14 +495,13 @@ def test_no_tick_compiles_or_loads_a_kernel(strategy: str) -> None:
 # --- the real clock and the logs ---------------------------------------------------------------
 
 
-@pytest.mark.parametrize("use_timerfd", [True, False])
-def test_real_clock_never_wakes_early_on_or_off_its_grid(use_timerfd: bool) -> None:
+@pytest.mark.parametrize("wake", ["sleep", "timerfd", "asyncio"])
+def test_real_clock_never_wakes_early_on_or_off_its_grid(wake: Wake) -> None:
     """Deadlines on a 1 ms grid (the timer is armed once, periodic), then off it, then a jump
     over skipped ticks: every wake-up is at or after its deadline."""
-    from hal.clock import RealClock
 
     async def go() -> list[int]:
-        clock = RealClock(use_timerfd=use_timerfd)
+        clock = RealClock(wake=wake)
         try:
             base = clock.now_ns() + 2_000_000
             deadlines = [base + k * 1_000_000 for k in range(50)]
@@ -517,6 +517,53 @@ def test_real_clock_never_wakes_early_on_or_off_its_grid(use_timerfd: bool) -> N
 
     early = asyncio.run(asyncio.wait_for(go(), timeout=10))
     assert max(early) <= 0
+
+
+def test_a_blocking_clock_still_gives_the_event_loop_its_turn() -> None:
+    """wake = "sleep" blocks the thread up to each deadline. Between ticks the event loop
+    still runs what other threads hand it (Zenoh commands, the tuner's answers) and its own
+    timers; at a slow rate the clock waits on asyncio for all but the last block_ns, so
+    the loop is not held for a whole period."""
+
+    async def ticking(clock: RealClock, period_ns: int, ticks: int) -> None:
+        t0 = clock.now_ns()
+        for n in range(1, ticks + 1):
+            await clock.sleep_until(t0 + n * period_ns)
+
+    async def go() -> tuple[list[int], list[int]]:
+        loop = asyncio.get_running_loop()
+        handed: list[int] = []  # ns from call_soon_threadsafe to the callback
+
+        def hand_over() -> None:
+            for _ in range(40):
+                sent = time.monotonic_ns()
+                loop.call_soon_threadsafe(lambda s=sent: handed.append(time.monotonic_ns() - s))
+                time.sleep(0.0037)
+
+        clock = RealClock(wake="sleep")
+        try:
+            helper = threading.Thread(target=hand_over)
+            helper.start()
+            await ticking(clock, 1_000_000, 200)  # 1 kHz, 0.2 s
+            helper.join(timeout=5)
+            timer_late: list[int] = []  # ns a 10 ms asyncio timer fires late
+            slow = asyncio.ensure_future(ticking(clock, 100_000_000, 3))  # 10 Hz, 0.3 s
+            while not slow.done() and len(timer_late) < 100:
+                due = time.monotonic_ns() + 10_000_000
+                await asyncio.sleep(0.01)
+                timer_late.append(time.monotonic_ns() - due)
+            await slow
+            return handed, timer_late
+        finally:
+            clock.close()
+
+    handed, timer_late = asyncio.run(asyncio.wait_for(go(), timeout=20))
+    assert len(handed) == 40
+    # within a 1 ms period or so (the machine's descheduling shows in the tail, not here)
+    assert float(np.median(handed)) <= 1.5e6
+    # 10 ms timers keep firing through 0.3 s of 100 ms ticks (about 25 of them; 3 if each
+    # tick held the loop for its period), late by the last 2 ms block and asyncio's rounding
+    assert len(timer_late) >= 15 and float(np.median(timer_late)) <= 5e6
 
 
 def test_logs_are_readable_lines_on_a_terminal_and_json_otherwise() -> None:
