@@ -4,8 +4,10 @@ queryables over Zenoh, under `hammer/<bench_id>/`.
 Publishing never blocks a tick: the loop only appends to in-memory queues, and a writer
 thread does the putting. Impact and fault records are never dropped (an unbounded queue,
 reliable, congestion control BLOCK: a stalled subscriber holds up the writer thread, not the
-loop); `state` and `samples/current` sit in bounded queues whose oldest entries give way, and
-the drops are counted and published in `loop`. Payloads are JSON with `"schema": 1`, SI units
+loop) and wake the writer at once; `state` and `samples/current` sit in bounded queues whose
+oldest entries give way (the drops are counted and published in `loop`), and go out every
+`flush_s` (a thread woken for each of 125 documents a second cost 2.5 % of a core here, the
+puts themselves 0.01 %). Payloads are JSON with `"schema": 1`, SI units
 except names ending in `_us` / `_ns`.
 
 Defaults (see `TelemetryConfig`): peer mode, multicast scouting off, listening on
@@ -73,9 +75,10 @@ class Telemetry:
 
     def __init__(
         self, session: zenoh.Session, bench_id: str, *, state_queue: int = 64,
-        samples_queue: int = 64,
+        samples_queue: int = 64, flush_s: float = 0.04,
     ) -> None:  # fmt: skip
         self.session = session
+        self.flush_s = flush_s
         self.prefix = f"hammer/{bench_id}"
         block, drop = zenoh.CongestionControl.BLOCK, zenoh.CongestionControl.DROP
         reliable = zenoh.Reliability.RELIABLE
@@ -128,14 +131,13 @@ class Telemetry:
                 self.drops.state += 1
             elif kind == "samples/current":
                 self.drops.samples += 1
-        queue.append(encode(doc))
-        self._wake.set()
+        queue.append(encode(doc))  # the writer takes it within flush_s
 
     # --- the writer thread ------------------------------------------------------------------
 
     def _write(self) -> None:
         while True:
-            self._wake.wait(0.05)
+            self._wake.wait(self.flush_s)
             self._wake.clear()
             while self._reliable:
                 kind, payload = self._reliable.popleft()
