@@ -160,7 +160,8 @@ class SimDevice:
         )
         restart = self.mode in ("off", "direct") and mode != "off"
         state = self._state_now() if restart else None  # where the old drive left the sphere
-        self.mode, self.t_s, self.current_A = mode, t_s, min(current_A, I_MAX_A)
+        # floats, whatever the host sent: an int would compile the sample kernel again
+        self.mode, self.t_s, self.current_A = mode, float(t_s), float(min(current_A, I_MAX_A))
         if state is not None:  # armed: the cycle starts now, as after an impact, and Δt
             self._start_cycle(self.now_ns, state)  # counts from here
             self._last_detected_ns = self.now_ns
@@ -180,7 +181,7 @@ class SimDevice:
         if self.mode == "off":
             self._last_detected_ns = self.now_ns
         self.mode, self._hold = "direct", False
-        self._direct = (min(i_ant_A, I_MAX_A), min(i_post_A, I_MAX_A))
+        self._direct = (float(min(i_ant_A, I_MAX_A)), float(min(i_post_A, I_MAX_A)))
         self._start_cycle(self.now_ns, state)
 
     def coils_off(self) -> None:

@@ -492,6 +492,23 @@ def test_no_tick_compiles_or_loads_a_kernel(strategy: str) -> None:
     assert doc["grown"] == {}
 
 
+def test_integer_commands_do_not_compile_the_sample_kernel_again() -> None:
+    """A host may send 15 for 15.0 A: the device keeps floats, so its sample kernel meets
+    the types its warm-up compiled (an int would compile another signature in a tick)."""
+    from firmware_sim.coils import saturated_samples
+
+    device = SimDevice(PARAMS, DeviceSettings())
+    device.warm_up()
+    device.power_on(0)
+    known = len(saturated_samples.signatures)
+    device.set_reflex("partial", 0.03, 15)
+    device.advance_to(40_000_000)
+    device.heartbeat()
+    device.set_currents(0, 15)
+    device.advance_to(80_000_000)
+    assert len(saturated_samples.signatures) == known
+
+
 # --- the real clock and the logs ---------------------------------------------------------------
 
 
