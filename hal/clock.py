@@ -25,7 +25,7 @@ class VirtualClock:
     sleeps it lets the other tasks (signal handlers among them) run, as a real sleep would;
     a pass through the event loop costs more than a whole tick."""
 
-    def __init__(self, start_ns: int = 0, yield_every: int = 16) -> None:
+    def __init__(self, start_ns: int = 0, yield_every: int = 64) -> None:
         self._now = start_ns
         self.yield_every = yield_every
         self._sleeps = 0
