@@ -72,7 +72,11 @@ class Daemon:
         raise AssertionError(f"the daemon did not get ready: {''.join(self.log)[-2000:]}")
 
     def finish(self, timeout: float = 60.0) -> dict[str, Any]:
-        out, _ = self.proc.communicate(timeout=timeout)
+        # not communicate(): it would read stderr too, racing the log reader and closing the
+        # pipe under it (the summary on stdout is far below a pipe's buffer)
+        self.proc.wait(timeout)
+        assert self.proc.stdout is not None
+        out = self.proc.stdout.read()
         self._reader.join(5)
         doc: dict[str, Any] = json.loads(out)
         return doc
