@@ -11,15 +11,14 @@ import asyncio
 import functools
 import json
 import signal
-import subprocess
 import sys
-import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from procs import DaemonProcess, Process
 
 from controller.daemon import load_config, run_daemon
 from estimator.params import HammerParams
@@ -29,52 +28,7 @@ from hal.link import LinkSettings
 from hal.serial import SerialHal
 from hal.types import FaultEvent, ReflexPolicy
 
-REPO = Path(__file__).resolve().parents[1]
 WARM_UP_S = 240.0  # numba compiles the plant in each new process (10–30 s here, more on CI)
-
-
-class Process:
-    """A subprocess whose JSON lines (stdout or stderr) are collected as they come."""
-
-    def __init__(self, argv: list[str], lines_from: str, stdin: bool = False) -> None:
-        self.proc = subprocess.Popen(
-            argv, cwd=REPO, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
-        )  # fmt: skip
-        self.lines: list[dict[str, Any]] = []
-        self.raw: list[str] = []
-        stream = self.proc.stdout if lines_from == "stdout" else self.proc.stderr
-        self._reader = threading.Thread(target=self._read, args=(stream,), daemon=True)
-        self._reader.start()
-
-    def _read(self, stream: Any) -> None:
-        for line in stream:
-            self.raw.append(line)
-            try:
-                doc = json.loads(line)
-            except ValueError:
-                continue
-            if isinstance(doc, dict):
-                doc["_host_ns"] = time.monotonic_ns()
-                self.lines.append(doc)
-
-    def wait_for(
-        self, pred: Callable[[dict[str, Any]], bool], timeout: float, after: int = 0
-    ) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for doc in self.lines[after:]:
-                if pred(doc):
-                    return doc
-            if self.proc.poll() is not None and self._reader.is_alive() is False:
-                break
-            time.sleep(0.01)
-        raise AssertionError(f"not seen in {timeout} s; last lines: {''.join(self.raw[-15:])}")
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
 
 
 class Board(Process):
@@ -121,17 +75,9 @@ class Board(Process):
             self.proc.wait(10)
 
 
-class Daemon(Process):
+class Daemon(DaemonProcess):
     def __init__(self, *args: str) -> None:
-        argv = [sys.executable, "-m", "controller.cli", "run", "--no-telemetry"]
-        super().__init__([*argv, "--summary-json", "-", *args], "stderr")
-
-    def finish(self, timeout: float) -> tuple[int, dict[str, Any]]:
-        """Wait for the exit; the summary from stdout (stderr is the reader thread's)."""
-        self.proc.wait(timeout=timeout)
-        self._reader.join(5)
-        assert self.proc.stdout is not None
-        return self.proc.returncode, json.loads(self.proc.stdout.read())
+        super().__init__(["--no-telemetry", *args])
 
 
 def _host(board: Board, *args: str) -> Daemon:

@@ -20,11 +20,10 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
+from procs import REPO, DaemonProcess
 
 from controller.cli import main
 from controller.telemetry import Telemetry, open_session, query
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _free_port() -> int:
@@ -38,53 +37,16 @@ def _ep(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
 
 
-class Daemon:
+class Daemon(DaemonProcess):
     """`hammer run` in a subprocess, listening on its own loopback port."""
 
     def __init__(self, *args: str, connect: str | None = None, env: dict[str, str] | None = None):
         self.port = _free_port()
         self.endpoint = _ep(self.port)
-        cmd = [sys.executable, "-m", "controller.cli", "run", "--clock", "real",
-               "--zenoh-listen", self.endpoint, "--summary-json", "-", *args]  # fmt: skip
+        argv = ["--clock", "real", "--zenoh-listen", self.endpoint, *args]
         if connect:
-            cmd += ["--zenoh-connect", connect]
-        self.proc = subprocess.Popen(
-            cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            env={**os.environ, **(env or {})},
-        )  # fmt: skip
-        self.log: list[str] = []
-        self._reader = threading.Thread(target=self._read_log, daemon=True)
-        self._reader.start()
-
-    def _read_log(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.log.append(line)
-
-    def wait_ready(self, timeout: float = 90.0) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if any('"event": "ready"' in line for line in self.log):
-                return
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.05)
-        raise AssertionError(f"the daemon did not get ready: {''.join(self.log)[-2000:]}")
-
-    def finish(self, timeout: float = 60.0) -> dict[str, Any]:
-        # not communicate(): it would read stderr too, racing the log reader and closing the
-        # pipe under it (the summary on stdout is far below a pipe's buffer)
-        self.proc.wait(timeout)
-        assert self.proc.stdout is not None
-        out = self.proc.stdout.read()
-        self._reader.join(5)
-        doc: dict[str, Any] = json.loads(out)
-        return doc
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
+            argv += ["--zenoh-connect", connect]
+        super().__init__(argv, env=env)
 
 
 @pytest.fixture
@@ -112,7 +74,7 @@ def test_every_impact_record_arrives_in_order_and_liveliness_follows_the_daemon(
     daemon = Daemon("--strategy", "ideal", "--impacts", "200", "--bench-id", "hil",
                     connect=endpoint)  # fmt: skip
     try:
-        doc = daemon.finish(timeout=120)
+        _, doc = daemon.finish(timeout=120)
     finally:
         daemon.kill()
     deadline = time.monotonic() + 5
@@ -185,7 +147,7 @@ def test_commands_t_s_estop_start_rearm(client: tuple[zenoh.Session, str]) -> No
         assert main(["cmd", "t_s", "0.03", *args]) == 1  # refused: ideal takes no t_s
         assert main(["status", *args]) == 0
         daemon.proc.send_signal(signal.SIGTERM)
-        doc = daemon.finish()
+        _, doc = daemon.finish()
         assert doc["exit_reason"] == "signal SIGTERM" and doc["coils_off_at_exit"] is True
     finally:
         daemon.kill()
@@ -208,7 +170,7 @@ def test_a_stalled_subscriber_does_not_hold_up_the_loop() -> None:
         daemon = Daemon("--strategy", "ideal", "--duration", "8", "--bench-id", "bp",
                         connect=connect)  # fmt: skip
         try:
-            return daemon.finish(timeout=120)
+            return daemon.finish(timeout=120)[1]
         finally:
             daemon.kill()
 
@@ -312,9 +274,9 @@ def test_notify_messages_reach_the_socket_systemd_would_give(tmp_path: Path) -> 
             try:
                 messages.append(sock.recv(4096).decode())
             except TimeoutError:
-                assert daemon.proc.poll() is None, "".join(daemon.log)
+                assert daemon.proc.poll() is None, "".join(daemon.raw)
         daemon.proc.send_signal(signal.SIGTERM)
-        doc = daemon.finish()
+        _, doc = daemon.finish()
         while True:
             try:
                 messages.append(sock.recv(4096).decode())
