@@ -5,9 +5,9 @@ Publishing never blocks a tick: the loop only appends to in-memory queues, and a
 thread does the putting. Impact and fault records are never dropped (an unbounded queue,
 reliable, congestion control BLOCK: a stalled subscriber holds up the writer thread, not the
 loop) and wake the writer at once; `state` and `samples/current` sit in bounded queues whose
-oldest entries give way (the drops are counted and published in `loop`), and go out every
-`flush_s` (a thread woken for each of 125 documents a second cost 2.5 % of a core here, the
-puts themselves 0.01 %). Payloads are JSON with `"schema": 1`, SI units
+oldest entries give way (the drops are counted and published in `loop`) and go out every
+`flush_s`: waking the thread for each of their ~125 documents a second cost 0.6 % of a core
+more here, a put without subscribers ~1 µs. Payloads are JSON with `"schema": 1`, SI units
 except names ending in `_us` / `_ns`.
 
 Defaults (see `TelemetryConfig`): peer mode, multicast scouting off, listening on
