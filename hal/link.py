@@ -78,6 +78,14 @@ class LinkSettings:
     backoff_s: tuple[float, float] = (0.02, 1.0)  # reconnect: first and longest wait
 
 
+def frames_missed(last_seq: int, seq: int, mask: int) -> int | None:
+    """Frames missing between two received sequence numbers that wrap at `mask`; None when
+    `seq` is not ahead of `last_seq`: a board answers a retransmitted command again with the
+    reply it sent the first time, number and all (docs/protocol.md)."""
+    gap = (seq - last_seq - 1) & mask
+    return None if gap > mask // 2 else gap
+
+
 class LinkHal:
     """The HAL contract over a transport to a board."""
 
@@ -86,6 +94,7 @@ class LinkHal:
         self.name = transport.name
         self.link = link or LinkSettings()
         self.frames_lost = self.retransmits = self.reconnects = self.nacks = self.unsent = 0
+        self.repeats = 0  # replies received again (the answer to a retransmitted command)
         self._up = False  # the transport is open
         self._handshaking = False  # …and a hello is under way: not a link to lose yet
         self._events: list[Event] = []
@@ -180,7 +189,7 @@ class LinkHal:
 
     def counters(self) -> dict[str, int]:
         return {
-            **self.transport.counters(), "frames_lost": self.frames_lost,
+            **self.transport.counters(), "frames_lost": self.frames_lost, "repeats": self.repeats,
             "retransmits": self.retransmits, "reconnects": self.reconnects,
             "nacks": self.nacks, "unsent": self.unsent,
         }  # fmt: skip
@@ -299,9 +308,15 @@ class LinkHal:
     def _on_message(self, msg: p.Message, t_rx: int) -> None:
         self._last_rx_ns = t_rx
         if self.transport.counts_frames:
-            if self._rx_seq is not None:
-                self.frames_lost += (msg.seq - self._rx_seq - 1) & self.transport.seq_mask
-            self._rx_seq = msg.seq
+            missed = (
+                0 if self._rx_seq is None
+                else frames_missed(self._rx_seq, msg.seq, self.transport.seq_mask)
+            )  # fmt: skip
+            if missed is None:  # an old number again: not 65,535 lost frames
+                self.repeats += 1
+            else:
+                self.frames_lost += missed
+                self._rx_seq = msg.seq
         if isinstance(msg, p.Ack):  # (device time from acks only: a CAN hello reply has none)
             self._offsets.append(msg.device_ns - t_rx)
             self._offset, self._synced = max(self._offsets), True

@@ -163,3 +163,30 @@ def test_values_out_of_range_are_refused_on_both_sides() -> None:
 def _body(kind: int, payload: bytes) -> bytes:
     body = p._HEADER.pack(kind, 1) + payload
     return body + p._CRC.pack(p.crc16(body))
+
+
+def test_a_reply_received_again_is_a_repeat_not_a_wrapped_gap() -> None:
+    """The board answers a retransmitted command with the reply frames it sent the first
+    time, their own seq included. The host counts such a frame as a repeat; it counted it as
+    65,535 lost frames (seen once in a clean-clone HIL run under load)."""
+    from hal.link import LinkHal, frames_missed
+
+    assert frames_missed(7, 8, 0xFFFF) == 0
+    assert frames_missed(7, 10, 0xFFFF) == 2
+    assert frames_missed(0xFFFF, 0, 0xFFFF) == 0  # the u16 wraps
+    assert frames_missed(0xFFFE, 1, 0xFFFF) == 2
+    assert frames_missed(8, 8, 0xFFFF) is None  # the same frame again
+    assert frames_missed(8, 5, 0xFF) is None  # an older one
+
+    class Pty:  # the transport as far as counting goes
+        name, seq_mask, counts_frames = "serial port test", 0xFFFF, True
+
+        def counters(self) -> dict[str, int]:
+            return {}
+
+    hal = LinkHal(Pty())  # type: ignore[arg-type]
+    acks = [p.Ack(seq, ref, 1_000 * seq) for seq, ref in ((41, 3), (42, 4), (42, 4), (45, 5))]
+    for k, ack in enumerate(acks):
+        hal._on_message(ack, 10_000 * k)
+    assert hal.counters()["repeats"] == 1
+    assert hal.counters()["frames_lost"] == 2  # 43 and 44
