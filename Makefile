@@ -25,4 +25,5 @@ bench: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check estimator firmware_sim hal controller bench tests
+	$(VENV)/bin/ruff format --check estimator firmware_sim hal controller bench tests
 	$(VENV)/bin/mypy estimator firmware_sim hal controller

@@ -344,10 +344,24 @@ def loop_1khz() -> None:
 
     seconds = 20.0
     out = subprocess.run(
-        [sys.executable, "-m", "controller.cli", "run", "--clock", "real", "--strategy", "auto",
-         "--duration", str(seconds), "--summary-json", "-"],
-        check=True, capture_output=True, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "controller.cli",
+            "run",
+            "--clock",
+            "real",
+            "--strategy",
+            "auto",
+            "--duration",
+            str(seconds),
+            "--summary-json",
+            "-",
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     loop = json.loads(out.stdout)["loop"]
     c = floor(seconds)
     lat = loop["lateness_us"]

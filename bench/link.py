@@ -31,11 +31,14 @@ REPO = Path(__file__).resolve().parents[1]
 
 def _valid_frames(rng: random.Random, n: int) -> list[bytes]:
     msgs: list[p.Message] = [
-        p.Heartbeat(1), p.Ack(2, 3, 123_456_789, 1), p.SetReflex(4, 1, 30_000_000, 15_000),
+        p.Heartbeat(1),
+        p.Ack(2, 3, 123_456_789, 1),
+        p.SetReflex(4, 1, 30_000_000, 15_000),
         p.Impact(5, 987_654_321, 12, 250_000_000, 30_000_000, 1.3, 0.9),
         p.Samples(6, 10_000_000, 1_000_000, tuple(range(10)), tuple(range(10, 20))),
-        p.Fault(7, 5, 1, "watchdog"), p.Nack(8, 9, 2, "tripped"),
-    ]  # fmt: skip
+        p.Fault(7, 5, 1, "watchdog"),
+        p.Nack(8, 9, 2, "tripped"),
+    ]
     return [p.encode(msgs[rng.randrange(len(msgs))])[:-1] for _ in range(n)]
 
 
@@ -82,11 +85,18 @@ def fuzz_frames(n: int = 1_000_000, seed: int = 1) -> dict[str, Any]:
             stream_escaped += 1
     stream_s = time.perf_counter() - t0
     return {
-        "name": "fuzz_frames", "value": 1.0 / per_frame_s, "unit": "frames/s",
-        "frames": n, "decoded": decoded, "rejected": rejected, "exceptions": escaped,
-        "stream_frames_per_s": n / stream_s, "stream_exceptions": stream_escaped,
-        "stream_errors": decoder.errors, "goal": "exceptions == 0 over >= 1e6 frames",
-    }  # fmt: skip
+        "name": "fuzz_frames",
+        "value": 1.0 / per_frame_s,
+        "unit": "frames/s",
+        "frames": n,
+        "decoded": decoded,
+        "rejected": rejected,
+        "exceptions": escaped,
+        "stream_frames_per_s": n / stream_s,
+        "stream_exceptions": stream_escaped,
+        "stream_errors": decoder.errors,
+        "goal": "exceptions == 0 over >= 1e6 frames",
+    }
 
 
 def _timed(hal: LinkHal) -> list[tuple[str, int, int]]:
@@ -123,8 +133,11 @@ def _pcts(values_ns: list[int]) -> dict[str, float]:
 def _board(*args: str) -> tuple[subprocess.Popen[str], dict[str, Any]]:
     board = subprocess.Popen(
         [sys.executable, "-m", "firmware_sim", *args],
-        cwd=REPO, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
-    )  # fmt: skip
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+        text=True,
+    )
     assert board.stdout is not None
     return board, json.loads(board.stdout.readline())
 
@@ -141,9 +154,14 @@ def serial_latency(seconds: float = 10.0, commands: int = 1000) -> dict[str, Any
         finally:
             board.terminate()
             board.wait(10)
-    return {"name": "serial_latency", "value": doc["event_to_host"]["impact"].get("p99_us"),
-            "unit": "us", **doc, "pty_floor_round_trip": _pty_floor(),
-            "detail": f"over a pty to a firmware_sim process; cpus {os.cpu_count()}"}  # fmt: skip
+    return {
+        "name": "serial_latency",
+        "value": doc["event_to_host"]["impact"].get("p99_us"),
+        "unit": "us",
+        **doc,
+        "pty_floor_round_trip": _pty_floor(),
+        "detail": f"over a pty to a firmware_sim process; cpus {os.cpu_count()}",
+    }
 
 
 def can_link(seconds: float = 10.0, commands: int = 1000, bitrate: int = 500_000) -> dict[str, Any]:
@@ -177,16 +195,23 @@ def can_link(seconds: float = 10.0, commands: int = 1000, bitrate: int = 500_000
     dlc = np.array(frames, dtype=np.int64)
     bits = 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4  # stuffing: one bit per four, at worst
     return {
-        "name": "can_link", "value": float(bits.sum() / seconds / bitrate * 100.0),
-        "unit": "% bus load", "bitrate": bitrate, "frames_per_s": dlc.size / seconds, **doc,
+        "name": "can_link",
+        "value": float(bits.sum() / seconds / bitrate * 100.0),
+        "unit": "% bus load",
+        "bitrate": bitrate,
+        "frames_per_s": dlc.size / seconds,
+        **doc,
         "detail": "python-can hammer_tcp on loopback to a firmware_sim process",
-    }  # fmt: skip
+    }
 
 
 async def _measure(
-    hal: LinkHal, t0_board_ns: int, seconds: float, commands: int,
+    hal: LinkHal,
+    t0_board_ns: int,
+    seconds: float,
+    commands: int,
     started: threading.Event | None = None,
-) -> dict[str, Any]:  # fmt: skip
+) -> dict[str, Any]:
     receipts = _timed(hal)
     await hal.open()
     await hal.command(ReflexPolicy("partial", 0.0305))
@@ -211,8 +236,11 @@ async def _measure(
     late: dict[str, list[int]] = {"impact": [], "samples": []}
     for kind, t_dev, t_rx in receipts:
         late[kind].append(t_rx - (t0_board_ns + t_dev))
-    return {"event_to_host": {k: _pcts(v) for k, v in late.items()},
-            "command_to_ack": _pcts(round_trips), "link": hal.counters()}  # fmt: skip
+    return {
+        "event_to_host": {k: _pcts(v) for k, v in late.items()},
+        "command_to_ack": _pcts(round_trips),
+        "link": hal.counters(),
+    }
 
 
 _ECHO = """

@@ -142,8 +142,10 @@ def floor(seconds: float, slack_ns: int = 1000) -> dict[str, Any]:
         subprocess.run([cc, "-O2", "-o", str(exe), str(HERE / "floor.c")], check=True)
         out = subprocess.run(
             [str(exe), str(RATE_HZ), str(seconds), str(slack_ns)],
-            check=True, capture_output=True, text=True,
-        )  # fmt: skip
+            check=True,
+            capture_output=True,
+            text=True,
+        )
     return {"variant": "c_clock_nanosleep", "slack_ns": slack_ns, **json.loads(out.stdout)}
 
 
@@ -160,9 +162,12 @@ def study(seconds: float) -> list[dict[str, Any]]:
                 continue
         out = subprocess.run(
             [sys.executable, "-m", "bench.wakeup", "--one", name, str(seconds)],
-            check=True, capture_output=True, text=True, cwd=HERE.parent,
+            check=True,
+            capture_output=True,
+            text=True,
+            cwd=HERE.parent,
             env={**os.environ, "PYTHONPATH": str(HERE.parent)},
-        )  # fmt: skip
+        )
         rows.append(json.loads(out.stdout))
     rows.append(floor(seconds))
     return rows

@@ -499,9 +499,11 @@ EXIT_REFUSED, EXIT_NO_DAEMON = 1, 3
 
 def _add_client_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "--connect", metavar="EP", default="tcp/127.0.0.1:7448",
+        "--connect",
+        metavar="EP",
+        default="tcp/127.0.0.1:7448",
         help="the daemon's (or a router's) endpoint (tcp/127.0.0.1:7448)",
-    )  # fmt: skip
+    )
     p.add_argument("--bench-id", default="bench0", metavar="ID", help="bench id (bench0)")
     p.add_argument("--timeout", type=POSITIVE, default=3.0, metavar="S", help="wait (3 s)")
 
@@ -523,8 +525,10 @@ def _ask(args: argparse.Namespace, name: str, value: object) -> dict[str, object
 def cmd_status(args: argparse.Namespace) -> int:
     reply = _ask(args, "status", None)
     if reply is None:
-        print(f"hammer status: no daemon answered on {args.connect} (bench {args.bench_id})",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"hammer status: no daemon answered on {args.connect} (bench {args.bench_id})",
+            file=sys.stderr,
+        )
         return EXIT_NO_DAEMON
     if args.json:
         print(json.dumps(reply))
@@ -535,13 +539,18 @@ def cmd_status(args: argparse.Namespace) -> int:
     loop = reply.get("loop") or {}
     lat = loop.get("lateness_us") or {} if isinstance(loop, dict) else {}
     rows = [
-        ("bench", args.bench_id), ("mode", reply.get("mode")), ("driving", reply.get("driving")),
-        ("stopped", reply.get("stopped_reason") or "-"), ("impacts", reply.get("impacts")),
-        ("t_s [s]", reply.get("t_s")), ("v_last [m/s]", reply.get("v_last")),
-        ("coils off", reply.get("coils_off")), ("uptime [s]", reply.get("uptime_s")),
+        ("bench", args.bench_id),
+        ("mode", reply.get("mode")),
+        ("driving", reply.get("driving")),
+        ("stopped", reply.get("stopped_reason") or "-"),
+        ("impacts", reply.get("impacts")),
+        ("t_s [s]", reply.get("t_s")),
+        ("v_last [m/s]", reply.get("v_last")),
+        ("coils off", reply.get("coils_off")),
+        ("uptime [s]", reply.get("uptime_s")),
         ("lateness p50/p99 [us]", f"{lat.get('p50', 0):.0f} / {lat.get('p99', 0):.0f}"),
         ("overruns", loop.get("overruns") if isinstance(loop, dict) else None),
-    ]  # fmt: skip
+    ]
     width = max(len(k) for k, _ in rows)
     for key, value in rows:
         print(f"{key:<{width}}  {value}")
@@ -557,8 +566,10 @@ def cmd_cmd(args: argparse.Namespace) -> int:
             value = args.value  # a bare word: a mode name
     reply = _ask(args, args.name, value)
     if reply is None:
-        print(f"hammer cmd: no daemon answered on {args.connect} (bench {args.bench_id})",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"hammer cmd: no daemon answered on {args.connect} (bench {args.bench_id})",
+            file=sys.stderr,
+        )
         return EXIT_NO_DAEMON
     print(json.dumps(reply))
     return EXIT_OK if reply.get("ok") else EXIT_REFUSED
@@ -850,9 +861,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--can-log", metavar="FILE", help="can: capture every frame (.blf, .asc)")
     p.add_argument("--clock", choices=("real", "virtual"), help="[loop] clock (real)")
     p.add_argument(
-        "--strategy", choices=("ideal", "partial", "auto", "open-square", "open-sine"),
+        "--strategy",
+        choices=("ideal", "partial", "auto", "open-square", "open-sine"),
         help="[loop] strategy",
-    )  # fmt: skip
+    )
     p.add_argument("--ts", type=POSITIVE, metavar="S", help="partial: t_s; auto: the first t_s")
     p.add_argument("--freq", type=POSITIVE, metavar="HZ", help="open loop: f ([loop] freq_hz, 7.8)")
     p.add_argument("--rate", type=POSITIVE, metavar="HZ", help="loop rate ([loop] rate_hz, 1000)")
@@ -863,21 +875,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--status", action="store_true", help="one live status line on stderr")
     p.add_argument("--bench-id", metavar="ID", help="[telemetry] bench_id: keys hammer/ID/…")
     p.add_argument(
-        "--zenoh-listen", action="append", metavar="EP",
+        "--zenoh-listen",
+        action="append",
+        metavar="EP",
         help="[telemetry] listen endpoint (repeat; default tcp/127.0.0.1:7448)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--zenoh-connect", action="append", metavar="EP",
+        "--zenoh-connect",
+        action="append",
+        metavar="EP",
         help="[telemetry] connect endpoint, e.g. a zenohd router (repeat)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--no-telemetry", dest="telemetry", action="store_const", const=False,
+        "--no-telemetry",
+        dest="telemetry",
+        action="store_const",
+        const=False,
         help="no Zenoh session: no telemetry, no commands",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--wait-start", dest="autostart", action="store_const", const=False,
+        "--wait-start",
+        dest="autostart",
+        action="store_const",
+        const=False,
         help="coils off until cmd/start ([loop] autostart = false)",
-    )  # fmt: skip
+    )
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("status", help="a running daemon's status, over Zenoh")

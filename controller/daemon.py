@@ -245,11 +245,16 @@ async def run_daemon(
         telemetry = Telemetry(session, cfg.telemetry.bench_id)
     p = params
     loop = BenchLoop(
-        clock, hal, strategy, supervisor, rate_hz=cfg.loop.rate_hz, sink=telemetry,
+        clock,
+        hal,
+        strategy,
+        supervisor,
+        rate_hz=cfg.loop.rate_hz,
+        sink=telemetry,
         plant=Plant(p.k, p.force, p.length, p.mass, min(p.friction, 0.9 * p.force)),
         make_strategy=lambda name, t_s: make_strategy(cfg, name, t_s),
         autostart=cfg.loop.autostart,
-    )  # fmt: skip
+    )
     if session is not None:
 
         def handle(name: str, value: Any) -> dict[str, Any]:
@@ -291,14 +296,23 @@ async def run_daemon(
             sys.stderr.flush()
 
     wake = clock.wake if isinstance(clock, RealClock) else "virtual"
-    log.info("start", strategy=strategy.name, clock=cfg.loop.clock, wake=wake,
-             rate_hz=cfg.loop.rate_hz, hal=cfg.hal.backend, t_s0=strategy.t_s,
-             telemetry=cfg.telemetry.listen if cfg.telemetry.enabled else None)  # fmt: skip
+    log.info(
+        "start",
+        strategy=strategy.name,
+        clock=cfg.loop.clock,
+        wake=wake,
+        rate_hz=cfg.loop.rate_hz,
+        hal=cfg.hal.backend,
+        t_s0=strategy.t_s,
+        telemetry=cfg.telemetry.listen if cfg.telemetry.enabled else None,
+    )
     try:
         summary = await loop.run(
-            duration_s=duration_s, impacts=impacts, on_status=show,
+            duration_s=duration_s,
+            impacts=impacts,
+            on_status=show,
             on_ready=ready,
-        )  # fmt: skip
+        )
     finally:
         notifier.stopping()
         if server is not None:
@@ -316,8 +330,12 @@ async def run_daemon(
     for fault in summary.faults:
         log.warning("fault", **fault)
     doc = summary.as_json()
-    log.info("stop", exit_reason=doc["exit_reason"], impacts=doc["impacts"],
-             coils_off=doc["coils_off_at_exit"])  # fmt: skip
+    log.info(
+        "stop",
+        exit_reason=doc["exit_reason"],
+        impacts=doc["impacts"],
+        coils_off=doc["coils_off_at_exit"],
+    )
     return doc
 
 
@@ -333,9 +351,12 @@ def _backend_args(cfg: DaemonConfig, clock: VirtualClock | RealClock) -> dict[st
         if cfg.hal.backend == "serial":
             return {"port": cfg.hal.port, "baud": cfg.hal.baud, "link": link}
         return {
-            "interface": cfg.hal.can_interface, "channel": cfg.hal.can_channel,
-            "bitrate": cfg.hal.bitrate, "link": link, "log_path": cfg.hal.can_log,
-        }  # fmt: skip
+            "interface": cfg.hal.can_interface,
+            "channel": cfg.hal.can_channel,
+            "bitrate": cfg.hal.bitrate,
+            "link": link,
+            "log_path": cfg.hal.can_log,
+        }
     device = DeviceSettings(
         timing_noise_s=cfg.sensors.timing_noise_s,
         lost_rate=cfg.sensors.lost_rate,
@@ -358,9 +379,11 @@ def make_strategy(cfg: DaemonConfig, name: str, t_s: float | None) -> Strategy:
         return AutoStrategy(tuner, cfg.coils.current_A, offload=cfg.loop.clock == "real")
     if name in ("open-square", "open-sine"):
         return OpenLoop(
-            name.removeprefix("open-"), cfg.loop.freq_hz, cfg.coils.current_A,
+            name.removeprefix("open-"),
+            cfg.loop.freq_hz,
+            cfg.coils.current_A,
             period_ns=round(1e9 / cfg.loop.rate_hz),
-        )  # fmt: skip
+        )
     if name in ("ideal", "partial"):
         return FixedReflex(name, t_s, cfg.coils.current_A)
     raise ValueError(f"strategy = {name!r}: choose ideal, partial, auto, open-square or open-sine")

@@ -90,9 +90,13 @@ class OpenLoop:
     zero-order hold without the half-period delay); each coil's current is I·√|F/F_mag|."""
 
     def __init__(
-        self, kind: str, freq_hz: float, current_A: float = 15.0, period_ns: int = 1_000_000,
+        self,
+        kind: str,
+        freq_hz: float,
+        current_A: float = 15.0,
+        period_ns: int = 1_000_000,
         lookahead_ns: int = 10_000_000,
-    ) -> None:  # fmt: skip
+    ) -> None:
         if kind not in ("square", "sine"):
             raise ValueError(f"open loop kind = {kind!r}: choose square or sine")
         if not (math.isfinite(freq_hz) and 0 < freq_hz <= 1000):
@@ -559,13 +563,21 @@ class BenchLoop:
         if self.plant is not None and event.dt_ns is not None and event.t_s > 0:
             est = estimate_v0(event.dt_ns / NS, event.t_s, self.plant)
             v0_est, branch = est.v0, str(est.branch)
-        self.sink.impact({
-            "seq": event.seq, "t": event.t_ns / NS,
-            "dt": None if event.dt_ns is None else event.dt_ns / NS, "t_s": event.t_s,
-            "v_pre": event.v_pre, "v_post": event.v_post_prev, "v0_est": v0_est,
-            "branch": branch, "mode": self.strategy.name,
-            "t_host_ns": time.monotonic_ns() - (now - event.t_ns),  # when it happened, host clock
-        })  # fmt: skip
+        self.sink.impact(
+            {
+                "seq": event.seq,
+                "t": event.t_ns / NS,
+                "dt": None if event.dt_ns is None else event.dt_ns / NS,
+                "t_s": event.t_s,
+                "v_pre": event.v_pre,
+                "v_post": event.v_post_prev,
+                "v0_est": v0_est,
+                "branch": branch,
+                "mode": self.strategy.name,
+                "t_host_ns": time.monotonic_ns()
+                - (now - event.t_ns),  # when it happened, host clock
+            }
+        )
 
     def _publish_tick(self, n: int, now: int, state_every: int) -> None:
         assert self.sink is not None
@@ -578,10 +590,14 @@ class BenchLoop:
 
     def _publish_second(self, cpu_percent: float) -> None:
         assert self.sink is not None
-        self.sink.loop_stats({
-            "rate_hz": self.rate_hz, "lateness_us": self._last_second_lateness_us(),
-            "overruns": self.overruns, "cpu_percent": cpu_percent,
-        })  # fmt: skip
+        self.sink.loop_stats(
+            {
+                "rate_hz": self.rate_hz,
+                "lateness_us": self._last_second_lateness_us(),
+                "overruns": self.overruns,
+                "cpu_percent": cpu_percent,
+            }
+        )
 
     # --- the loop ---------------------------------------------------------------------------
 
@@ -594,9 +610,13 @@ class BenchLoop:
             estimate_v0(0.1, 0.03, self.plant)
 
     async def run(
-        self, *, duration_s: float | None = None, impacts: int | None = None,
-        on_status: Any = None, on_ready: Any = None,
-    ) -> RunSummary:  # fmt: skip
+        self,
+        *,
+        duration_s: float | None = None,
+        impacts: int | None = None,
+        on_status: Any = None,
+        on_ready: Any = None,
+    ) -> RunSummary:
         hal, clock = self.hal, self.clock
         self._warm_up()
         await hal.open()
@@ -646,11 +666,14 @@ class BenchLoop:
                     elif isinstance(event, CurrentSamples):
                         self._last_currents = (float(event.i_ant_A[-1]), float(event.i_post_A[-1]))
                         if sink is not None:
-                            sink.samples({
-                                "t0_ns": event.t_ns, "times_ns": event.times_ns.tolist(),
-                                "i_ant_A": event.i_ant_A.tolist(),
-                                "i_post_A": event.i_post_A.tolist(),
-                            })  # fmt: skip
+                            sink.samples(
+                                {
+                                    "t0_ns": event.t_ns,
+                                    "times_ns": event.times_ns.tolist(),
+                                    "i_ant_A": event.i_ant_A.tolist(),
+                                    "i_post_A": event.i_post_A.tolist(),
+                                }
+                            )
                 if self.driving:
                     await self.strategy.on_tick(hal, dev)
                     supervisor.check(dev)
@@ -691,10 +714,18 @@ class BenchLoop:
         wall = time.monotonic() - wall0
         cpu = 100.0 * (_cpu_s() - cpu0) / wall if wall > 0 else 0.0
         return RunSummary(
-            self.impacts, self.speeds, self.strategy.t_s, np.array(lateness, dtype=np.float64),
-            self.overruns, cpu, self.rate_hz, self.supervisor.faults,
-            hal.coils_off, self.stop_reason or "done", hal.counters(),
-        )  # fmt: skip
+            self.impacts,
+            self.speeds,
+            self.strategy.t_s,
+            np.array(lateness, dtype=np.float64),
+            self.overruns,
+            cpu,
+            self.rate_hz,
+            self.supervisor.faults,
+            hal.coils_off,
+            self.stop_reason or "done",
+            hal.counters(),
+        )
 
 
 def _percentiles(lat_us: np.ndarray) -> dict[str, float]:

@@ -74,9 +74,14 @@ class Telemetry:
     token hammer/<bench_id>/alive; `close()` flushes the records still queued (bounded)."""
 
     def __init__(
-        self, session: zenoh.Session, bench_id: str, *, state_queue: int = 64,
-        samples_queue: int = 64, flush_s: float = 0.04,
-    ) -> None:  # fmt: skip
+        self,
+        session: zenoh.Session,
+        bench_id: str,
+        *,
+        state_queue: int = 64,
+        samples_queue: int = 64,
+        flush_s: float = 0.04,
+    ) -> None:
         self.session = session
         self.flush_s = flush_s
         self.prefix = f"hammer/{bench_id}"

@@ -185,9 +185,12 @@ def best_fixed_t_s(plant: HammerParams, points: int = 200) -> tuple[float, float
 
 
 def impacts_to_fraction(
-    speeds: list[float] | np.ndarray, v_best: float, fraction: float = 0.99, window: int = 5,
+    speeds: list[float] | np.ndarray,
+    v_best: float,
+    fraction: float = 0.99,
+    window: int = 5,
     start: int = 1,
-) -> int | None:  # fmt: skip
+) -> int | None:
     """The impact (1-based, ≥ start) from which the trailing moving average of `window`
     impacts stays ≥ fraction·v_best to the end of the run; None if never."""
     v = np.asarray(speeds, dtype=np.float64)

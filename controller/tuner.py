@@ -150,9 +150,12 @@ class Tuner:
             # Δt and t_s only: the estimator gives the previous outbound speed, the model
             # the impact speed at the end of that cycle
             est = estimate_v0(
-                rec.dt, rec.t_s, self.plant, spring_contact=rec.spring_contact,
+                rec.dt,
+                rec.t_s,
+                self.plant,
+                spring_contact=rec.spring_contact,
                 prior=self._v0_now if consecutive else None,
-            )  # fmt: skip
+            )
             _, v_model, _ = cycle_scalar(rec.t_s, est.v0, *self.plant.constants)
             v_impact = v_model if math.isfinite(v_model) else None
         self._last = rec
@@ -185,10 +188,18 @@ class Tuner:
             self._fits += 1
             full = self._fits % self.settings.window == 1
             fit = fit_force_friction(
-                ts, v0, dt, vi, k=p.k, length=p.length, mass=p.mass,
-                guess=(p.force, p.friction), fit_friction=self.settings.identify_friction,
-                restarts=full, max_nfev=100 if full else 20,
-            )  # fmt: skip
+                ts,
+                v0,
+                dt,
+                vi,
+                k=p.k,
+                length=p.length,
+                mass=p.mass,
+                guess=(p.force, p.friction),
+                fit_friction=self.settings.identify_friction,
+                restarts=full,
+                max_nfev=100 if full else 20,
+            )
             if fit is not None and fit.friction < 0.9 * fit.force:
                 found.update(force=fit.force, friction=fit.friction)
         if found:
@@ -221,8 +232,13 @@ class Tuner:
         for seq in range(1, 2 * _MIN_FIT_RECORDS + 2):
             dt, v_imp, _ = cycle_scalar(t_s, v0, *self.plant.constants)
             laser = seq <= _MIN_FIT_RECORDS + 1  # then Δt and t_s only: the estimator's path
-            rec = ImpactRecord(seq, dt if seq > 1 else None, t_s, v_imp if laser else None,
-                               v0 if laser and seq > 1 else None)  # fmt: skip
+            rec = ImpactRecord(
+                seq,
+                dt if seq > 1 else None,
+                t_s,
+                v_imp if laser else None,
+                v0 if laser and seq > 1 else None,
+            )
             t_s, v0 = scratch.on_impact(rec), self.params.e * v_imp
         scratch.expected_dt()
         scratch.on_missed()
@@ -231,9 +247,16 @@ class Tuner:
         v0s = np.linspace(0.8, 1.2, _MIN_FIT_RECORDS)
         cycles = [cycle_scalar(self.t_s, v, *self.plant.constants) for v in v0s]
         p = self.params
-        fit_force_friction(np.full(v0s.size, self.t_s), v0s, [c[0] for c in cycles],
-                           [c[1] for c in cycles], k=p.k, length=p.length, mass=p.mass,
-                           guess=(p.force, p.friction))  # fmt: skip
+        fit_force_friction(
+            np.full(v0s.size, self.t_s),
+            v0s,
+            [c[0] for c in cycles],
+            [c[1] for c in cycles],
+            k=p.k,
+            length=p.length,
+            mass=p.mass,
+            guess=(p.force, p.friction),
+        )
 
     # --- missed impacts ---------------------------------------------------------------------
 

@@ -60,9 +60,19 @@ def _forces(theta: Array, fit_friction: bool, friction_fixed: float) -> tuple[fl
 
 @njit
 def _residual(
-    theta: Array, fit_friction: bool, friction_fixed: float, ts: Array, v0: Array, dt: Array,
-    vi: Array, scale_v: float, k: float, length: float, mass: float, out: Array,
-) -> float:  # fmt: skip
+    theta: Array,
+    fit_friction: bool,
+    friction_fixed: float,
+    ts: Array,
+    v0: Array,
+    dt: Array,
+    vi: Array,
+    scale_v: float,
+    k: float,
+    length: float,
+    mass: float,
+    out: Array,
+) -> float:
     """Δt and (weighted) impact-speed residuals of every cycle into out; the cost ½·|r|²."""
     force, friction = _forces(theta, fit_friction, friction_fixed)
     friction = min(friction, 0.95 * force)
@@ -78,10 +88,21 @@ def _residual(
 
 @njit
 def _levenberg_marquardt(
-    x0: Array, lower: Array, upper: Array, max_nfev: int, fit_friction: bool,
-    friction_fixed: float, ts: Array, v0: Array, dt: Array, vi: Array, scale_v: float,
-    k: float, length: float, mass: float,
-) -> tuple[Array, float]:  # fmt: skip
+    x0: Array,
+    lower: Array,
+    upper: Array,
+    max_nfev: int,
+    fit_friction: bool,
+    friction_fixed: float,
+    ts: Array,
+    v0: Array,
+    dt: Array,
+    vi: Array,
+    scale_v: float,
+    k: float,
+    length: float,
+    mass: float,
+) -> tuple[Array, float]:
     """Bounded Levenberg–Marquardt (Marquardt's diagonal scaling, steps projected onto the
     bounds, forward-difference Jacobian); stops at a relative cost or step change of 1e-8,
     as scipy's least_squares does by default. (x, cost)."""
@@ -101,8 +122,9 @@ def _levenberg_marquardt(
                 h = -h
             xh = x.copy()
             xh[i] += h
-            _residual(xh, fit_friction, friction_fixed, ts, v0, dt, vi, scale_v, k, length,
-                      mass, r_try)  # fmt: skip
+            _residual(
+                xh, fit_friction, friction_fixed, ts, v0, dt, vi, scale_v, k, length, mass, r_try
+            )
             jac[:, i] = (r_try - r) / h
         a = jac.T @ jac
         g = jac.T @ r
@@ -116,8 +138,9 @@ def _levenberg_marquardt(
                 m[i, i] += lam * max(a[i, i], 1e-300)
             step = np.linalg.solve(m, -g)
             x_try = np.minimum(np.maximum(x + step, lower), upper)
-            cost_try = _residual(x_try, fit_friction, friction_fixed, ts, v0, dt, vi, scale_v,
-                                 k, length, mass, r_try)  # fmt: skip
+            cost_try = _residual(
+                x_try, fit_friction, friction_fixed, ts, v0, dt, vi, scale_v, k, length, mass, r_try
+            )
             nfev += 1
             moved = np.max(np.abs(x_try - x) / (1e-8 + np.abs(x)))
             if cost_try < cost:
@@ -179,9 +202,21 @@ def fit_force_friction(
     good = (1e-6 * mean_dt) ** 2 * n  # cost of a 1 ppm fit: no more starts
     for start in starts:
         x, cost = _levenberg_marquardt(
-            np.array(start[: lower.size]), lower, upper, max_nfev, fit_friction, fr0,
-            ts_a, v0_a, dt_a, vi_a, scale_v, float(k), float(length), float(mass),
-        )  # fmt: skip
+            np.array(start[: lower.size]),
+            lower,
+            upper,
+            max_nfev,
+            fit_friction,
+            fr0,
+            ts_a,
+            v0_a,
+            dt_a,
+            vi_a,
+            scale_v,
+            float(k),
+            float(length),
+            float(mass),
+        )
         if not math.isfinite(cost):
             continue
         if best is None or cost < best[1]:
@@ -192,6 +227,18 @@ def fit_force_friction(
         return None
     force, friction = _forces(best[0], fit_friction, fr0)
     r = np.empty(2 * n)
-    _residual(best[0], fit_friction, fr0, ts_a, v0_a, dt_a, vi_a, scale_v, float(k),
-              float(length), float(mass), r)  # fmt: skip
+    _residual(
+        best[0],
+        fit_friction,
+        fr0,
+        ts_a,
+        v0_a,
+        dt_a,
+        vi_a,
+        scale_v,
+        float(k),
+        float(length),
+        float(mass),
+        r,
+    )
     return ForceFit(force, friction, math.sqrt(float(r[:n] @ r[:n]) / n), n)

@@ -137,9 +137,16 @@ def _stage_compression(
 
 @njit
 def _stage_return(
-    v0: float, v1: float, t_c3: float, x_cs: float,
-    k: float, F: float, f: float, L: float, m: float,
-) -> tuple[float, float, float, float, float, float]:  # fmt: skip
+    v0: float,
+    v1: float,
+    t_c3: float,
+    x_cs: float,
+    k: float,
+    F: float,
+    f: float,
+    L: float,
+    m: float,
+) -> tuple[float, float, float, float, float, float]:
     """rebounds (1.0/0.0), v_exit, t_c4, v_ret, t_c5 (NaN: absent) and t_end."""
     w = math.sqrt(k / m)
     a2 = (F + f) / m
@@ -251,9 +258,16 @@ def _case4(
 
 @njit
 def _case5(
-    ts: float, t_c3: float, x_cs: float, rebounds: float,
-    k: float, F: float, f: float, L: float, m: float,
-) -> tuple[float, float]:  # fmt: skip
+    ts: float,
+    t_c3: float,
+    x_cs: float,
+    rebounds: float,
+    k: float,
+    F: float,
+    f: float,
+    L: float,
+    m: float,
+) -> tuple[float, float]:
     # switch during the rebound: from the state under the posterior force, leave the
     # spring with F − f (replaces eqs. 4.40–4.47: the same arc, by angle)
     w = math.sqrt(k / m)
@@ -288,10 +302,21 @@ def _case6(
 
 @njit
 def _late_cases(
-    ts: float, t_c3: float, x_cs: float, rebounds: float, t_c4: float, t_c5: float,
-    v_exit: float, v_ret: float, t_end: float,
-    k: float, F: float, f: float, L: float, m: float,
-) -> tuple[float, float, int]:  # fmt: skip
+    ts: float,
+    t_c3: float,
+    x_cs: float,
+    rebounds: float,
+    t_c4: float,
+    t_c5: float,
+    v_exit: float,
+    v_ret: float,
+    t_end: float,
+    k: float,
+    F: float,
+    f: float,
+    L: float,
+    m: float,
+) -> tuple[float, float, int]:
     """Cases 5–7 and 0, once t_s is past t_c3."""
     if ts < t_c4 or (math.isnan(t_c4) and ts < t_end):
         d, v = _case5(ts, t_c3, x_cs, rebounds, k, F, f, L, m)
@@ -384,9 +409,18 @@ def _delta_t_kernel(
         for i in range(n0):
             for j in range(n1):
                 th = (
-                    row[j, 0], row[j, 1], row[j, 2], row[j, 3], row[j, 4], row[j, 5],
-                    row[j, 6], row[j, 7], row[j, 8], row[j, 9], row[j, 10],
-                )  # fmt: skip
+                    row[j, 0],
+                    row[j, 1],
+                    row[j, 2],
+                    row[j, 3],
+                    row[j, 4],
+                    row[j, 5],
+                    row[j, 6],
+                    row[j, 7],
+                    row[j, 8],
+                    row[j, 9],
+                    row[j, 10],
+                )
                 dt[i, j], v_imp[i, j], case[i, j] = _cycle_given(
                     ts[i, j], v0[0, j], th, k, F, f, L, m
                 )

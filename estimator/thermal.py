@@ -13,9 +13,13 @@ from estimator._jit import njit
 
 @njit
 def i2t_heat(
-    times_ns: npt.NDArray[np.int64], currents_A: npt.NDArray[np.float64], prev_ns: int,
-    heat_A2: float, tau_s: float, limit_A2: float,
-) -> tuple[float, int, float]:  # fmt: skip
+    times_ns: npt.NDArray[np.int64],
+    currents_A: npt.NDArray[np.float64],
+    prev_ns: int,
+    heat_A2: float,
+    tau_s: float,
+    limit_A2: float,
+) -> tuple[float, int, float]:
     """θ over samples i_k at times t_k (the previous sample at prev_ns, θ then heat_A2):
     θ ← θ + w·(i² − θ), w = 1 − e^(−Δt/τ). Returns (θ after the last sample, A²; the time of
     the first sample that took θ above limit_A2, or −1; the sample of largest magnitude, A)."""

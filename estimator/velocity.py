@@ -42,9 +42,18 @@ def _residual(
 
 @njit
 def _brent(
-    lo: float, hi: float, g_lo: float, g_hi: float,
-    dt: float, ts: float, k: float, F: float, f: float, L: float, m: float,
-) -> float:  # fmt: skip
+    lo: float,
+    hi: float,
+    g_lo: float,
+    g_hi: float,
+    dt: float,
+    ts: float,
+    k: float,
+    F: float,
+    f: float,
+    L: float,
+    m: float,
+) -> float:
     """Root of the residual in [lo, hi] with g_lo, g_hi of opposite signs (Brent, 1973)."""
     a, b, fa, fb = lo, hi, g_lo, g_hi
     c, fc = a, fa
@@ -86,9 +95,17 @@ def _brent(
 
 @njit
 def _scan_spring_side(
-    dt: float, ts: float, v_star: float, prior: float, v_scale: float,
-    k: float, F: float, f: float, L: float, m: float,
-) -> tuple[float, int]:  # fmt: skip
+    dt: float,
+    ts: float,
+    v_star: float,
+    prior: float,
+    v_scale: float,
+    k: float,
+    F: float,
+    f: float,
+    L: float,
+    m: float,
+) -> tuple[float, int]:
     """Every sign change of the residual on a geometric grid over [v*, cap], refined; the
     root nearest the prior (the fastest without one) and how many there were."""
     v_lo = max(v_star, 1e-4 * v_scale)
@@ -121,9 +138,16 @@ def _v_star(ts: float, F: float, f: float, L: float, m: float) -> float:
 
 @njit
 def estimate_scalar(
-    dt: float, ts: float, contact: int, prior: float,
-    k: float, F: float, f: float, L: float, m: float,
-) -> tuple[float, int, int, bool]:  # fmt: skip
+    dt: float,
+    ts: float,
+    contact: int,
+    prior: float,
+    k: float,
+    F: float,
+    f: float,
+    L: float,
+    m: float,
+) -> tuple[float, int, int, bool]:
     """(v0+ m/s, case, branch index into BRANCHES, feasible) for one measurement.
 
     contact: CONTACT_YES / CONTACT_NO / CONTACT_UNKNOWN; prior: a v0+ guess (NaN: none)
@@ -211,11 +235,20 @@ def estimate_scalar(
 
 @njit_parallel
 def _estimate_kernel(
-    dt: Array, ts: Array, contact: npt.NDArray[np.int64], prior: Array,
-    k: float, F: float, f: float, L: float, m: float,
-    v0: Array, case: npt.NDArray[np.int64], branch: npt.NDArray[np.int64],
+    dt: Array,
+    ts: Array,
+    contact: npt.NDArray[np.int64],
+    prior: Array,
+    k: float,
+    F: float,
+    f: float,
+    L: float,
+    m: float,
+    v0: Array,
+    case: npt.NDArray[np.int64],
+    branch: npt.NDArray[np.int64],
     feasible: npt.NDArray[np.bool_],
-) -> None:  # fmt: skip
+) -> None:
     for i in prange(dt.size):
         v0[i], case[i], branch[i], feasible[i] = estimate_scalar(
             dt[i], ts[i], contact[i], prior[i], k, F, f, L, m
@@ -234,9 +267,12 @@ class Estimate:
 
 
 def estimate_v0(
-    dt: float, ts: float, plant: Plant, spring_contact: bool | None = None,
+    dt: float,
+    ts: float,
+    plant: Plant,
+    spring_contact: bool | None = None,
     prior: float | None = None,
-) -> Estimate:  # fmt: skip
+) -> Estimate:
     """v0+ from one (Δt s, t_s s); spring_contact None: unknown."""
     contact = CONTACT_UNKNOWN if spring_contact is None else int(bool(spring_contact))
     v, case, branch, ok = estimate_scalar(
@@ -254,9 +290,12 @@ class Estimates:
 
 
 def estimate_v0_many(
-    dt: npt.ArrayLike, ts: npt.ArrayLike, plant: Plant,
-    spring_contact: npt.ArrayLike | None = None, prior: npt.ArrayLike | None = None,
-) -> Estimates:  # fmt: skip
+    dt: npt.ArrayLike,
+    ts: npt.ArrayLike,
+    plant: Plant,
+    spring_contact: npt.ArrayLike | None = None,
+    prior: npt.ArrayLike | None = None,
+) -> Estimates:
     """Vectorised `estimate_v0` over broadcast arrays (contact: 1, 0 or −1 unknown)."""
     dt_a = np.asarray(dt, dtype=np.float64)
     ts_a = np.asarray(ts, dtype=np.float64)
@@ -274,9 +313,16 @@ def estimate_v0_many(
     feasible = np.empty(n, dtype=np.bool_)
     contact_flat = np.ascontiguousarray(np.broadcast_to(contact_a, shape), dtype=np.int64).ravel()
     _estimate_kernel(
-        flat(dt_a), flat(ts_a), contact_flat, flat(prior_a),
-        *plant.constants, v0, case, branch, feasible,
-    )  # fmt: skip
+        flat(dt_a),
+        flat(ts_a),
+        contact_flat,
+        flat(prior_a),
+        *plant.constants,
+        v0,
+        case,
+        branch,
+        feasible,
+    )
     return Estimates(
         v0.reshape(shape), case.reshape(shape), branch.reshape(shape), feasible.reshape(shape)
     )

@@ -85,13 +85,19 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.flush()
 
     settings = DeviceSettings(
-        timing_noise_s=args.timing_noise_s, lost_rate=args.lost_rate, miss_rate=args.miss_rate,
-        watchdog_ns=round(args.watchdog_ms * 1e6), seed=args.seed,
-    )  # fmt: skip
+        timing_noise_s=args.timing_noise_s,
+        lost_rate=args.lost_rate,
+        miss_rate=args.miss_rate,
+        watchdog_ns=round(args.watchdog_ms * 1e6),
+        seed=args.seed,
+    )
     injection = Injection(
-        corrupt_rate=args.corrupt_rate, drop_rate=args.drop_rate, delay_ms=args.delay_ms,
-        stuck_laser=args.stuck_laser, miss_rate=args.miss_rate,
-    )  # fmt: skip
+        corrupt_rate=args.corrupt_rate,
+        drop_rate=args.drop_rate,
+        delay_ms=args.delay_ms,
+        stuck_laser=args.stuck_laser,
+        miss_rate=args.miss_rate,
+    )
     board = Board.warmed_up(params, settings, injection, emit)  # before the port exists
     shell: BoardShell
     try:
@@ -108,8 +114,14 @@ def main(argv: list[str] | None = None) -> int:
         shell.run(lambda: bool(stopping), stdin_fd=control)
     finally:
         close()
-    emit({"event": "exit", "reason": stopping[0] if stopping else "done",
-          "coils_off": board.device.mode == "off", **shell.stats()})  # fmt: skip
+    emit(
+        {
+            "event": "exit",
+            "reason": stopping[0] if stopping else "done",
+            "coils_off": board.device.mode == "off",
+            **shell.stats(),
+        }
+    )
     return 0
 
 
@@ -134,11 +146,13 @@ def _open(
 
     extra: dict[str, Any] = {"serve": True} if args.can_interface == "hammer_tcp" else {}
     try:
-        bus = can.Bus(interface=args.can_interface, channel=args.can_channel,
-                      bitrate=args.bitrate, **extra)  # fmt: skip
+        bus = can.Bus(
+            interface=args.can_interface, channel=args.can_channel, bitrate=args.bitrate, **extra
+        )
     except (can.CanError, ValueError, ImportError) as err:
-        raise OSError(f"--can-interface {args.can_interface} --can-channel "
-                      f"{args.can_channel}: {err}") from None  # fmt: skip
+        raise OSError(
+            f"--can-interface {args.can_interface} --can-channel {args.can_channel}: {err}"
+        ) from None
     where = {"can_interface": args.can_interface, "can_channel": bus.channel_info}
     return CanBoard(board, bus), where, bus.shutdown
 

@@ -159,8 +159,14 @@ class Board:
         for f in faults:
             if f.code == "watchdog_trip":
                 since = (t_ns - dev.last_heartbeat_ns) / 1e9
-                self.log({"event": "watchdog_trip", "since_heartbeat_s": since,
-                          "t": f.t_ns / 1e9, "t_detected": t_ns / 1e9})  # fmt: skip
+                self.log(
+                    {
+                        "event": "watchdog_trip",
+                        "since_heartbeat_s": since,
+                        "t": f.t_ns / 1e9,
+                        "t_detected": t_ns / 1e9,
+                    }
+                )
             code = f.code if f.code in p.FAULT_CODES else "other"
             out.append(self._fault(f.t_ns, code, f.detail))
         stuck = self.injection.stuck_laser
@@ -171,17 +177,27 @@ class Board:
             v_pre = math.nan if stuck or i.v_pre is None else i.v_pre
             v_post = math.nan if stuck or i.v_post_prev is None else i.v_post_prev
             out.append(
-                p.Impact(self.next_seq(), i.t_ns, i.seq & 0xFFFFFFFF,
-                         -1 if i.dt_ns is None else i.dt_ns, round(i.t_s * 1e9), v_pre, v_post)
-            )  # fmt: skip
+                p.Impact(
+                    self.next_seq(),
+                    i.t_ns,
+                    i.seq & 0xFFFFFFFF,
+                    -1 if i.dt_ns is None else i.dt_ns,
+                    round(i.t_s * 1e9),
+                    v_pre,
+                    v_post,
+                )
+            )
         for k in range(0, times.size, p.SAMPLES_PER_FRAME):
             chunk = slice(k, k + p.SAMPLES_PER_FRAME)
             out.append(
                 p.Samples(
-                    self.next_seq(), int(times[k]), 1_000_000,
-                    tuple(_mA(i_ant[chunk])), tuple(_mA(i_post[chunk])),
+                    self.next_seq(),
+                    int(times[k]),
+                    1_000_000,
+                    tuple(_mA(i_ant[chunk])),
+                    tuple(_mA(i_post[chunk])),
                 )
-            )  # fmt: skip
+            )
         self._note_mode(t_ns)
         return out
 

@@ -65,8 +65,11 @@ class CanBoard(BoardShell):
         """Back from bus-off."""
 
     def stats(self) -> dict[str, object]:
-        return {"tx_dropped_frames": self.tx_dropped, "rx_errors": self.decoder.errors,
-                "error_frames": self.error_frames}  # fmt: skip
+        return {
+            "tx_dropped_frames": self.tx_dropped,
+            "rx_errors": self.decoder.errors,
+            "error_frames": self.error_frames,
+        }
 
 
 @contextmanager

@@ -78,8 +78,11 @@ def to_frames(msg: p.Message) -> list[Frame]:
     if isinstance(msg, p.Inject):
         return [_pack("Inject", s, msg.kind, msg.value)]
     if isinstance(msg, p.HelloReply):
-        return [_pack("HelloReply", msg.ref & 0xFF, msg.version, msg.capabilities & 0xFFFF,
-                      msg.i_max_mA)]  # fmt: skip
+        return [
+            _pack(
+                "HelloReply", msg.ref & 0xFF, msg.version, msg.capabilities & 0xFFFF, msg.i_max_mA
+            )
+        ]
     if isinstance(msg, p.Ack):
         return [_pack("Ack", msg.ref & 0xFF, msg.flags, _us(msg.device_ns))]
     if isinstance(msg, p.Nack):
@@ -91,9 +94,15 @@ def to_frames(msg: p.Message) -> list[Frame]:
         t_s = min(msg.t_s_ns // US, (1 << 24) - 1)
         return [
             _pack("ImpactTime", _us(msg.t_ns), dt),
-            _pack("ImpactInfo", msg.impact_seq & 0xFF, t_s & 0xFFFF, t_s >> 16,
-                  _mm_s(msg.v_pre), _mm_s(msg.v_post_prev)),
-        ]  # fmt: skip
+            _pack(
+                "ImpactInfo",
+                msg.impact_seq & 0xFF,
+                t_s & 0xFFFF,
+                t_s >> 16,
+                _mm_s(msg.v_pre),
+                _mm_s(msg.v_post_prev),
+            ),
+        ]
     if isinstance(msg, p.Samples):
         return [
             _pack("Sample", _us(msg.t0_ns + k * msg.period_ns), a, b)

@@ -199,10 +199,20 @@ def saturated_response(
 
 @njit
 def saturated_samples(
-    first_ns: int, n: int, step_ns: int, cycle_start_ns: int, switch_s: float,
-    i0_ant: float, i0_post: float, before_ant: float, before_post: float,
-    after_ant: float, after_post: float, decay: float, i_drive: float,
-) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray]:  # fmt: skip
+    first_ns: int,
+    n: int,
+    step_ns: int,
+    cycle_start_ns: int,
+    switch_s: float,
+    i0_ant: float,
+    i0_post: float,
+    before_ant: float,
+    before_post: float,
+    after_ant: float,
+    after_post: float,
+    decay: float,
+    i_drive: float,
+) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray]:
     """`saturated_response` of both coils at the n sample times first_ns + k·step_ns, the
     setpoints switching from `before` to `after` at the first sample switch_s or more into
     the cycle (may be inf): (times_ns, i_ant_A, i_post_A) in one compiled call."""

@@ -50,8 +50,9 @@ _BATCH_NS = 10_000_000  # sent ten at a time
 _NEVER = 2**62
 _NO_SAMPLES = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
 # the event kinds as plain ints: an IntEnum member costs an enum lookup at every comparison
-_REVERSAL, _BLOCK, _CLEAR = (int(k) for k in (EventKind.REVERSAL, EventKind.BEAM_BLOCK,
-                                               EventKind.BEAM_CLEAR))  # fmt: skip
+_REVERSAL, _BLOCK, _CLEAR = (
+    int(k) for k in (EventKind.REVERSAL, EventKind.BEAM_BLOCK, EventKind.BEAM_CLEAR)
+)
 
 
 @dataclass(frozen=True)
@@ -344,10 +345,14 @@ class SimDevice:
     def _planned(self) -> Trajectory:
         if self._plan is None:
             plan = simulate_exact(
-                self._params(), self._policy(), 10_000 if self._hold else 1,  # type: ignore[arg-type]
-                start=self._cycle_state, beams=(self.beam_x,), t_max=_PLAN_HORIZON_S,
+                self._params(),
+                self._policy(),  # type: ignore[arg-type]
+                10_000 if self._hold else 1,
+                start=self._cycle_state,
+                beams=(self.beam_x,),
+                t_max=_PLAN_HORIZON_S,
                 log_events=True,
-            )  # fmt: skip
+            )
             if self._hold:  # bounces at the plate under the held force: no hammer impacts
                 plan = dataclasses.replace(
                     plan, impact_times=np.zeros(0), impact_speeds=np.zeros(0)
@@ -371,9 +376,13 @@ class SimDevice:
         if elapsed <= 0:
             return self._cycle_state
         traj = simulate_exact(
-            self._params(), self._policy(), 10_000 if self._hold else 1,  # type: ignore[arg-type]
-            start=self._cycle_state, t_max=elapsed, log_events=False,
-        )  # fmt: skip
+            self._params(),
+            self._policy(),  # type: ignore[arg-type]
+            10_000 if self._hold else 1,
+            start=self._cycle_state,
+            t_max=elapsed,
+            log_events=False,
+        )
         if traj.impact_times.size and not self._hold:  # an impact inside: the cycle logic's
             return self._cycle_state
         return Start.where_ended(traj, self.params)
@@ -455,9 +464,17 @@ class SimDevice:
         n = (t_ns - self._next_sample_ns) // _SAMPLE_NS + 1
         before, after, switch_s = self._setpoints()
         times, ant, post = saturated_samples(
-            self._next_sample_ns, n, _SAMPLE_NS, self._cycle_start_ns, switch_s, *self._i,
-            *before, *after, self._decay, self._i_drive,
-        )  # fmt: skip
+            self._next_sample_ns,
+            n,
+            _SAMPLE_NS,
+            self._cycle_start_ns,
+            switch_s,
+            *self._i,
+            *before,
+            *after,
+            self._decay,
+            self._i_drive,
+        )
         self._i = (float(ant[-1]), float(post[-1]))
         kept_t, kept_ant, kept_post = self._samples  # lists: each drain cuts a batch off
         kept_t += times.tolist()

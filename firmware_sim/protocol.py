@@ -26,7 +26,7 @@ PROTOCOL_VERSION = 1
 MAX_FRAME = 256  # decoded bytes; anything longer is noise between delimiters
 SAMPLES_PER_FRAME = 32
 MODES = ("off", "partial", "ideal")
-CAPABILITIES = (
+CAPABILITIES = (  # bit n of the hello's capability mask
     "reflex_partial",
     "reflex_ideal",
     "coil_command",
@@ -34,15 +34,25 @@ CAPABILITIES = (
     "laser",
     "current_samples",
     "fault_injection",
-)  # fmt: skip  — bit n of the hello's capability mask
+)
 FAULT_CODES = (
-    "other", "watchdog_trip", "overcurrent", "power_stage_trip", "laser_stuck", "tx_overflow",
-)  # fmt: skip
+    "other",
+    "watchdog_trip",
+    "overcurrent",
+    "power_stage_trip",
+    "laser_stuck",
+    "tx_overflow",
+)
 NACK_CODES = ("other", "bad_value", "tripped", "unknown_command")
 INJECTIONS = (
-    "corrupt_rate", "drop_rate", "delay_ms", "disconnect_s", "stuck_laser", "miss_rate",
+    "corrupt_rate",
+    "drop_rate",
+    "delay_ms",
+    "disconnect_s",
+    "stuck_laser",
+    "miss_rate",
     "power_trip",
-)  # fmt: skip
+)
 _HEADER = struct.Struct("<BH")
 _CRC = struct.Struct(">H")
 

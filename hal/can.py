@@ -52,8 +52,7 @@ class CanTransport:
             self._logger = can.Logger(str(self.log_path))
         listeners: list[Any] = [self._on_frame]  # (not the logger: a notifier stops those)
         self._bus = bus
-        self._notifier = can.Notifier(bus, listeners, timeout=0.05,
-                                      loop=asyncio.get_running_loop())  # fmt: skip
+        self._notifier = can.Notifier(bus, listeners, timeout=0.05, loop=asyncio.get_running_loop())
         self._notifier.add_listener(_ErrorListener(self))
 
     def send(self, msg: p.Message) -> None:
@@ -90,9 +89,11 @@ class CanTransport:
 
     def counters(self) -> dict[str, int]:
         return {
-            "frames": self.decoder.frames, "bad_frames": sum(self.decoder.errors.values()),
-            "error_frames": self.error_frames, "bus_errors": self.bus_errors,
-        }  # fmt: skip
+            "frames": self.decoder.frames,
+            "bad_frames": sum(self.decoder.errors.values()),
+            "error_frames": self.error_frames,
+            "bus_errors": self.bus_errors,
+        }
 
     def _on_frame(self, frame: can.Message) -> None:
         t_rx = time.monotonic_ns()
@@ -130,9 +131,13 @@ class CanHal(LinkHal):
     hammer_tcp 127.0.0.1:PORT between processes on one machine)."""
 
     def __init__(
-        self, interface: str, channel: str, bitrate: int = 500_000,
-        link: LinkSettings | None = None, log_path: Path | None = None,
-    ) -> None:  # fmt: skip
+        self,
+        interface: str,
+        channel: str,
+        bitrate: int = 500_000,
+        link: LinkSettings | None = None,
+        log_path: Path | None = None,
+    ) -> None:
         self.can = CanTransport(interface, channel, bitrate, log_path)
         super().__init__(self.can, link)
 

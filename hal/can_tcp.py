@@ -32,9 +32,14 @@ def _unpack(record: bytes) -> can.Message:
     can_id, flags, dlc, data = _RECORD.unpack(record)
     dlc = min(dlc, 8)
     return can.Message(
-        arbitration_id=can_id, is_extended_id=bool(flags & 1), is_error_frame=bool(flags & 2),
-        is_remote_frame=bool(flags & 4), dlc=dlc, data=data[:dlc], timestamp=time.time(),
-    )  # fmt: skip
+        arbitration_id=can_id,
+        is_extended_id=bool(flags & 1),
+        is_error_frame=bool(flags & 2),
+        is_remote_frame=bool(flags & 4),
+        dlc=dlc,
+        data=data[:dlc],
+        timestamp=time.time(),
+    )
 
 
 def _address(channel: str) -> tuple[str, int]:

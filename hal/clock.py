@@ -62,9 +62,12 @@ class RealClock:
     "timerfd" falls back to "asyncio"."""
 
     def __init__(
-        self, wake: Wake = "sleep", spin_ns: int = 0, slack_ns: int | None = 1000,
+        self,
+        wake: Wake = "sleep",
+        spin_ns: int = 0,
+        slack_ns: int | None = 1000,
         block_ns: int = 2_000_000,
-    ) -> None:  # fmt: skip
+    ) -> None:
         if wake not in ("sleep", "timerfd", "asyncio"):
             raise ValueError(f"wake = {wake!r}: choose sleep, timerfd or asyncio")
         self._t0 = time.monotonic_ns()

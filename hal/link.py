@@ -120,8 +120,9 @@ class LinkHal:
             except OSError as err:  # LinkError among them
                 last = str(err)
             if time.monotonic() + delay > deadline:
-                raise LinkError(f"{self.name}: no board answered in "
-                                f"{self.link.open_timeout_s:g} s ({last})")  # fmt: skip
+                raise LinkError(
+                    f"{self.name}: no board answered in {self.link.open_timeout_s:g} s ({last})"
+                )
             await asyncio.sleep(delay)
             delay = min(2 * delay, self.link.backoff_s[1])
 
@@ -189,10 +190,14 @@ class LinkHal:
 
     def counters(self) -> dict[str, int]:
         return {
-            **self.transport.counters(), "frames_lost": self.frames_lost, "repeats": self.repeats,
-            "retransmits": self.retransmits, "reconnects": self.reconnects,
-            "nacks": self.nacks, "unsent": self.unsent,
-        }  # fmt: skip
+            **self.transport.counters(),
+            "frames_lost": self.frames_lost,
+            "repeats": self.repeats,
+            "retransmits": self.retransmits,
+            "reconnects": self.reconnects,
+            "nacks": self.nacks,
+            "unsent": self.unsent,
+        }
 
     # --- the link ---------------------------------------------------------------------------
 
@@ -208,8 +213,10 @@ class LinkHal:
             if not isinstance(reply, p.HelloReply):
                 raise LinkError(f"{self.name}: the board refused the hello")
             if reply.version != p.PROTOCOL_VERSION:
-                raise LinkError(f"{self.name}: protocol version {reply.version}, "
-                                f"this host speaks {p.PROTOCOL_VERSION}")  # fmt: skip
+                raise LinkError(
+                    f"{self.name}: protocol version {reply.version}, "
+                    f"this host speaks {p.PROTOCOL_VERSION}"
+                )
             self._last_heartbeat_ns = time.monotonic_ns()  # a hello feeds the board's watchdog
             await self._transact(p.Heartbeat(self._next_seq()))  # its ack sets the device time
             if not self._up:
@@ -300,18 +307,23 @@ class LinkHal:
             self._waiting.pop(msg.seq, None)
         if isinstance(msg, p.Hello):
             raise LinkError(f"{self.name}: no answer to the hello")
-        self._events.append(FaultEvent(self.now(), "unacked",
-                                       f"{type(msg).__name__}: no ack after "
-                                       f"{self.link.retries + 1} tries"))  # fmt: skip
+        self._events.append(
+            FaultEvent(
+                self.now(),
+                "unacked",
+                f"{type(msg).__name__}: no ack after {self.link.retries + 1} tries",
+            )
+        )
         return None
 
     def _on_message(self, msg: p.Message, t_rx: int) -> None:
         self._last_rx_ns = t_rx
         if self.transport.counts_frames:
             missed = (
-                0 if self._rx_seq is None
+                0
+                if self._rx_seq is None
                 else frames_missed(self._rx_seq, msg.seq, self.transport.seq_mask)
-            )  # fmt: skip
+            )
             if missed is None:  # an old number again: not 65,535 lost frames
                 self.repeats += 1
             else:
@@ -327,9 +339,15 @@ class LinkHal:
                 future.set_result(msg)
         elif isinstance(msg, p.Impact):
             self._events.append(
-                ImpactEvent(msg.t_ns, msg.impact_seq, None if msg.dt_ns < 0 else msg.dt_ns,
-                            msg.t_s_ns / 1e9, _speed(msg.v_pre), _speed(msg.v_post_prev))
-            )  # fmt: skip
+                ImpactEvent(
+                    msg.t_ns,
+                    msg.impact_seq,
+                    None if msg.dt_ns < 0 else msg.dt_ns,
+                    msg.t_s_ns / 1e9,
+                    _speed(msg.v_pre),
+                    _speed(msg.v_post_prev),
+                )
+            )
         elif isinstance(msg, p.Samples):
             self._samples.append(msg)
         elif isinstance(msg, p.Fault):

@@ -19,14 +19,21 @@ class Process:
     """A subprocess whose JSON lines (stdout or stderr) are collected as they come."""
 
     def __init__(
-        self, argv: list[str], lines_from: str, stdin: bool = False,
+        self,
+        argv: list[str],
+        lines_from: str,
+        stdin: bool = False,
         env: dict[str, str] | None = None,
-    ) -> None:  # fmt: skip
+    ) -> None:
         self.proc = subprocess.Popen(
-            argv, cwd=REPO, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            argv,
+            cwd=REPO,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
             stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
             env={**os.environ, **(env or {})},
-        )  # fmt: skip
+        )
         self.lines: list[dict[str, Any]] = []
         self.raw: list[str] = []
         stream = self.proc.stdout if lines_from == "stdout" else self.proc.stderr

@@ -158,8 +158,10 @@ def test_impact_counts_past_255_come_out_whole() -> None:
     decoder = c.CanDecoder()
     seen = []
     for k in range(1, 900, 7):  # gaps (lost records) of up to 254 are fine
-        out = [decoder.decode(i, d, NOW_NS) for i, d in c.to_frames(
-            p.Impact(0, NOW_NS, k, 1_000_000, 0, math.nan, math.nan))]  # fmt: skip
+        out = [
+            decoder.decode(i, d, NOW_NS)
+            for i, d in c.to_frames(p.Impact(0, NOW_NS, k, 1_000_000, 0, math.nan, math.nan))
+        ]
         assert isinstance(out[1], p.Impact)
         seen.append(out[1].impact_seq)
     assert seen == list(range(1, 900, 7))

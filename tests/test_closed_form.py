@@ -79,8 +79,13 @@ def _pick_ts(case: int, th: object, frac: float, near: int | None, side: float) 
 )
 @example(
     d={"k": 50.0, "force": 1.5e-3, "length": 0.03, "mass": 5.58e-4, "e": 0.9},
-    friction_share=0.0, v_scale=1.0, case=4, frac=0.0, near=None, side=1.0,
-)  # fmt: skip
+    friction_share=0.0,
+    v_scale=1.0,
+    case=4,
+    frac=0.0,
+    near=None,
+    side=1.0,
+)
 def test_delta_t_matches_the_simulator(
     d: dict[str, float],
     friction_share: float,

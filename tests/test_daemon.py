@@ -329,10 +329,26 @@ def test_virtual_run_summary_contract(capsys: pytest.CaptureFixture[str]) -> Non
 def test_sigterm_mid_run_exits_0_with_coils_off(tmp_path: Path) -> None:
     summary = tmp_path / "summary.json"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "controller.cli", "run", "--clock", "real", "--strategy", "auto",
-         "--no-telemetry", "--duration", "60", "--summary-json", str(summary)],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "controller.cli",
+            "run",
+            "--clock",
+            "real",
+            "--strategy",
+            "auto",
+            "--no-telemetry",
+            "--duration",
+            "60",
+            "--summary-json",
+            str(summary),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 60
         started = False
@@ -484,8 +500,13 @@ def test_no_tick_compiles_or_loads_a_kernel(strategy: str) -> None:
     a telemetry sink, add no compiled signature to any dispatcher of ours. (The tuner's force
     fit was first met in the ticks: its warm-up from rest never had four laser-bracketed
     cycles.)"""
-    out = subprocess.run([sys.executable, "-c", _NO_COMPILE_IN_A_TICK, strategy], cwd=REPO,
-                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", _NO_COMPILE_IN_A_TICK, strategy],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     doc = json.loads(out.stdout.splitlines()[-1])
     assert doc["impacts"] == 100 and doc["ready"] > 0
@@ -586,16 +607,28 @@ def test_a_blocking_clock_still_gives_the_event_loop_its_turn() -> None:
 def test_logs_are_readable_lines_on_a_terminal_and_json_otherwise() -> None:
     import pty
 
-    args = [sys.executable, "-m", "controller.cli", "run", "--clock", "virtual", "--no-telemetry",
-            "--strategy", "ideal", "--impacts", "3"]  # fmt: skip
+    args = [
+        sys.executable,
+        "-m",
+        "controller.cli",
+        "run",
+        "--clock",
+        "virtual",
+        "--no-telemetry",
+        "--strategy",
+        "ideal",
+        "--impacts",
+        "3",
+    ]
     piped = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=120)
     assert piped.returncode == 0
     first = json.loads(piped.stderr.splitlines()[0])
     assert first["event"] == "start" and first["strategy"] == "ideal"
     leader, follower = pty.openpty()
     try:
-        proc = subprocess.run(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=follower,
-                              timeout=120)  # fmt: skip
+        proc = subprocess.run(
+            args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=follower, timeout=120
+        )
         os.close(follower)
         chunks = []
         while True:  # bounded: the child has exited, the pty holds what it wrote

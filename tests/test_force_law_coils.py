@@ -176,15 +176,32 @@ def test_device_samples_follow_the_saturated_rl_curve_and_switch_on_time() -> No
     r, ind, v, on = COILS.resistance_ohm, COILS.inductance_H, 25.0, 15.0
     start_ns, switch_s, n = 3_000_000, 0.0105, 30  # switch between the samples at 10 and 11 ms
     times, ant, post = saturated_samples(
-        start_ns, n, 1_000_000, start_ns, switch_s, 0.0, on, 0.0, on, on, 0.0,
-        math.exp(-r * 1e-3 / ind), v / r,
-    )  # fmt: skip
+        start_ns,
+        n,
+        1_000_000,
+        start_ns,
+        switch_s,
+        0.0,
+        on,
+        0.0,
+        on,
+        on,
+        0.0,
+        math.exp(-r * 1e-3 / ind),
+        v / r,
+    )
     assert times.tolist() == [start_ns + 1_000_000 * k for k in range(n)]
 
     def charge(i0: float, target: float, t_s: np.ndarray) -> np.ndarray:
         volts = v if target > i0 else -v
-        hit = solve_ivp(lambda _, i: [(volts - r * i[0]) / ind], (0.0, t_s[-1]), [i0],
-                        t_eval=t_s, rtol=1e-11, atol=1e-12)  # fmt: skip
+        hit = solve_ivp(
+            lambda _, i: [(volts - r * i[0]) / ind],
+            (0.0, t_s[-1]),
+            [i0],
+            t_eval=t_s,
+            rtol=1e-11,
+            atol=1e-12,
+        )
         clipped = np.minimum(hit.y[0], target) if volts > 0 else np.maximum(hit.y[0], target)
         return np.asarray(clipped)
 

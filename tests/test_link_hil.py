@@ -55,8 +55,14 @@ class Board(Process):
         assert self.first is not None
         if self.link == "serial":
             return ["--hal", "serial", "--port", self.first["port"]]
-        return ["--hal", "can", "--can-interface", "hammer_tcp",
-                "--can-channel", self.first["can_channel"]]  # fmt: skip
+        return [
+            "--hal",
+            "can",
+            "--can-interface",
+            "hammer_tcp",
+            "--can-channel",
+            self.first["can_channel"],
+        ]
 
     def device_s(self, host_ns: int) -> float:
         """A host monotonic time on the board's clock (the same machine: one CLOCK_MONOTONIC)."""
@@ -103,8 +109,9 @@ def board(
 def _in_process_auto_300() -> dict[str, Any]:
     """`hammer run --hal sim --clock virtual --strategy auto --impacts 300 --seed 0`, in this
     process (the same code as the command; the plant is compiled once per test worker)."""
-    cfg = load_config(None, {"hal": "sim", "clock": "virtual", "strategy": "auto", "seed": 0,
-                             "telemetry": False})  # fmt: skip
+    cfg = load_config(
+        None, {"hal": "sim", "clock": "virtual", "strategy": "auto", "seed": 0, "telemetry": False}
+    )
     return asyncio.run(run_daemon(cfg, duration_s=None, impacts=300))
 
 
@@ -154,8 +161,9 @@ def test_a_killed_board_is_a_lost_link_the_daemon_stops_or_waits(link: str, tmp_
     try:
         for mode, b in boards.items():
             b.ready()
-            daemons[mode] = _host(b, "--config", _config(tmp_path, mode), "--strategy",
-                                  "partial", "--duration", "60")  # fmt: skip
+            daemons[mode] = _host(
+                b, "--config", _config(tmp_path, mode), "--strategy", "partial", "--duration", "60"
+            )
         kill_s = {}
         for mode, b in boards.items():
             b.wait_for(lambda d: d.get("mode") == "partial", 60.0)
@@ -186,8 +194,9 @@ def test_a_killed_board_is_a_lost_link_the_daemon_stops_or_waits(link: str, tmp_
 
 def test_injected_faults_are_reported_and_no_coil_is_left_on(board: Board, tmp_path: Path) -> None:
     mark = len(board.lines)
-    daemon = _host(board, "--config", _config(tmp_path, "wait"), "--strategy", "auto",
-                     "--duration", "120")  # fmt: skip
+    daemon = _host(
+        board, "--config", _config(tmp_path, "wait"), "--strategy", "auto", "--duration", "120"
+    )
     try:
         board.wait_for(lambda d: d.get("mode") == "partial", 60.0, after=mark)
         phases = [  # (injections, seconds): each phase ends with the daemon still running

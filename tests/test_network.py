@@ -71,8 +71,9 @@ def test_every_impact_record_arrives_in_order_and_liveliness_follows_the_daemon(
     live = session.liveliness().declare_subscriber(
         "hammer/hil/alive", lambda s: alive.append(str(s.kind))
     )
-    daemon = Daemon("--strategy", "ideal", "--impacts", "200", "--bench-id", "hil",
-                    connect=endpoint)  # fmt: skip
+    daemon = Daemon(
+        "--strategy", "ideal", "--impacts", "200", "--bench-id", "hil", connect=endpoint
+    )
     try:
         _, doc = daemon.finish(timeout=120)
     finally:
@@ -90,8 +91,10 @@ def test_every_impact_record_arrives_in_order_and_liveliness_follows_the_daemon(
     assert set(first) >= {"seq", "t", "dt", "t_s", "v_pre", "v_post", "v0_est", "branch", "mode"}
     latency_us = np.array([(t - r["t_host_ns"]) / 1e3 for t, r in records])
     assert np.all(latency_us > 0)
-    print(f"impact -> subscriber latency p50 {np.percentile(latency_us, 50):.0f} us, "
-          f"p99 {np.percentile(latency_us, 99):.0f} us")  # fmt: skip
+    print(
+        f"impact -> subscriber latency p50 {np.percentile(latency_us, 50):.0f} us, "
+        f"p99 {np.percentile(latency_us, 99):.0f} us"
+    )
     assert alive[:1] == ["SampleKind.PUT"] and alive[-1] == "SampleKind.DELETE"
 
 
@@ -111,8 +114,17 @@ def test_commands_t_s_estop_start_rearm(client: tuple[zenoh.Session, str]) -> No
     session.declare_subscriber(
         "hammer/cmds/impact", lambda s: records.append(json.loads(s.payload.to_bytes()))
     )
-    daemon = Daemon("--strategy", "partial", "--ts", "0.0285", "--duration", "60",
-                    "--bench-id", "cmds", connect=endpoint)  # fmt: skip
+    daemon = Daemon(
+        "--strategy",
+        "partial",
+        "--ts",
+        "0.0285",
+        "--duration",
+        "60",
+        "--bench-id",
+        "cmds",
+        connect=endpoint,
+    )
     try:
         _wait_answering(session, "cmds")
         reply = query(session, "cmds", "t_s", 0.027)
@@ -167,8 +179,9 @@ time.sleep(120)
 
 def test_a_stalled_subscriber_does_not_hold_up_the_loop() -> None:
     def run(connect: str | None) -> dict[str, Any]:
-        daemon = Daemon("--strategy", "ideal", "--duration", "8", "--bench-id", "bp",
-                        connect=connect)  # fmt: skip
+        daemon = Daemon(
+            "--strategy", "ideal", "--duration", "8", "--bench-id", "bp", connect=connect
+        )
         try:
             return daemon.finish(timeout=120)[1]
         finally:
@@ -177,9 +190,12 @@ def test_a_stalled_subscriber_does_not_hold_up_the_loop() -> None:
     alone = run(None)
     port = _free_port()
     stalled = subprocess.Popen(
-        [sys.executable, "-c", STALLED_SUBSCRIBER, _ep(port)], cwd=REPO, stdout=subprocess.PIPE,
-        text=True, env={**os.environ, "PYTHONPATH": str(REPO)},
-    )  # fmt: skip
+        [sys.executable, "-c", STALLED_SUBSCRIBER, _ep(port)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
     try:
         assert stalled.stdout is not None and stalled.stdout.readline().strip() == "ready"
         with_it = run(_ep(port))
@@ -249,14 +265,16 @@ def test_the_unit_renders_and_systemd_accepts_it(tmp_path: Path) -> None:
     unit = (REPO / "deploy" / "hammerd.service").read_text().replace("@HAMMERD@", hammerd)
     path = tmp_path / "hammerd.service"
     path.write_text(unit)
-    check = subprocess.run(["systemd-analyze", "verify", str(path)], capture_output=True,
-                           text=True, timeout=60)  # fmt: skip
+    check = subprocess.run(
+        ["systemd-analyze", "verify", str(path)], capture_output=True, text=True, timeout=60
+    )
     assert check.returncode == 0, check.stderr
     assert "Type=notify" in unit and "WatchdogSec=" in unit and "Restart=on-failure" in unit
     broken = tmp_path / "broken.service"
     broken.write_text(unit.replace(hammerd, str(tmp_path / "no-such-hammerd")))
-    bad = subprocess.run(["systemd-analyze", "verify", str(broken)], capture_output=True,
-                         text=True, timeout=60)  # fmt: skip
+    bad = subprocess.run(
+        ["systemd-analyze", "verify", str(broken)], capture_output=True, text=True, timeout=60
+    )
     assert bad.returncode != 0  # the check can fail
 
 
@@ -265,8 +283,14 @@ def test_notify_messages_reach_the_socket_systemd_would_give(tmp_path: Path) -> 
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(str(path))
     sock.settimeout(0.5)
-    daemon = Daemon("--strategy", "ideal", "--duration", "60", "--no-telemetry",
-                    env={"NOTIFY_SOCKET": str(path)})  # fmt: skip
+    daemon = Daemon(
+        "--strategy",
+        "ideal",
+        "--duration",
+        "60",
+        "--no-telemetry",
+        env={"NOTIFY_SOCKET": str(path)},
+    )
     messages: list[str] = []
     try:
         deadline = time.monotonic() + 90

@@ -69,9 +69,14 @@ def test_timing_noise_and_lost_records(references: dict[float, tuple[float, floa
     v_best, ts_best, _ = references[0.0]
     for laser in (True, False):
         cfg = TuneSimConfig(
-            plant=NOMINAL, nominal=NOMINAL, t_s0=0.5 * ts_best, laser=laser,
-            timing_noise_s=100e-6, lost_rate=0.05, seed=3,
-        )  # fmt: skip
+            plant=NOMINAL,
+            nominal=NOMINAL,
+            t_s0=0.5 * ts_best,
+            laser=laser,
+            timing_noise_s=100e-6,
+            lost_rate=0.05,
+            seed=3,
+        )
         result = run_tune_sim(cfg)
         assert len(result.lost) >= 5  # the faults did happen
         mean = float(np.mean(result.impact_velocities[49:300]))
@@ -127,9 +132,12 @@ def test_extremum_seeking_corrects_a_wrong_model(
     means = []
     for amplitude in (0.0, 0.004):
         cfg = TuneSimConfig(
-            plant=NOMINAL, nominal=wrong, t_s0=ts_best, impacts=500,
+            plant=NOMINAL,
+            nominal=wrong,
+            t_s0=ts_best,
+            impacts=500,
             settings=TunerSettings(es_amplitude=amplitude),
-        )  # fmt: skip
+        )
         means.append(float(np.mean(run_tune_sim(cfg).impact_velocities[399:])))
     assert means[0] < 0.998 * v_best  # the model alone is off
     assert means[1] >= 0.999 * v_best
@@ -151,9 +159,13 @@ def test_tune_sim_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert main(args) == 0
     doc = json.loads(capsys.readouterr().out)
     for key in (
-        "t_s", "impact_velocities", "v_best", "ts_best", "impacts_to_99pct",
+        "t_s",
+        "impact_velocities",
+        "v_best",
+        "ts_best",
+        "impacts_to_99pct",
         "ideal_impacts_to_99pct",
-    ):  # fmt: skip
+    ):
         assert key in doc
     assert len(doc["t_s"]) == len(doc["impact_velocities"]) == 60
     assert doc["ideal_impacts_to_99pct"] == 23
