@@ -77,7 +77,7 @@ def sweep_fig43() -> None:
 
 def model_dt_per_s() -> None:
     p = HammerParams()
-    plant = Plant(p.k, p.force, p.length, p.mass)
+    plant = Plant.from_params(p)
     ts = np.linspace(1e-4, 0.3, 2000)[:, None]
     v0 = np.linspace(0.0, 1.5, 1000)[None, :]
     wall = _median_time(lambda: delta_t(ts, v0, plant), repeats=5)
@@ -107,7 +107,7 @@ def model_accuracy() -> None:
             mass=float(np.exp(rng.uniform(np.log(5e-5), np.log(1e-2)))),
             friction=float(rng.choice([0.0, 0.1, 0.45])) * force,
         )
-        plant = Plant(hp.k, hp.force, hp.length, hp.mass, hp.friction)
+        plant = Plant.from_params(hp)
         v0 = rng.uniform(0.02, 4.0) * np.sqrt(2 * plant.a_along * plant.length)
         th = thresholds(np.array(v0), plant)
         t_s = rng.uniform(0.0, 1.2) * float(th.t_end if np.isfinite(th.t_end) else th.t_c3)
@@ -267,7 +267,7 @@ def estimate_noise_table() -> None:
     from estimator.velocity import estimate_v0_many
 
     hp = HammerParams()
-    p = Plant(hp.k, hp.force, hp.length, hp.mass)
+    p = Plant.from_params(hp)
     v_res = cf.v_res(hp.k, hp.e, hp.force, hp.length, hp.mass, 0.0)
     rng = np.random.default_rng(4)
     rows = []
@@ -305,8 +305,10 @@ def virtual_1000_impacts_s() -> None:
     """The daemon's loop in virtual time: auto tuner, sim backend, until 1,000 impacts."""
     import asyncio
 
-    from controller.loop import AutoStrategy, BenchLoop, SafetyLimits, Supervisor
+    from controller.loop import BenchLoop
     from controller.simulation import default_t_s
+    from controller.strategies.online import AutoStrategy
+    from controller.supervisor import SafetyLimits, Supervisor
     from controller.tuner import Tuner, TunerSettings
     from firmware_sim.device import DeviceSettings
     from firmware_sim.plant import laser_beam_x

@@ -1,112 +1,239 @@
-"""Validated configuration: the `[robot]` section shared by the analysis commands and the daemon."""
+"""Validated configuration: the daemon's TOML file (`hammer run --config`) section by section,
+the flags on top of it, and the `[robot]` section the analysis commands read (`--params`).
+
+One path for every error: a `ConfigError` whose message names the file and key
+(`hammerd.toml: loop.rate_hz = 0.5: …`) or the flag (`--rate = 0.5: …`). The `[robot]` section
+is validated by the physics (`HammerParams.from_mapping`), so its bounds live in one place for
+the daemon, the analysis commands and the simulated board. Values are strict: a bool or a
+string is not a number.
+"""
 
 from __future__ import annotations
 
-import math
-import tomllib
+import dataclasses
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    PlainValidator,
+    ValidationError,
+    model_validator,
+)
 
-from estimator.params import HammerParams
+from estimator.params import HammerParams, ParamsError
+from firmware_sim.config_file import ConfigError, read_toml
 
-# field name → the command-line flag that sets it
-ROBOT_FLAGS: dict[str, str] = {
-    "k": "--k",
-    "e": "--e",
-    "force": "--force",
-    "length": "--length",
-    "mass": "--mass",
-    "sphere_radius": "--sphere-radius",
-    "friction": "--friction",
-    "mu_k": "--mu-k",
-    "friction_model": "--friction-model",
+__all__ = ["ConfigError", "DaemonConfig", "load_config", "read_toml", "robot_config"]
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7448"  # 7447 is left to a zenohd router
+ENDPOINT_PATTERN = r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+$"
+BENCH_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+OPEN_LOOP_FREQ_HZ = 7.8  # the open loops' default drive: the square wave's peak (Fig. 4.3)
+
+
+def _robot_section(value: Any) -> HammerParams:
+    if isinstance(value, HammerParams):
+        return value
+    if not isinstance(value, Mapping):
+        raise ValueError("[robot] must be a table")
+    return HammerParams.from_mapping(value)
+
+
+Robot = Annotated[HammerParams, PlainValidator(_robot_section), PlainSerializer(dataclasses.asdict)]
+
+_Strict = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+
+class CoilsConfig(BaseModel):
+    model_config = _Strict
+    current_A: Annotated[float, Field(gt=0, le=15.0, description="drive current, A")] = 15.0
+
+
+class SensorsConfig(BaseModel):
+    model_config = _Strict
+    laser: bool = True
+    timing_noise_s: Annotated[float, Field(ge=0, le=0.01)] = 0.0
+    lost_rate: Annotated[float, Field(ge=0, lt=1)] = 0.0
+    miss_rate: Annotated[float, Field(ge=0, lt=1)] = 0.0
+
+
+class LoopConfig(BaseModel):
+    model_config = _Strict
+    rate_hz: Annotated[float, Field(ge=1, le=20_000)] = 1000.0
+    clock: Literal["real", "virtual"] = "real"
+    wake: Literal["sleep", "timerfd", "asyncio"] = "sleep"  # real clock: how the loop is woken
+    spin_us: Annotated[float, Field(ge=0, le=1000)] = 0.0  # real clock: spin before a tick
+    strategy: Literal["ideal", "partial", "auto", "open-square", "open-sine"] = "auto"
+    t_s: Annotated[float | None, Field(gt=0, le=10)] = None
+    freq_hz: Annotated[float, Field(gt=0, le=100, description="open loop: drive frequency")] = (
+        OPEN_LOOP_FREQ_HZ
+    )
+    seed: Annotated[int, Field(ge=0)] = 0
+    autostart: bool = True  # drive from the start (False: wait for cmd/start)
+
+
+class SafetyConfig(BaseModel):
+    model_config = _Strict
+    i_max_A: Annotated[float, Field(gt=0, le=15.0)] = 15.0
+    i2t_limit_A: Annotated[float, Field(gt=0, le=15.0)] = 15.0
+    thermal_tau_s: Annotated[float, Field(gt=0, le=3600)] = 60.0
+    stall_s: Annotated[float, Field(gt=0, le=60)] = 2.0
+    max_overrun_share: Annotated[float, Field(gt=0, le=1)] = 0.2
+    watchdog_ms: Annotated[float, Field(gt=0, le=1000)] = 50.0
+
+
+CAN_LOG_SUFFIXES = (".blf", ".asc", ".log", ".csv", ".trc")  # python-can's loggers, by suffix
+
+
+class HalConfig(BaseModel):
+    model_config = _Strict
+    backend: Literal["sim", "serial", "can"] = "sim"
+    port: str | None = None  # serial: the board's port (a path, or a pyserial URL)
+    baud: Annotated[int, Field(ge=1200, le=12_000_000)] = 115200
+    can_interface: str | None = None  # can: python-can interface (socketcan, virtual, …)
+    can_channel: str | None = None  # can: its channel (can0, 127.0.0.1:PORT for hammer_tcp)
+    bitrate: Annotated[int, Field(ge=10_000, le=1_000_000)] = 500_000
+    # can: capture every frame (.blf, .asc, … by suffix); a TOML string becomes a Path
+    can_log: Annotated[Path | None, Field(strict=False)] = None
+    link_timeout_s: Annotated[float, Field(ge=0.02, le=10)] = 0.1
+    on_link_loss: Literal["stop", "wait"] = "stop"
+    open_timeout_s: Annotated[float, Field(gt=0, le=600)] = 5.0
+
+    @model_validator(mode="after")
+    def _port_for_serial(self) -> HalConfig:
+        if self.backend == "serial" and not self.port:
+            raise ValueError("hal.port: backend 'serial' needs a port (--port PORT)")
+        if self.backend == "can" and not (self.can_interface and self.can_channel):
+            raise ValueError(
+                "hal.can_interface, hal.can_channel: backend 'can' needs both "
+                "(--can-interface NAME --can-channel CH)"
+            )
+        if self.can_log is not None and self.can_log.suffix.lower() not in CAN_LOG_SUFFIXES:
+            raise ValueError(
+                f"hal.can_log = '{self.can_log}': choose a suffix of {', '.join(CAN_LOG_SUFFIXES)}"
+            )
+        return self
+
+
+Endpoint = Annotated[str, Field(pattern=ENDPOINT_PATTERN)]
+
+
+class TelemetryConfig(BaseModel):
+    model_config = _Strict
+    enabled: bool = True
+    bench_id: Annotated[str, Field(pattern=BENCH_ID_PATTERN)] = "bench0"
+    listen: list[Endpoint] = [DEFAULT_LISTEN]
+    connect: list[Endpoint] = []
+
+
+class DaemonConfig(BaseModel):
+    model_config = _Strict
+    robot: Robot = HammerParams()
+    coils: CoilsConfig = CoilsConfig()
+    sensors: SensorsConfig = SensorsConfig()
+    loop: LoopConfig = LoopConfig()
+    safety: SafetyConfig = SafetyConfig()
+    telemetry: TelemetryConfig = TelemetryConfig()
+    hal: HalConfig = HalConfig()
+
+    @model_validator(mode="after")
+    def _real_time_device(self) -> DaemonConfig:
+        if self.hal.backend != "sim" and self.loop.clock == "virtual":
+            raise ValueError(
+                f"loop.clock = 'virtual': the {self.hal.backend} board runs in real time (use real)"
+            )
+        return self
+
+
+Flags = Mapping[str, tuple[str, str]]  # an argparse dest → (section, key)
+
+# `hammer run`'s flags
+RUN_FLAGS: Flags = {
+    "clock": ("loop", "clock"),
+    "strategy": ("loop", "strategy"),
+    "t_s": ("loop", "t_s"),
+    "freq": ("loop", "freq_hz"),
+    "rate": ("loop", "rate_hz"),
+    "seed": ("loop", "seed"),
+    "hal": ("hal", "backend"),
+    "port": ("hal", "port"),
+    "baud": ("hal", "baud"),
+    "can_interface": ("hal", "can_interface"),
+    "can_channel": ("hal", "can_channel"),
+    "bitrate": ("hal", "bitrate"),
+    "can_log": ("hal", "can_log"),
+    "bench_id": ("telemetry", "bench_id"),
+    "zenoh_listen": ("telemetry", "listen"),
+    "zenoh_connect": ("telemetry", "connect"),
+    "telemetry": ("telemetry", "enabled"),
+    "autostart": ("loop", "autostart"),
 }
 
-_DEFAULTS = HammerParams()
+# the analysis commands' robot flags: --k, --sphere-radius, … (dest = the [robot] key)
+ROBOT_FLAGS: Flags = {key: ("robot", key) for key in HammerParams.__dataclass_fields__}
 
 
-class ConfigError(ValueError):
-    """A bad configuration value; the message names the field or flag."""
+def flag_name(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
 
 
-class RobotConfig(BaseModel):
-    """Physical parameters (SI). Defaults: the thesis values (§4.1)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    k: Annotated[float, Field(gt=0, description="spring constant, N/m")] = _DEFAULTS.k
-    e: Annotated[float, Field(ge=0, lt=1, description="coefficient of restitution")] = _DEFAULTS.e
-    force: Annotated[float, Field(gt=0, description="|F_mag|, N")] = _DEFAULTS.force
-    length: Annotated[float, Field(gt=0, description="free length L, m")] = _DEFAULTS.length
-    mass: Annotated[float, Field(gt=0, description="sphere mass, kg")] = _DEFAULTS.mass
-    sphere_radius: Annotated[float, Field(gt=0, description="sphere radius, m")] = (
-        _DEFAULTS.sphere_radius
-    )
-    friction: Annotated[float, Field(ge=0, description="Coulomb friction, N")] = _DEFAULTS.friction
-    mu_k: Annotated[float, Field(ge=0, description="rolling model μ_k")] = _DEFAULTS.mu_k
-    friction_model: Literal["coulomb", "rolling"] = "coulomb"
-
-    @field_validator("k", "e", "force", "length", "mass", "sphere_radius", "friction", "mu_k")
-    @classmethod
-    def _finite(cls, value: float) -> float:
-        if not math.isfinite(value):
-            raise ValueError("must be a finite number")
-        return value
-
-    def params(self) -> HammerParams:
-        return HammerParams(
-            k=self.k,
-            e=self.e,
-            force=self.force,
-            length=self.length,
-            mass=self.mass,
-            sphere_radius=self.sphere_radius,
-            friction=self.friction,
-            mu_k=self.mu_k,
-        )
-
-
-def _describe(err: ValidationError, where: dict[str, str]) -> str:
-    first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"])
-    name = where.get(str(first["loc"][0]), loc) if first["loc"] else loc
-    value = first.get("input")
-    msg = first["msg"]
-    if first["type"] == "extra_forbidden":
-        return f"{name}: unknown key (allowed: {', '.join(RobotConfig.model_fields)})"
-    return f"{name} = {value!r}: {msg}"
-
-
-def read_toml(path: Path) -> dict[str, Any]:
+def load_config(
+    path: Path | None, overrides: Mapping[str, Any], flags: Flags = RUN_FLAGS
+) -> DaemonConfig:
+    """The TOML file (if any) with the given flags on top (None: not given); errors name the
+    field or the flag."""
+    doc: dict[str, Any] = read_toml(path) if path is not None else {}
+    where = str(path) if path is not None else "config"
+    origin: dict[tuple[str, str], str] = {}
+    for dest, value in overrides.items():
+        if value is None:
+            continue
+        section, key = flags[dest]
+        doc.setdefault(section, {})
+        if not isinstance(doc[section], dict):
+            raise ConfigError(f"{where}: [{section}] must be a table")
+        doc[section][key] = value
+        origin[(section, key)] = flag_name(dest)
     try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
-
-
-def robot_config(params_file: Path | None, overrides: dict[str, Any]) -> RobotConfig:
-    """[robot] from the TOML file (if any), then the flags that were given on top."""
-    values: dict[str, Any] = {}
-    where: dict[str, str] = {}
-    if params_file is not None:
-        doc = read_toml(params_file)
-        robot = doc.get("robot", {})
-        if not isinstance(robot, dict):
-            raise ConfigError(f"{params_file}: [robot] must be a table")
-        values.update(robot)
-        where.update({key: f"{params_file}: robot.{key}" for key in robot})
-    for key, value in overrides.items():
-        if value is not None:
-            values[key] = value
-            where[key] = ROBOT_FLAGS.get(key, key)
-    try:
-        return RobotConfig(**values)
+        return DaemonConfig(**doc)
     except ValidationError as err:
-        raise ConfigError(_describe(err, where)) from None
+        raise ConfigError(describe(err, where, origin)) from None
+
+
+def robot_config(path: Path | None, overrides: Mapping[str, Any]) -> HammerParams:
+    """`--params FILE` and the robot flags: the file is checked as strictly as `--config`
+    (every section and key), and its `[robot]` section, with the flags on top, is returned."""
+    return load_config(path, overrides, ROBOT_FLAGS).robot
+
+
+def describe(
+    err: ValidationError, where: str, origin: Mapping[tuple[str, str], str] | None = None
+) -> str:
+    """The first error of a validation, naming the flag that set the value, or the file and
+    key (`where: section.key`)."""
+    origin = origin or {}
+    first = err.errors()[0]
+    loc = tuple(str(p) for p in first["loc"])
+    cause = first.get("ctx", {}).get("error")
+    if isinstance(cause, ParamsError):  # the physics' own check of a [robot] key
+        section = loc[0] if loc else "robot"
+        flag = origin.get((section, cause.key))
+        return cause.named(flag or f"{where}: {section}.{cause.key}")
+    flag = origin.get((loc[0], loc[1])) if len(loc) >= 2 else None
+    name = flag or f"{where}: {'.'.join(loc)}"
+    if first["type"] == "extra_forbidden":
+        if len(loc) == 1:
+            known = ", ".join(f"[{s}]" for s in DaemonConfig.model_fields)
+            return f"{name}: unknown section or key (sections: {known})"
+        return f"{name}: unknown key"
+    message = str(first["msg"]).removeprefix("Value error, ")
+    if first["type"] == "value_error" and not flag:  # a check across fields names them
+        return f"{where}: {message}"
+    value = first.get("input")
+    shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
+    return f"{name} = {shown}: {message}"

@@ -1,8 +1,8 @@
-"""`hammer run` / `hammerd`: the bench daemon on one machine (config, logs, signals, summary).
+"""`hammer run` / `hammerd`: the bench daemon on one machine: the loop composed from the
+validated config (controller/config.py), logs, signals, the Zenoh session, the summary.
 
-One TOML file (`--config`), validated section by section; flags override it. Logs are
-structlog JSON lines on stderr (readable console lines on a terminal); stdout stays free for
-`--summary-json -`.
+Logs are structlog JSON lines on stderr (readable console lines on a terminal); stdout stays
+free for `--summary-json -`.
 """
 
 from __future__ import annotations
@@ -13,182 +13,21 @@ import math
 import signal
 import sys
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import numpy as np
 import structlog
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from controller.config import ConfigError, RobotConfig, read_toml
-from controller.loop import (
-    AutoStrategy,
-    BenchLoop,
-    FixedReflex,
-    OpenLoop,
-    SafetyLimits,
-    Strategy,
-    Supervisor,
-)
+from controller.config import DaemonConfig
+from controller.loop import BenchLoop
 from controller.sdnotify import Notifier
-from controller.simulation import default_t_s
-from controller.telemetry import DEFAULT_LISTEN, CommandServer, Telemetry, open_session
-from controller.tuner import Tuner, TunerSettings
+from controller.strategies.online import daemon_strategy
+from controller.supervisor import SafetyLimits, Supervisor
+from controller.telemetry import CommandServer, Telemetry, open_session
 from estimator.partial_loop import Plant
 from firmware_sim.device import DeviceSettings
-from firmware_sim.plant import laser_beam_x
 from hal.base import open_backend
 from hal.clock import RealClock, VirtualClock
-
-_Strict = ConfigDict(extra="forbid", frozen=True)
-
-
-class CoilsConfig(BaseModel):
-    model_config = _Strict
-    current_A: Annotated[float, Field(gt=0, le=15.0, description="drive current, A")] = 15.0
-
-
-class SensorsConfig(BaseModel):
-    model_config = _Strict
-    laser: bool = True
-    timing_noise_s: Annotated[float, Field(ge=0, le=0.01)] = 0.0
-    lost_rate: Annotated[float, Field(ge=0, lt=1)] = 0.0
-    miss_rate: Annotated[float, Field(ge=0, lt=1)] = 0.0
-
-
-class LoopConfig(BaseModel):
-    model_config = _Strict
-    rate_hz: Annotated[float, Field(ge=1, le=20_000)] = 1000.0
-    clock: Literal["real", "virtual"] = "real"
-    wake: Literal["sleep", "timerfd", "asyncio"] = "sleep"  # real clock: how the loop is woken
-    spin_us: Annotated[float, Field(ge=0, le=1000)] = 0.0  # real clock: spin before a tick
-    strategy: Literal["ideal", "partial", "auto", "open-square", "open-sine"] = "auto"
-    t_s: Annotated[float | None, Field(gt=0, le=10)] = None
-    freq_hz: Annotated[float, Field(gt=0, le=100, description="open loop: drive frequency")] = 7.8
-    seed: Annotated[int, Field(ge=0)] = 0
-    autostart: bool = True  # drive from the start (False: wait for cmd/start)
-
-
-class SafetyConfig(BaseModel):
-    model_config = _Strict
-    i_max_A: Annotated[float, Field(gt=0, le=15.0)] = 15.0
-    i2t_limit_A: Annotated[float, Field(gt=0, le=15.0)] = 15.0
-    thermal_tau_s: Annotated[float, Field(gt=0, le=3600)] = 60.0
-    stall_s: Annotated[float, Field(gt=0, le=60)] = 2.0
-    max_overrun_share: Annotated[float, Field(gt=0, le=1)] = 0.2
-    watchdog_ms: Annotated[float, Field(gt=0, le=1000)] = 50.0
-
-
-_CAN_LOGS = (".blf", ".asc", ".log", ".csv", ".trc")  # python-can's loggers, picked by suffix
-
-
-class HalConfig(BaseModel):
-    model_config = _Strict
-    backend: Literal["sim", "serial", "can"] = "sim"
-    port: str | None = None  # serial: the board's port (a path, or a pyserial URL)
-    baud: Annotated[int, Field(ge=1200, le=12_000_000)] = 115200
-    can_interface: str | None = None  # can: python-can interface (socketcan, virtual, …)
-    can_channel: str | None = None  # can: its channel (can0, 127.0.0.1:PORT for hammer_tcp)
-    bitrate: Annotated[int, Field(ge=10_000, le=1_000_000)] = 500_000
-    can_log: Path | None = None  # can: capture every frame (.blf, .asc, … by suffix)
-    link_timeout_s: Annotated[float, Field(ge=0.02, le=10)] = 0.1
-    on_link_loss: Literal["stop", "wait"] = "stop"
-    open_timeout_s: Annotated[float, Field(gt=0, le=600)] = 5.0
-
-    @model_validator(mode="after")
-    def _port_for_serial(self) -> HalConfig:
-        if self.backend == "serial" and not self.port:
-            raise ValueError("hal.port: backend 'serial' needs a port (--port PORT)")
-        if self.backend == "can" and not (self.can_interface and self.can_channel):
-            raise ValueError(
-                "hal.can_interface, hal.can_channel: backend 'can' needs both "
-                "(--can-interface NAME --can-channel CH)"
-            )
-        if self.can_log is not None and self.can_log.suffix.lower() not in _CAN_LOGS:
-            raise ValueError(
-                f"hal.can_log = '{self.can_log}': choose a suffix of {', '.join(_CAN_LOGS)}"
-            )
-        return self
-
-
-Endpoint = Annotated[str, Field(pattern=r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+$")]
-
-
-class TelemetryConfig(BaseModel):
-    model_config = _Strict
-    enabled: bool = True
-    bench_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = "bench0"
-    listen: list[Endpoint] = [DEFAULT_LISTEN]
-    connect: list[Endpoint] = []
-
-
-class DaemonConfig(BaseModel):
-    model_config = _Strict
-    robot: RobotConfig = RobotConfig()
-    coils: CoilsConfig = CoilsConfig()
-    sensors: SensorsConfig = SensorsConfig()
-    loop: LoopConfig = LoopConfig()
-    safety: SafetyConfig = SafetyConfig()
-    telemetry: TelemetryConfig = TelemetryConfig()
-    hal: HalConfig = HalConfig()
-
-    @model_validator(mode="after")
-    def _real_time_device(self) -> DaemonConfig:
-        if self.hal.backend != "sim" and self.loop.clock == "virtual":
-            raise ValueError(
-                f"loop.clock = 'virtual': the {self.hal.backend} board runs in real time (use real)"
-            )
-        return self
-
-
-# flag dest → (section, key)
-RUN_FLAGS = {
-    "clock": ("loop", "clock"),
-    "strategy": ("loop", "strategy"),
-    "ts": ("loop", "t_s"),
-    "freq": ("loop", "freq_hz"),
-    "rate": ("loop", "rate_hz"),
-    "seed": ("loop", "seed"),
-    "hal": ("hal", "backend"),
-    "port": ("hal", "port"),
-    "baud": ("hal", "baud"),
-    "can_interface": ("hal", "can_interface"),
-    "can_channel": ("hal", "can_channel"),
-    "bitrate": ("hal", "bitrate"),
-    "can_log": ("hal", "can_log"),
-    "bench_id": ("telemetry", "bench_id"),
-    "zenoh_listen": ("telemetry", "listen"),
-    "zenoh_connect": ("telemetry", "connect"),
-    "telemetry": ("telemetry", "enabled"),
-    "autostart": ("loop", "autostart"),
-}
-
-
-def load_config(path: Path | None, overrides: dict[str, Any]) -> DaemonConfig:
-    """The TOML file (if any) with the given flags on top; errors name the field."""
-    doc: dict[str, Any] = read_toml(path) if path is not None else {}
-    origin = {}
-    for dest, value in overrides.items():
-        if value is None:
-            continue
-        section, key = RUN_FLAGS[dest]
-        doc.setdefault(section, {})
-        if not isinstance(doc[section], dict):
-            raise ConfigError(f"{path}: [{section}] must be a table")
-        doc[section][key] = value
-        origin[(section, key)] = "--" + dest.replace("_", "-")
-    try:
-        return DaemonConfig(**doc)
-    except ValidationError as err:
-        first = err.errors()[0]
-        loc = tuple(str(p) for p in first["loc"])
-        where = origin.get((loc[0], loc[1])) if len(loc) >= 2 else None
-        name = where or f"{path or 'config'}: {'.'.join(loc)}"
-        if first["type"] == "extra_forbidden":
-            raise ConfigError(f"{name}: unknown key") from None
-        if first["type"] == "value_error" and not where:  # a check across fields names them
-            message = str(first["msg"]).removeprefix("Value error, ")
-            raise ConfigError(f"{path or 'config'}: {message}") from None
-        raise ConfigError(f"{name} = {first.get('input')!r}: {first['msg']}") from None
 
 
 def configure_logging() -> structlog.stdlib.BoundLogger:
@@ -218,14 +57,14 @@ async def run_daemon(
     status_line: bool = False,
 ) -> dict[str, Any]:
     log = configure_logging()
-    params = cfg.robot.params()
+    params = cfg.robot
     clock: VirtualClock | RealClock = (
         VirtualClock()
         if cfg.loop.clock == "virtual"
         else RealClock(wake=cfg.loop.wake, spin_ns=round(cfg.loop.spin_us * 1e3))
     )
     hal = open_backend(cfg.hal.backend, **_backend_args(cfg, clock))
-    strategy = make_strategy(cfg, cfg.loop.strategy, cfg.loop.t_s)
+    strategy = daemon_strategy(cfg, cfg.loop.strategy, cfg.loop.t_s)
     supervisor = Supervisor(
         SafetyLimits(
             i_max_A=cfg.safety.i_max_A,
@@ -243,7 +82,6 @@ async def run_daemon(
     if cfg.telemetry.enabled:
         session = open_session(cfg.telemetry.listen, cfg.telemetry.connect)
         telemetry = Telemetry(session, cfg.telemetry.bench_id)
-    p = params
     loop = BenchLoop(
         clock,
         hal,
@@ -251,8 +89,8 @@ async def run_daemon(
         supervisor,
         rate_hz=cfg.loop.rate_hz,
         sink=telemetry,
-        plant=Plant(p.k, p.force, p.length, p.mass, min(p.friction, 0.9 * p.force)),
-        make_strategy=lambda name, t_s: make_strategy(cfg, name, t_s),
+        plant=Plant.from_params(params, capped=True),
+        make_strategy=lambda name, t_s: daemon_strategy(cfg, name, t_s),
         autostart=cfg.loop.autostart,
     )
     if session is not None:
@@ -364,29 +202,7 @@ def _backend_args(cfg: DaemonConfig, clock: VirtualClock | RealClock) -> dict[st
         watchdog_ns=int(cfg.safety.watchdog_ms * 1e6),
         seed=cfg.loop.seed,
     )
-    return {"params": cfg.robot.params(), "clock": clock, "settings": device}
-
-
-def make_strategy(cfg: DaemonConfig, name: str, t_s: float | None) -> Strategy:
-    """A strategy by its config name, with t_s (None: the config's, else the ideal loop's)."""
-    params = cfg.robot.params()
-    if t_s is None:
-        t_s = cfg.loop.t_s if cfg.loop.t_s is not None else default_t_s(params)
-    if name == "auto":
-        beam = laser_beam_x(params) if cfg.sensors.laser else None
-        tuner = Tuner(params, t_s, TunerSettings(laser_x=beam))
-        # in real time a fit runs in a worker thread; in virtual time the run is deterministic
-        return AutoStrategy(tuner, cfg.coils.current_A, offload=cfg.loop.clock == "real")
-    if name in ("open-square", "open-sine"):
-        return OpenLoop(
-            name.removeprefix("open-"),
-            cfg.loop.freq_hz,
-            cfg.coils.current_A,
-            period_ns=round(1e9 / cfg.loop.rate_hz),
-        )
-    if name in ("ideal", "partial"):
-        return FixedReflex(name, t_s, cfg.coils.current_A)
-    raise ValueError(f"strategy = {name!r}: choose ideal, partial, auto, open-square or open-sine")
+    return {"params": cfg.robot, "clock": clock, "settings": device}
 
 
 def write_summary(doc: dict[str, Any], target: str | None) -> None:

@@ -16,7 +16,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import numpy.typing as npt
 
-from controller.config import RobotConfig
+from controller.config import OPEN_LOOP_FREQ_HZ
 from controller.simulation import (
     BenchDrive,
     average_speed,
@@ -34,7 +34,6 @@ from estimator.partial_loop import Array, Plant, delta_t, thresholds
 from firmware_sim.plant import EventKind
 
 Progress = Callable[[str], None]
-OPEN_LOOP_HZ = 7.5  # the demo's open-loop frequency: inside the thesis' 5–10 Hz optimum
 
 
 def _params_note(p: HammerParams) -> str:
@@ -44,7 +43,12 @@ def _params_note(p: HammerParams) -> str:
     )
 
 
-def _save_png(fig: Any, path: Path) -> Path:
+def subplots(*args: Any, **kwargs: Any) -> Any:
+    """matplotlib's subplots on the Agg backend (for the commands' own plots)."""
+    return plt.subplots(*args, **kwargs)
+
+
+def save_png(fig: Any, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
@@ -52,7 +56,7 @@ def _save_png(fig: Any, path: Path) -> Path:
 
 
 def _save(fig: Any, out: Path, name: str, data: dict[str, Any]) -> Path:
-    png = _save_png(fig, out / f"{name}.png")
+    png = save_png(fig, out / f"{name}.png")
     (out / f"{name}.json").write_text(json.dumps(data, indent=1, allow_nan=False) + "\n")
     return png
 
@@ -187,13 +191,9 @@ CASE_NAMES = {
 }
 
 
-def _plant(p: HammerParams) -> Plant:
-    return Plant(p.k, p.force, p.length, p.mass, p.friction)
-
-
 def fig_4_5(p: HammerParams, out: Path) -> Path:
     """Δt against t_s for several v0+, the regions of eq. 4.9 shaded."""
-    plant = _plant(p)
+    plant = Plant.from_params(p)
     ts = np.linspace(1e-4, 0.3, 1500)[:, None]
     v_dense = np.linspace(0.0, 1.5, 151)[None, :]
     dense = delta_t(ts, v_dense, plant)
@@ -244,7 +244,7 @@ def solution_count(ts: Array, dt_levels: Array, v0: Array, p: Plant) -> npt.NDAr
 
 def fig_4_7_4_8(p: HammerParams, out: Path) -> list[Path]:
     """The Δt surface over (t_s, v0+) and its side view with regions A (two v0+) and B."""
-    plant = _plant(p)
+    plant = Plant.from_params(p)
     ts = np.linspace(2e-3, 0.2, 160)
     v0 = np.linspace(0.0, 1.5, 121)
     cyc = delta_t(ts[:, None], v0[None, :], plant)
@@ -349,8 +349,7 @@ def coil_axis_figure(out: Path, sphere_radius: float) -> Path:
     return coil_axis_plot(Bench(), args, out / "coil_axis.png")
 
 
-def write_all(robot: RobotConfig, out: Path, progress: Progress) -> list[Path]:
-    p = robot.params()
+def write_all(p: HammerParams, out: Path, progress: Progress) -> list[Path]:
     paths = [fig_4_1(p, out), fig_4_2(p, out)]
     paths.append(fig_4_3(p, out, progress))
     progress("fig4_5, fig4_7, fig4_8: closed-form Δt")
@@ -363,15 +362,14 @@ def write_all(robot: RobotConfig, out: Path, progress: Progress) -> list[Path]:
     return paths
 
 
-def demo(robot: RobotConfig, out: Path, n_impacts: int) -> tuple[str, Path]:
+def demo(p: HammerParams, out: Path, n_impacts: int) -> tuple[str, Path]:
     """Ideal, partial and open loop on the same plant: a table and a picture."""
-    p = robot.params()
     first = max(1, n_impacts // 10)
     runs = [
         ("ideal", "ideal closed loop"),
         ("partial", f"partial, t_s = {default_t_s(p) * 1e3:.2f} ms"),
-        ("open-square", f"open loop square, {OPEN_LOOP_HZ:g} Hz"),
-        ("open-sine", f"open loop sine, {OPEN_LOOP_HZ:g} Hz"),
+        ("open-square", f"open loop square, {OPEN_LOOP_FREQ_HZ:g} Hz"),
+        ("open-sine", f"open loop sine, {OPEN_LOOP_FREQ_HZ:g} Hz"),
     ]
     fig, ax = plt.subplots(figsize=(8, 4.5))
     lines = [
@@ -380,9 +378,7 @@ def demo(robot: RobotConfig, out: Path, n_impacts: int) -> tuple[str, Path]:
     ]
     data: dict[str, Any] = {}
     for name, label in runs:
-        traj = run_strategy(
-            p, name, n_impacts, freq=OPEN_LOOP_HZ, friction_model=robot.friction_model
-        )
+        traj = run_strategy(p, name, n_impacts, freq=OPEN_LOOP_FREQ_HZ)
         v = traj.impact_speeds
         mean = average_speed(traj, first, n_impacts)
         rate = v.size / traj.final_time if traj.final_time > 0 else 0.0
@@ -426,33 +422,4 @@ def coil_axis_plot(bench: Bench, args: Any, path: Path) -> Path:
         f"Bench coils ({args.energised}, {args.current:g} A, gap {bench.gap * 1e3:g} mm, "
         f"{bench.turns:g} turns); sphere r = {args.sphere_radius * 1e3:g} mm"
     )
-    return _save_png(fig, path)
-
-
-def tune_sim_plot(doc: dict[str, Any], path: Path) -> Path:
-    """`hammer tune-sim --plot`: t_s and the impact speed per impact against v_best."""
-    speeds = np.asarray(doc["impact_velocities"])
-    n = np.arange(1, speeds.size + 1)
-    fig, (ax_t, ax_v) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
-    ax_t.plot(n, np.asarray(doc["t_s"]) * 1e3, lw=0.9, label="t_s used")
-    ax_t.axhline(doc["ts_best"] * 1e3, color="k", ls=":", lw=0.8, label="ts_best (fixed)")
-    ax_t.set_ylabel("t_s (ms)")
-    ax_t.set_ylim(0, min(4 * doc["ts_best"], float(np.max(doc["t_s"]))) * 1.1e3)
-    ax_t.legend(fontsize=8)
-    ax_t.grid(alpha=0.3)
-    ax_v.plot(n, speeds, lw=0.9, label="impact speed")
-    ax_v.axhline(doc["v_best"], color="k", ls=":", lw=0.8, label="v_best")
-    ax_v.axhspan(0.99 * doc["v_best"], doc["v_best"], color="green", alpha=0.15, label="99 %")
-    for m in doc.get("missed", []):
-        ax_v.axvline(m, color="red", lw=0.6, alpha=0.6)
-    if doc.get("impacts_to_99pct"):
-        ax_v.axvline(doc["impacts_to_99pct"], color="green", ls="--", lw=0.8)
-    ax_v.set_xlabel("impact number (red: missed impacts; dashed: at 99 % from here on)")
-    ax_v.set_ylabel("impact velocity (m/s)")
-    ax_v.legend(fontsize=8, loc="lower right")
-    ax_v.grid(alpha=0.3)
-    ax_t.set_title(
-        f"t_s tuner: at 99 % of v_best from impact {doc['impacts_to_99pct']} "
-        f"(ideal closed loop {doc['ideal_impacts_to_99pct']})"
-    )
-    return _save_png(fig, path)
+    return save_png(fig, path)

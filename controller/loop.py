@@ -1,5 +1,6 @@
-"""The daemon's fixed-rate loop: drain the HAL, run the strategy, let the supervisor judge,
-command the device, measure every tick's lateness.
+"""The daemon's fixed-rate loop: drain the HAL, run the strategy (controller/strategies/
+online.py), let the supervisor judge (controller/supervisor.py), command the device, measure
+every tick's lateness; the run's summary, and the sink its records go to.
 
 Deadline-based: tick n is due at t0 + n/rate; a tick that starts later than its deadline is
 late by the difference; one that finds the next deadline already past is an overrun (the
@@ -8,7 +9,6 @@ missed ticks are skipped, not bunched). Dependencies come in through the constru
 
 from __future__ import annotations
 
-import asyncio
 import math
 import resource
 import time
@@ -18,345 +18,16 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from controller.tuner import ImpactRecord, Tuner
+from controller.strategies.online import Strategy
+from controller.supervisor import GuardedHal, Supervisor
 from estimator.partial_loop import Plant
-from estimator.thermal import i2t_heat
 from estimator.velocity import estimate_v0
 from hal.base import Hal
 from hal.clock import Clock
-from hal.types import (
-    CoilCommand,
-    Command,
-    CurrentSamples,
-    DeviceInfo,
-    Event,
-    FaultEvent,
-    ImpactEvent,
-    ReflexPolicy,
-)
+from hal.types import CurrentSamples, FaultEvent, ImpactEvent, ReflexPolicy
 
 NS = 1_000_000_000
 HEARTBEAT_NS = 10_000_000  # the device's watchdog trips after 50 ms without one
-
-
-class Strategy(Protocol):
-    name: str
-
-    async def start(self, hal: Hal) -> None: ...
-
-    async def on_impact(self, hal: Hal, event: ImpactEvent) -> None: ...
-
-    async def on_tick(self, hal: Hal, now_ns: int) -> None: ...
-
-    def warm_up(self) -> None:
-        """Before the loop runs: whatever would otherwise stall the first ticks."""
-        ...
-
-    @property
-    def t_s(self) -> float | None:
-        """The switching time in force, s (None: an open-loop drive has none)."""
-        ...
-
-
-class FixedReflex:
-    """`partial` at a fixed t_s, or `ideal`: the device's reflex does all the switching."""
-
-    def __init__(self, mode: str, t_s: float = 0.0, current_A: float = 15.0) -> None:
-        self.name = mode
-        self._policy = ReflexPolicy(mode, t_s, current_A)  # type: ignore[arg-type]
-
-    @property
-    def t_s(self) -> float:
-        return self._policy.t_s
-
-    def warm_up(self) -> None:
-        """Nothing to compile: the device does the switching."""
-
-    async def start(self, hal: Hal) -> None:
-        await hal.command(self._policy)
-
-    async def on_impact(self, hal: Hal, event: ImpactEvent) -> None:
-        pass
-
-    async def on_tick(self, hal: Hal, now_ns: int) -> None:
-        pass
-
-
-class OpenLoop:
-    """`open-square` / `open-sine` at freq_hz (thesis §4.3): the host drives the coils,
-    time-tagged up to `lookahead_ns` ahead so that the waveform carries none of the loop's
-    jitter. Square: posterior for the first half period, then anterior. Sine: F = −F_mag·
-    sin(2πft), held over each loop period at its value in the middle of the period (a
-    zero-order hold without the half-period delay); each coil's current is I·√|F/F_mag|."""
-
-    def __init__(
-        self,
-        kind: str,
-        freq_hz: float,
-        current_A: float = 15.0,
-        period_ns: int = 1_000_000,
-        lookahead_ns: int = 10_000_000,
-    ) -> None:
-        if kind not in ("square", "sine"):
-            raise ValueError(f"open loop kind = {kind!r}: choose square or sine")
-        if not (math.isfinite(freq_hz) and 0 < freq_hz <= 1000):
-            raise ValueError(f"freq_hz = {freq_hz!r}: must be in (0, 1000] Hz")
-        self.name = f"open-{kind}"
-        self.kind, self.freq_hz, self.current_A = kind, freq_hz, current_A
-        self.period_ns, self.lookahead_ns = period_ns, lookahead_ns
-        self._t0 = 0
-        self._k = 0  # the next edge (square) or hold (sine) to send
-
-    @property
-    def t_s(self) -> float | None:
-        return None
-
-    def _command(self, k: int) -> CoilCommand:
-        i = self.current_A
-        if self.kind == "square":
-            at = self._t0 + round(k * NS / (2.0 * self.freq_hz))
-            return CoilCommand(i, 0.0, at) if k % 2 else CoilCommand(0.0, i, at)
-        at = self._t0 + k * self.period_ns
-        level = -math.sin(2.0 * math.pi * self.freq_hz * (k + 0.5) * self.period_ns / NS)
-        return CoilCommand(i * math.sqrt(max(level, 0.0)), i * math.sqrt(max(-level, 0.0)), at)
-
-    async def _send_ahead(self, hal: Hal, now_ns: int) -> None:
-        while True:
-            cmd = self._command(self._k)
-            if cmd.at_ns is None or cmd.at_ns > now_ns + self.lookahead_ns:
-                return
-            await hal.command(cmd)
-            self._k += 1
-
-    def warm_up(self) -> None:
-        """Nothing to compile."""
-
-    async def start(self, hal: Hal) -> None:
-        self._t0, self._k = hal.now(), 0
-        await self._send_ahead(hal, self._t0)
-
-    async def on_impact(self, hal: Hal, event: ImpactEvent) -> None:
-        pass
-
-    async def on_tick(self, hal: Hal, now_ns: int) -> None:
-        await self._send_ahead(hal, now_ns)
-
-
-class AutoStrategy:
-    """The partial reflex with t_s from the tuner after every impact record; an impact
-    overdue by the tuner's deadline restarts the reflex (if the device saw none either).
-
-    offload: run the tuner (its identification is a least-squares fit) in a worker thread,
-    so that a slow fit never holds up a tick; the answer is sent when it is ready, well
-    before t_s. Off in virtual time, where the run must be deterministic."""
-
-    name = "auto"
-
-    def __init__(self, tuner: Tuner, current_A: float = 15.0, offload: bool = False) -> None:
-        self.tuner = tuner
-        self.current_A = current_A
-        self.offload = offload
-        self._last_ns = 0
-        self._last_seq = 0
-        self._pending: asyncio.Future[float] | None = None
-        self._queued: list[ImpactRecord] = []
-
-    @property
-    def t_s(self) -> float:
-        return self.tuner.t_s
-
-    def warm_up(self) -> None:
-        self.tuner.warm_up()
-
-    async def start(self, hal: Hal) -> None:
-        self._last_ns = hal.now()
-        await hal.command(ReflexPolicy("partial", self.tuner.t_s, self.current_A))
-
-    async def on_impact(self, hal: Hal, event: ImpactEvent) -> None:
-        rec = ImpactRecord(
-            seq=event.seq,
-            dt=None if event.dt_ns is None else event.dt_ns / NS,
-            t_s=event.t_s,
-            v_pre=event.v_pre,
-            v_post_prev=event.v_post_prev,
-        )
-        self._last_ns, self._last_seq = event.t_ns, event.seq
-        if not self.offload:
-            await hal.command(ReflexPolicy("partial", self.tuner.on_impact(rec), self.current_A))
-            return
-        self._queued.append(rec)
-        await self._pump(hal)
-
-    async def _pump(self, hal: Hal) -> None:
-        if self._pending is not None and self._pending.done():
-            t_s = self._pending.result()
-            self._pending = None
-            await hal.command(ReflexPolicy("partial", t_s, self.current_A))
-        if self._pending is None and self._queued:
-            rec = self._queued.pop(0)
-            self._pending = asyncio.get_running_loop().run_in_executor(
-                None, self.tuner.on_impact, rec
-            )
-
-    async def on_tick(self, hal: Hal, now_ns: int) -> None:
-        if self.offload:
-            await self._pump(hal)
-        if self._pending is None and now_ns - self._last_ns > self.tuner.deadline_s() * NS:
-            t_s = self.tuner.on_missed()
-            await hal.command(ReflexPolicy("partial", t_s, self.current_A))
-            await hal.restart(self._last_seq)
-            self._last_ns = now_ns
-
-
-@dataclass(frozen=True)
-class SafetyLimits:
-    """Defaults for the Table 5.1 coil: 15 A continuous; 0.16 Ω dissipates 36 W there."""
-
-    i_max_A: float = 15.0  # instantaneous clamp (a sample above 105 % of it is a fault)
-    i2t_limit_A: float = 15.0  # RMS current the winding may carry indefinitely
-    thermal_tau_s: float = 60.0  # the winding's thermal time constant (a 10 AWG, 0.4 kg coil)
-    stall_s: float = 2.0  # no impact for this long while driving: stop
-    max_overrun_share: float = 0.2  # more skipped ticks than this share over a second: stop
-    stop_on_link_loss: bool = True  # a lost device link stops the run (False: wait for it)
-
-
-# device faults that end a run; the others are reported and the run goes on
-STOPPING_FAULTS = frozenset({"power_stage_trip", "overcurrent"})
-
-
-@dataclass
-class Supervisor:
-    """Judges every event and tick; a stop reason latches until `rearm()`.
-
-    I²t: per coil, θ = the exponentially weighted mean of i² over thermal_tau_s (the winding's
-    temperature rise is proportional to it); θ > i2t_limit² stops the run."""
-
-    limits: SafetyLimits
-    faults: list[dict[str, Any]] = field(default_factory=list)
-    stopped_reason: str | None = None
-    heat_A2: list[float] = field(default_factory=lambda: [0.0, 0.0])
-    _last_impact_ns: int = 0
-    _last_sample_ns: int | None = None
-    _overruns: list[int] = field(default_factory=list)
-    link_down: bool = False  # waiting for a lost link: no stall verdicts meanwhile
-
-    def fault(self, t_ns: int, code: str, detail: str, stop: bool) -> None:
-        self.faults.append({"t": t_ns / NS, "code": code, "detail": detail})
-        if stop and self.stopped_reason is None:
-            self.stopped_reason = code
-
-    def estop(self, t_ns: int, why: str = "operator") -> None:
-        self.fault(t_ns, "estop", why, stop=True)
-
-    def warm_up(self) -> None:
-        """Load the compiled I²t kernel before the loop runs (a first load inside a tick
-        holds it up for tens of ms, a first compile for a second)."""
-        i2t_heat(np.zeros(1, np.int64), np.zeros(1), 0, 0.0, 1.0, 1.0)
-
-    def rearm(self) -> None:
-        """The explicit step back after an e-stop or a safety stop."""
-        self.stopped_reason = None
-        self._last_impact_ns = self._last_sample_ns or self._last_impact_ns
-
-    def on_event(self, event: Event) -> None:
-        if isinstance(event, ImpactEvent):
-            self._last_impact_ns = event.t_ns
-        elif isinstance(event, FaultEvent):
-            stop = event.code in STOPPING_FAULTS
-            if event.code == "link_lost":
-                stop, self.link_down = self.limits.stop_on_link_loss, True
-            elif event.code == "link_restored":
-                self.link_down, self._last_impact_ns = False, event.t_ns
-            self.fault(event.t_ns, event.code, event.detail, stop=stop)
-        elif isinstance(event, CurrentSamples):
-            self._on_samples(event)
-
-    def _on_samples(self, batch: CurrentSamples) -> None:
-        times = batch.times_ns
-        prev = int(times[0]) if self._last_sample_ns is None else self._last_sample_ns
-        tau, limit = self.limits.thermal_tau_s, self.limits.i2t_limit_A**2
-        for c, (coil, currents) in enumerate(
-            (("anterior", batch.i_ant_A), ("posterior", batch.i_post_A))
-        ):
-            heat, hot_at, worst = i2t_heat(times, currents, prev, self.heat_A2[c], tau, limit)
-            if abs(worst) > 1.05 * self.limits.i_max_A:
-                self.fault(int(times[0]), "overcurrent", f"{coil} coil at {worst:.3g} A", stop=True)
-            self.heat_A2[c] = heat
-            if hot_at >= 0:
-                rms = math.sqrt(heat)
-                self.fault(hot_at, "i2t", f"{coil} coil at {rms:.3g} A rms", stop=True)
-        self._last_sample_ns = int(times[-1])
-
-    def on_overrun(self, t_ns: int, rate_hz: float) -> None:
-        """One more late tick; too many of them within a second stops the run."""
-        self._overruns = [t for t in self._overruns if t_ns - t <= NS]
-        self._overruns.append(t_ns)
-        if len(self._overruns) > self.limits.max_overrun_share * rate_hz:
-            self.fault(t_ns, "overrun", f"{len(self._overruns)} late ticks in 1 s", stop=True)
-
-    def check(self, now_ns: int) -> None:
-        if not self.link_down and now_ns - self._last_impact_ns > self.limits.stall_s * NS:
-            self.fault(now_ns, "stall", f"no impact for {self.limits.stall_s:g} s", stop=True)
-
-
-class GuardedHal:
-    """The HAL as the strategies see it: every command passes the supervisor first. Currents
-    are clamped to i_max_A (the first clamp is logged as a fault that does not stop the
-    run); while the supervisor holds a stop, only `off` gets through, until `rearm()`."""
-
-    def __init__(self, hal: Hal, supervisor: Supervisor) -> None:
-        self.hal, self.supervisor = hal, supervisor
-        self.refused = 0
-        self._clamped = False
-        # reading needs no guard: the tick's calls go straight to the HAL
-        self.drain: Callable[[], list[Event]] = hal.drain
-        self.now: Callable[[], int] = hal.now
-
-    def _clamp(self, current_A: float) -> float:
-        limit = self.supervisor.limits.i_max_A
-        if current_A > limit and not self._clamped:
-            self._clamped = True
-            self.supervisor.fault(
-                self.hal.now(), "clamp", f"{current_A:.3g} A asked, {limit:.3g} A sent", stop=False
-            )
-        return min(current_A, limit)
-
-    async def command(self, command: Command) -> None:
-        if isinstance(command, ReflexPolicy) and command.mode == "off":
-            await self.hal.command(command)
-            return
-        if self.supervisor.stopped_reason is not None:
-            self.refused += 1
-            return
-        if isinstance(command, CoilCommand):
-            command = CoilCommand(
-                self._clamp(command.i_ant_A), self._clamp(command.i_post_A), command.at_ns
-            )
-        else:
-            command = ReflexPolicy(command.mode, command.t_s, self._clamp(command.current_A))
-        await self.hal.command(command)
-
-    async def restart(self, since_seq: int) -> bool:
-        if self.supervisor.stopped_reason is not None:
-            self.refused += 1
-            return False
-        return await self.hal.restart(since_seq)
-
-    async def open(self) -> DeviceInfo:
-        return await self.hal.open()
-
-    async def heartbeat(self) -> None:
-        await self.hal.heartbeat()
-
-    async def close(self) -> None:
-        await self.hal.close()
-
-    @property
-    def coils_off(self) -> bool:
-        return self.hal.coils_off
-
-    def counters(self) -> dict[str, int]:
-        return self.hal.counters()
 
 
 @dataclass
@@ -489,7 +160,7 @@ class BenchLoop:
         await self.hal.command(ReflexPolicy("off"))
 
     async def _start_driving(self) -> None:
-        self.supervisor._last_impact_ns = self.hal.now()  # the stall clock starts now
+        self.supervisor.restart_stall_clock(self.hal.now())
         self.driving = True
         await self.strategy.start(self.hal)
 
@@ -621,7 +292,8 @@ class BenchLoop:
         self._warm_up()
         await hal.open()
         t0 = self._t0 = clock.now_ns()
-        dev0 = self.supervisor._last_impact_ns = hal.now()  # device time: events, deadlines
+        dev0 = hal.now()  # device time: events, deadlines
+        self.supervisor.restart_stall_clock(dev0)
         if self.driving:
             await self.strategy.start(hal)
         else:

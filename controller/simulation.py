@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.strategies import make_strategy
+from controller.strategies import plant_policy
 from estimator import closed_form as cf
 from estimator.bench_coils import Bench
 from estimator.closed_form import ideal_switch_time
@@ -19,7 +19,7 @@ from estimator.magnetics import MS_STEEL_A_PER_M
 from estimator.params import HammerParams
 from firmware_sim.coils import BenchCoilForceLaw, CoilParams
 from firmware_sim.numeric import simulate_numeric
-from firmware_sim.plant import FrictionModel, Trajectory, simulate_exact
+from firmware_sim.plant import Trajectory, simulate_exact
 
 
 def default_t_s(params: HammerParams) -> float:
@@ -53,15 +53,12 @@ def run_strategy(
     *,
     t_s: float | None = None,
     freq: float = 7.5,
-    friction_model: FrictionModel = "coulomb",
     beams: tuple[float, ...] = (),
     log_events: bool = False,
 ) -> Trajectory:
     """One run from rest on the plate."""
-    policy = make_strategy(strategy, t_s=default_t_s(params) if t_s is None else t_s, freq=freq)
-    return simulate_exact(
-        params, policy, n_impacts, friction_model=friction_model, beams=beams, log_events=log_events
-    )
+    policy = plant_policy(strategy, t_s=default_t_s(params) if t_s is None else t_s, freq=freq)
+    return simulate_exact(params, policy, n_impacts, beams=beams, log_events=log_events)
 
 
 @dataclass(frozen=True)
@@ -108,7 +105,7 @@ def run_bench_strategy(
     transients (rtol 1e-8 reproduces rtol 1e-10 to 2e-8 in impact speed, docs/magnetics.md)."""
     if t_s is None:
         t_s = default_t_s(drive.equivalent_params(params))
-    policy = make_strategy(strategy, t_s=t_s, freq=freq)
+    policy = plant_policy(strategy, t_s=t_s, freq=freq)
     return simulate_numeric(
         params, policy, n_impacts, force_law=drive.force_law(params), rtol=rtol, atol=rtol * 1e-3
     )
@@ -135,7 +132,6 @@ def sweep(
     avg_from: int,
     avg_to: int,
     *,
-    friction_model: FrictionModel = "coulomb",
     workers: int | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> SweepResult:
@@ -147,9 +143,7 @@ def sweep(
         raise ValueError(f"strategy = {strategy!r}: choose partial, open-square or open-sine")
 
     def one(f: float) -> Trajectory:
-        return run_strategy(
-            params, strategy, avg_to, t_s=1.0 / (2.0 * f), freq=f, friction_model=friction_model
-        )
+        return run_strategy(params, strategy, avg_to, t_s=1.0 / (2.0 * f), freq=f)
 
     if not freqs:
         raise ValueError("freqs: need at least one frequency")
@@ -162,7 +156,7 @@ def sweep(
             results.append(traj)
             if progress is not None:
                 progress(i + 1, len(freqs))
-    ideal = run_strategy(params, "ideal", avg_to, friction_model=friction_model)
+    ideal = run_strategy(params, "ideal", avg_to)
     return SweepResult(
         freq=[float(f) for f in freqs],
         v_avg=[average_speed(t, avg_from, avg_to) for t in results],

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import collections
 import json
-import re
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -27,8 +26,6 @@ from typing import Any
 import zenoh
 
 SCHEMA = 1
-DEFAULT_LISTEN = "tcp/127.0.0.1:7448"
-ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+$")
 RELIABLE_KINDS = ("impact", "fault")
 DROPPABLE_KINDS = ("state", "samples/current", "loop")
 

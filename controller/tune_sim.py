@@ -166,7 +166,7 @@ def best_fixed_t_s(plant: HammerParams, points: int = 200) -> tuple[float, float
     speed, then a bounded scalar search around the best grid point."""
     friction = plant.friction if plant.friction < plant.force else 0.0
     v_res = cf.v_res(plant.k, plant.e, plant.force, plant.length, plant.mass, friction)
-    p = Plant(plant.k, plant.force, plant.length, plant.mass, friction)
+    p = Plant.from_params(dataclasses.replace(plant, friction=friction))
     th = thresholds(np.array(plant.e * v_res), p)
     top = float(th.t_c5) if math.isfinite(float(th.t_c5)) else float(th.t_end)
     grid = np.linspace(top / points, top, points)

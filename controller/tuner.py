@@ -30,6 +30,7 @@ import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -101,7 +102,7 @@ class Tuner:
     def _use(self, params: HammerParams) -> None:
         """The model from now on, and its plant (the kernels' arguments)."""
         p = self.params = params
-        self.plant = Plant(p.k, p.force, p.length, p.mass, min(p.friction, 0.9 * p.force))
+        self.plant = Plant.from_params(p, capped=True)
 
     def _carry(self, v_beam: float | None, inbound: bool, anterior: bool) -> float | None:
         """A laser speed (2·r_s/t_i) carried to the plate along the model's force: the exact
@@ -177,7 +178,7 @@ class Tuner:
 
     def _identify(self) -> None:
         p = self.params
-        found: dict[str, float] = {}
+        found: dict[str, Any] = {}
         if len(self._e_pairs) >= _MIN_FIT_RECORDS:
             e = fit_restitution(*zip(*self._e_pairs, strict=True))
             if e is not None:

@@ -25,6 +25,7 @@ from scipy.constants import mu_0
 from scipy.special import ellipe, ellipkm1, gammaln
 
 from estimator._jit import as_plane, njit
+from estimator.params import MS_STEEL_A_PER_M as MS_STEEL_A_PER_M  # (re-exported)
 
 Array = npt.NDArray[np.float64]
 ArrayLike = npt.ArrayLike
@@ -214,8 +215,6 @@ def coil_self_inductance(coil: ThickCoil, n: int = 24) -> float:
 
 
 # --- the steel sphere ------------------------------------------------------------------------
-
-MS_STEEL_A_PER_M = 1.6e6  # saturation magnetisation of bearing steel, μ0·Ms ≈ 2.0 T (docs)
 
 
 def effective_susceptibility(mu_r: float) -> float:

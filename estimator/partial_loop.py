@@ -27,8 +27,10 @@ import numpy as np
 import numpy.typing as npt
 
 from estimator._jit import as_plane, njit
+from estimator.params import HammerParams
 
 Array = npt.NDArray[np.float64]
+FRICTION_CAP = 0.9  # Plant.from_params(capped=True): friction at most this share of F
 PlantConstants = tuple[float, float, float, float, float]  # k, F, f, L, m
 ThresholdTuple = tuple[float, float, float, float, float, float, float, float, float, float, float]
 
@@ -48,6 +50,15 @@ class Plant:
             raise ValueError(
                 f"friction = {self.friction!r} N: must be in [0, force = {self.force!r} N)"
             )
+
+    @classmethod
+    def from_params(cls, params: HammerParams, *, capped: bool = False) -> Plant:
+        """The closed forms' plant of the hammer (its Coulomb friction). capped: friction at
+        most 0.9·F, so that an identified or configured friction near F (a sphere that barely
+        moves) still gives a plant the kernels can evaluate."""
+        p = params
+        friction = min(p.friction, FRICTION_CAP * p.force) if capped else p.friction
+        return cls(p.k, p.force, p.length, p.mass, friction)
 
     @property
     def omega(self) -> float:

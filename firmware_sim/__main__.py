@@ -18,6 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from estimator.params import HammerParams
 from firmware_sim import protocol as p
 
 if TYPE_CHECKING:  # the board and the plant load numba: not for --help
@@ -70,12 +71,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.can_interface and not args.can_channel:
         ap.error("--can-interface needs --can-channel")
-    from controller.config import ConfigError, robot_config
     from firmware_sim.board import Board, Injection
+    from firmware_sim.config_file import ConfigError, robot_from_file
     from firmware_sim.device import DeviceSettings
 
     try:
-        params = robot_config(args.params, {}).params()
+        params = robot_from_file(args.params) if args.params else HammerParams()
     except ConfigError as err:
         print(f"firmware_sim: {err}", file=sys.stderr)
         return 2

@@ -124,6 +124,11 @@ def simulate_numeric(
     max_segments: int | None = None,
 ) -> Trajectory:
     """Integrate the plant numerically until n_impacts impacts, t_max, or a stall."""
+    if params.friction_model != "coulomb":
+        raise ValueError(
+            f"friction_model = {params.friction_model!r}: the numeric plant has Coulomb "
+            "friction only (the exact plant has the rolling model)"
+        )
     law: ForceLaw = force_law or ConstantForceLaw(params.force)
     start = start or Start.rest_on_plate(params)
     m, k, length, fc = params.mass, params.k, params.length, params.friction

@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -19,7 +18,6 @@ from estimator.params import HammerParams
 from firmware_sim import _exact_kernel as _k
 from firmware_sim.policy import SwitchingPolicy
 
-FrictionModel = Literal["coulomb", "rolling"]
 FloatArray = npt.NDArray[np.float64]
 
 ROLLING_BAND_M_PER_S = 0.005  # thesis §5.5.1: rolling while |v − r·ω| < 0.005 m/s
@@ -125,9 +123,7 @@ class Trajectory:
         return times
 
 
-def kernel_params(params: HammerParams, friction_model: FrictionModel) -> FloatArray:
-    if friction_model not in ("coulomb", "rolling"):
-        raise ValueError(f"friction_model = {friction_model!r}: choose coulomb or rolling")
+def kernel_params(params: HammerParams) -> FloatArray:
     prm: FloatArray = np.array(
         [
             params.mass,
@@ -136,7 +132,7 @@ def kernel_params(params: HammerParams, friction_model: FrictionModel) -> FloatA
             params.length,
             params.e,
             params.friction,
-            1.0 if friction_model == "rolling" else 0.0,
+            1.0 if params.friction_model == "rolling" else 0.0,
             params.rolling_friction,
             params.sphere_radius,
             ROLLING_BAND_M_PER_S,
@@ -152,7 +148,6 @@ def simulate_exact(
     n_impacts: int,
     *,
     start: Start | None = None,
-    friction_model: FrictionModel = "coulomb",
     beams: tuple[float, ...] = (),
     t_max: float = math.inf,
     max_segments: int | None = None,
@@ -169,7 +164,7 @@ def simulate_exact(
         if not 0.0 <= xb <= params.length:
             raise ValueError(f"beam position {xb!r} m: must lie in [0, L = {params.length}]")
     start = start or Start.rest_on_plate(params)
-    prm = kernel_params(params, friction_model)
+    prm = kernel_params(params)
     beam_arr = np.asarray(beams, dtype=np.float64)
     segs = max_segments if max_segments is not None else 10_000 + 400 * n_impacts
     cap = (16 + 4 * len(beams)) * n_impacts + 256 if log_events else 0

@@ -294,7 +294,7 @@ def test_model_friction_gives_absent_thresholds_and_case_0(
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [
-        (["model", "--ts", "0.1"], "--ts needs --v0"),
+        (["model", "--ts", "0.1"], "--t-s needs --v0"),
         (["model", "--v0", "-1"], "--v0"),
         (["model", "--v0", "0.3", "--ts", "0.1,x"], "--ts"),
         (["model", "--friction", "2e-3"], "--friction"),
@@ -318,8 +318,27 @@ def test_sim_beam_times_give_the_laser_speed(capsys: pytest.CaptureFixture[str])
     # free region 2·r_s/t_i is exactly the mean of the speeds at the two edges
     _, out, _ = run(capsys, "sim", "--impacts", "200", "--beam", "0.015", "--events", "--json")
     doc = json.loads(out)
-    block, clear = np.array(doc["beam_block_times"]), np.array(doc["beam_clear_times"])
+    assert len(doc["beam_block_times"]) == len(doc["beam_clear_times"]) == 1  # one beam
+    block, clear = np.array(doc["beam_block_times"][0]), np.array(doc["beam_clear_times"][0])
     assert block.size == clear.size == 400
     speed = {e["t"]: abs(e["v"]) for e in doc["events"] if e["kind"].startswith("beam")}
     mean = np.array([(speed[b] + speed[c]) / 2 for b, c in zip(block, clear, strict=True)])
     np.testing.assert_allclose(2 * 0.0025 / (clear - block), mean, rtol=1e-9)
+
+
+def test_sim_keeps_one_list_of_edges_per_beam(capsys: pytest.CaptureFixture[str]) -> None:
+    beams = (0.012, 0.027)
+    argv = ["sim", "--impacts", "30", "--beam", str(beams[0]), "--beam", str(beams[1])]
+    _, out, _ = run(capsys, *argv, "--events", "--json")
+    doc = json.loads(out)
+    assert len(doc["beam_block_times"]) == len(doc["beam_clear_times"]) == 2
+    edges = {e["t"]: e["x"] for e in doc["events"] if e["kind"].startswith("beam")}
+    for xb, block, clear in zip(
+        beams, doc["beam_block_times"], doc["beam_clear_times"], strict=True
+    ):
+        assert len(block) > 0 and len(block) == len(clear)
+        # each edge of this beam's lists lies r_s from this beam, not the other
+        for t in block + clear:
+            assert abs(abs(edges[t] - xb) - 0.0025) < 1e-9
+    logged = sorted(e["t"] for e in doc["events"] if e["kind"] == "beam_block")
+    assert sorted(doc["beam_block_times"][0] + doc["beam_block_times"][1]) == logged

@@ -21,16 +21,11 @@ import numpy as np
 import pytest
 
 from controller.cli import main
-from controller.daemon import DaemonConfig, load_config
-from controller.loop import (
-    AutoStrategy,
-    BenchLoop,
-    FixedReflex,
-    OpenLoop,
-    SafetyLimits,
-    Supervisor,
-)
+from controller.config import DaemonConfig, load_config
+from controller.loop import BenchLoop
 from controller.simulation import default_t_s
+from controller.strategies.online import AutoStrategy, FixedReflex, OpenLoop
+from controller.supervisor import SafetyLimits, Supervisor
 from controller.tune_sim import impacts_to_fraction
 from controller.tuner import Tuner, TunerSettings
 from estimator.params import HammerParams
@@ -447,7 +442,9 @@ def test_too_many_late_ticks_stop_the_run() -> None:
 _NO_COMPILE_IN_A_TICK = """
 import asyncio, json, sys
 from numba.core.registry import CPUDispatcher
-from controller.loop import AutoStrategy, BenchLoop, FixedReflex, OpenLoop, SafetyLimits, Supervisor
+from controller.loop import BenchLoop
+from controller.strategies.online import AutoStrategy, FixedReflex, OpenLoop
+from controller.supervisor import SafetyLimits, Supervisor
 from controller.simulation import default_t_s
 from controller.tuner import Tuner, TunerSettings
 from estimator.params import HammerParams
@@ -648,7 +645,7 @@ def test_logs_are_readable_lines_on_a_terminal_and_json_otherwise() -> None:
 
 
 def test_commands_pass_the_supervisor_clamped_and_refused_while_stopped() -> None:
-    from controller.loop import GuardedHal
+    from controller.supervisor import GuardedHal
 
     async def go() -> None:
         clock = VirtualClock()

@@ -15,7 +15,7 @@ from scipy.optimize import brentq
 
 from controller.cli import main
 from controller.simulation import BenchDrive, run_bench_strategy
-from controller.strategies import make_strategy
+from controller.strategies import plant_policy
 from estimator.bench_coils import I_MAX_A, Bench, rise_time
 from estimator.force_law import BenchForceLaw, scaled_constant_force
 from estimator.magnetics import MU0, effective_susceptibility
@@ -301,7 +301,7 @@ def test_numeric_plant_with_the_position_dependent_law_matches_the_energy_map() 
     p = HammerParams()
     law = BenchForceLaw(BENCH, p.length)
     traj = simulate_numeric(
-        p, make_strategy("ideal", t_s=0.02, freq=7.5), 12, force_law=_InstantBenchLaw(law)
+        p, plant_policy("ideal", t_s=0.02, freq=7.5), 12, force_law=_InstantBenchLaw(law)
     )
     expected, v_after = [], 0.0
     for _ in range(12):
@@ -319,7 +319,7 @@ def test_coil_transients_cost_little_at_the_bench_rise_time() -> None:
     slow = run_bench_strategy(p, "ideal", 15, drive).impact_speeds
     instant = simulate_numeric(
         p,
-        make_strategy("ideal", t_s=0.02, freq=7.5),
+        plant_policy("ideal", t_s=0.02, freq=7.5),
         15,
         force_law=_InstantBenchLaw(drive.force_law(p).law),
         rtol=1e-8,

@@ -20,7 +20,8 @@ from typing import Any
 import pytest
 from procs import DaemonProcess, Process
 
-from controller.daemon import load_config, run_daemon
+from controller.config import load_config
+from controller.daemon import run_daemon
 from estimator.params import HammerParams
 from firmware_sim.device import DeviceSettings
 from firmware_sim.serial_board import SerialBoard, board_thread

@@ -216,7 +216,7 @@ def test_rolling_model_without_friction_coefficient_is_frictionless() -> None:
         (IdealClosedLoop(), IdealClosedLoop()),
         (PartiallyClosedLoop(0.03), PartiallyClosedLoop(0.03)),
     ):
-        a = simulate_exact(p, pol_a, 50, friction_model="rolling")
+        a = simulate_exact(dataclasses.replace(p, friction_model="rolling"), pol_a, 50)
         b = simulate_exact(p, pol_b, 50)
         np.testing.assert_allclose(a.impact_times, b.impact_times, rtol=1e-12)
         np.testing.assert_allclose(a.impact_speeds, b.impact_speeds, rtol=1e-12)

@@ -72,7 +72,9 @@ def test_rolling_model_matches_literal_rules(mu_k: float) -> None:
     fmu = mu_k * p.mass * STANDARD_GRAVITY_M_PER_S2
     t_s = 0.05
     n = 6
-    exact = simulate_exact(p, PartiallyClosedLoop(t_s), n, friction_model="rolling").impact_times
+    exact = simulate_exact(
+        dataclasses.replace(p, friction_model="rolling"), PartiallyClosedLoop(t_s), n
+    ).impact_times
     refs = [
         literal_rules(
             p.mass,
@@ -99,7 +101,7 @@ def test_rolling_model_matches_literal_rules(mu_k: float) -> None:
 def test_rolling_slower_than_frictionless_and_faster_than_full_sliding() -> None:
     t_s = 0.05
     rolling = simulate_exact(
-        P, PartiallyClosedLoop(t_s), 40, friction_model="rolling"
+        dataclasses.replace(P, friction_model="rolling"), PartiallyClosedLoop(t_s), 40
     ).impact_speeds
     free = simulate_exact(P, PartiallyClosedLoop(t_s), 40).impact_speeds
     sliding = simulate_exact(

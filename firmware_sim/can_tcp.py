@@ -5,6 +5,10 @@ picks a free one, `channel_info` names it); the others connect. The serving node
 frame to all other nodes, as a bus delivers it to everyone but the sender. No arbitration and
 no bit timing: frames arrive in the order the hub sees them.
 
+It lives with the simulated board, not in hal/: the board process serves the bus, and the
+board must not import the host's rooms (the host's `can` backend reaches it by name through
+python-can's entry point, like any other interface).
+
 Wire record, 16 bytes: arbitration id u32, flags u8 (bit 0 extended id, bit 1 error frame,
 bit 2 remote), dlc u8, two zero bytes, 8 data bytes (padded).
 """

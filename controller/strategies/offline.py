@@ -1,5 +1,6 @@
-"""Control strategies of thesis ch. 4 by name; the policies themselves live with the plant
-(firmware_sim/policies.py) because the simulated device runs them as its reflexes."""
+"""Offline: the control strategies of thesis ch. 4 as policies the plant runs (`hammer sim`,
+sweeps, figures). The policies themselves live with the plant (firmware_sim/policies.py)
+because the simulated device runs them as its reflexes."""
 
 from __future__ import annotations
 
@@ -25,14 +26,15 @@ __all__ = [
     "OpenLoopSine",
     "OpenLoopSquare",
     "PartiallyClosedLoop",
-    "make_strategy",
+    "plant_policy",
 ]
 
 STRATEGIES = ("ideal", "partial", "open-square", "open-sine")
 
 
-def make_strategy(name: str, *, t_s: float, freq: float) -> SwitchingPolicy:
-    """A fresh policy by its command-line name (each run needs its own: policies hold state)."""
+def plant_policy(name: str, *, t_s: float, freq: float) -> SwitchingPolicy:
+    """A fresh policy for the plant by its command-line name (each run needs its own:
+    policies hold state)."""
     if name == "ideal":
         return IdealClosedLoop()
     if name == "partial":

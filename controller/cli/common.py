@@ -1,0 +1,160 @@
+"""What every `hammer` command shares: the one error path (`UsageError`, exit 2), the parser
+and its help format (every option says its default), number types that refuse NaN and inf,
+the robot flags, JSON on stdout, warnings and progress on stderr."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable
+from importlib import metadata
+from pathlib import Path
+from typing import Any, NoReturn
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """Bad flags or values: one line on stderr, exit code 2. The message is what follows the
+    command's prefix (`hammer sim: error: …`)."""
+
+
+def version() -> str:
+    try:
+        return metadata.version("magnetic-hammer")
+    except metadata.PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown"
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Every option's help ends with its default, unless the help already says where the
+    default comes from (a config key, or "default")."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        shown = default not in (None, False, argparse.SUPPRESS) and default != []
+        if shown and "default" not in text and "%(default)" not in text:
+            text += " (default: %(default)s)"
+        return text
+
+
+class Parser(argparse.ArgumentParser):
+    """An argparse parser whose errors are UsageErrors (one line, the command named)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{self.prog}: error: {message}")
+
+
+def fail(args: argparse.Namespace, message: str) -> NoReturn:
+    """Stop the command with `hammer <command>: error: message` and exit code 2."""
+    raise UsageError(f"{prog(args)}: error: {message}")
+
+
+def prog(args: argparse.Namespace) -> str:
+    return f"hammer {args.command}" if getattr(args, "command", None) else "hammer"
+
+
+def number(
+    kind: Callable[[str], Any], check: Callable[[Any], bool], what: str
+) -> Callable[[str], Any]:
+    """An argparse type: `kind(text)` that passes `check`, else a message saying `what`."""
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except (ValueError, OverflowError):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a valid {kind.__name__}") from None
+        if not check(value):
+            raise argparse.ArgumentTypeError(f"{text!r}: must be {what}")
+        return value
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def finite(x: float) -> bool:
+    return math.isfinite(x)
+
+
+POSITIVE = number(float, lambda x: finite(x) and x > 0, "> 0")
+NONNEG = number(float, lambda x: finite(x) and x >= 0, ">= 0")
+FINITE = number(float, finite, "a finite number")
+COUNT = number(int, lambda n: n >= 1, ">= 1")
+SEED = number(int, lambda n: n >= 0, ">= 0")
+RATE = number(float, lambda x: finite(x) and 0 <= x < 1, "in [0, 1)")
+OPEN_LOOP_HZ = number(float, lambda x: finite(x) and 0 < x <= 100, "in (0, 100] Hz")
+
+
+def add_robot_flags(p: argparse.ArgumentParser) -> None:
+    """The `[robot]` flags (defaults: the thesis values, or the --params file's)."""
+    g = p.add_argument_group("physical parameters (defaults: thesis §4.1, or the --params file)")
+    g.add_argument(
+        "--params",
+        type=Path,
+        metavar="FILE",
+        help="TOML file with a [robot] section (checked like hammer run --config)",
+    )
+    g.add_argument("--k", type=FINITE, metavar="N_PER_M", help="spring constant; default 50")
+    g.add_argument("--e", type=FINITE, metavar="E", help="coefficient of restitution; default 0.9")
+    g.add_argument("--force", type=FINITE, metavar="N", help="magnetic force F_mag; default 1.5e-3")
+    g.add_argument("--length", type=FINITE, metavar="M", help="free length L; default 0.03")
+    g.add_argument("--mass", type=FINITE, metavar="KG", help="sphere mass; default 5.58e-4")
+    g.add_argument(
+        "--sphere-radius", type=FINITE, metavar="M", help="sphere radius r_s; default 0.0025"
+    )
+    g.add_argument("--friction", type=FINITE, metavar="N", help="Coulomb friction; default 0")
+    g.add_argument("--mu-k", type=FINITE, metavar="MU", help="rolling-model μ_k; default 0.2")
+    g.add_argument(
+        "--friction-model",
+        choices=("coulomb", "rolling"),
+        help="Coulomb friction of --friction, or thesis §5.5.1 rolling/sliding; default coulomb",
+    )
+
+
+def robot(args: argparse.Namespace) -> Any:
+    """The validated HammerParams of --params and the robot flags."""
+    from controller.config import ROBOT_FLAGS, robot_config
+
+    return robot_config(args.params, {key: getattr(args, key) for key in ROBOT_FLAGS})
+
+
+def add_json_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="JSON on stdout instead of a table")
+
+
+def emit_json(obj: Any) -> None:
+    """One JSON document on stdout, written whole or not at all (NaN and inf are errors)."""
+    text = json.dumps(obj, allow_nan=False)
+    sys.stdout.write(text + "\n")
+
+
+def print_rows(rows: list[tuple[str, str]]) -> None:
+    width = max(len(key) for key, _ in rows)
+    for key, value in rows:
+        print(f"{key:<{width}}  {value}")
+
+
+def warn(args: argparse.Namespace, msg: str) -> None:
+    print(f"{prog(args)}: warning: {msg}", file=sys.stderr)
+
+
+def progress_bar(label: str) -> Callable[[int, int], None] | None:
+    """A bar on stderr when it is a terminal (None otherwise)."""
+    if not sys.stderr.isatty():
+        return None
+
+    def show(done: int, total: int) -> None:
+        filled = round(30 * done / total)
+        end = "\n" if done == total else ""
+        sys.stderr.write(f"\r{label} [{'#' * filled}{'.' * (30 - filled)}] {done}/{total}{end}")
+        sys.stderr.flush()
+
+    return show

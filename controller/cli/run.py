@@ -1,0 +1,135 @@
+"""`hammer run` (also installed as `hammerd`): the bench daemon."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from controller.cli.common import COUNT, EXIT_OK, OPEN_LOOP_HZ, POSITIVE, SEED, fail
+
+EXIT_SAFETY_STOP = 1  # a safety stop or a fault ended the run
+
+
+def add_parsers(sub: Any) -> None:
+    p = sub.add_parser("run", help="the bench daemon (also installed as hammerd)")
+    add_run_arguments(p)
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """`hammer run`'s flags, each over a config key ([section] key, its default)."""
+    p.add_argument(
+        "--config", type=Path, metavar="FILE", help="the daemon's TOML (deploy/hammerd.toml)"
+    )
+    p.add_argument(
+        "--hal", choices=("sim", "serial", "can"), help="HAL backend ([hal] backend, default sim)"
+    )
+    p.add_argument("--port", metavar="PORT", help="serial: the board's port ([hal] port)")
+    p.add_argument(
+        "--baud", type=COUNT, metavar="N", help="serial: baud rate ([hal] baud, default 115200)"
+    )
+    p.add_argument(
+        "--can-interface", metavar="NAME", help="can: python-can interface ([hal] can_interface)"
+    )
+    p.add_argument("--can-channel", metavar="CH", help="can: channel ([hal] can_channel)")
+    p.add_argument(
+        "--bitrate", type=COUNT, metavar="N", help="can: bit rate ([hal] bitrate, default 500000)"
+    )
+    p.add_argument(
+        "--can-log", metavar="FILE", help="can: capture every frame, .blf, .asc, … ([hal] can_log)"
+    )
+    p.add_argument("--clock", choices=("real", "virtual"), help="[loop] clock (default real)")
+    p.add_argument(
+        "--strategy",
+        choices=("ideal", "partial", "auto", "open-square", "open-sine"),
+        help="[loop] strategy (default auto)",
+    )
+    p.add_argument(
+        "--t-s",
+        "--ts",
+        dest="t_s",
+        type=POSITIVE,
+        metavar="S",
+        help="partial: t_s; auto: the first t_s ([loop] t_s, default the ideal loop's)",
+    )
+    p.add_argument(
+        "--freq",
+        type=OPEN_LOOP_HZ,
+        metavar="HZ",
+        help="open loop: drive frequency ([loop] freq_hz, default 7.8)",
+    )
+    p.add_argument(
+        "--rate", type=POSITIVE, metavar="HZ", help="loop rate ([loop] rate_hz, default 1000)"
+    )
+    p.add_argument("--seed", type=SEED, help="the simulated bench's seed ([loop] seed, default 0)")
+    p.add_argument(
+        "--duration",
+        type=POSITIVE,
+        metavar="S",
+        help="stop after S s of device time (default: run on)",
+    )
+    p.add_argument(
+        "--impacts", type=COUNT, metavar="N", help="stop after N impacts (default: run on)"
+    )
+    p.add_argument(
+        "--summary-json", metavar="PATH|-", help="write the run summary there at exit (-: stdout)"
+    )
+    p.add_argument("--status", action="store_true", help="one live status line on stderr")
+    p.add_argument(
+        "--bench-id", metavar="ID", help="keys hammer/ID/… ([telemetry] bench_id, default bench0)"
+    )
+    p.add_argument(
+        "--zenoh-listen",
+        action="append",
+        metavar="EP",
+        help="listen endpoint, repeatable ([telemetry] listen, default tcp/127.0.0.1:7448)",
+    )
+    p.add_argument(
+        "--zenoh-connect",
+        action="append",
+        metavar="EP",
+        help="connect endpoint, e.g. a zenohd router, repeatable ([telemetry] connect)",
+    )
+    p.add_argument(
+        "--no-telemetry",
+        dest="telemetry",
+        action="store_const",
+        const=False,
+        help="no Zenoh session: no telemetry, no commands ([telemetry] enabled = false)",
+    )
+    p.add_argument(
+        "--wait-start",
+        dest="autostart",
+        action="store_const",
+        const=False,
+        help="coils off until cmd/start ([loop] autostart = false)",
+    )
+    p.set_defaults(func=cmd_run, command="run")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from controller import daemon
+    from controller.config import RUN_FLAGS, load_config
+
+    cfg = load_config(args.config, {dest: getattr(args, dest) for dest in RUN_FLAGS})
+    if args.summary_json not in (None, "-"):
+        target = Path(args.summary_json)
+        if not target.parent.is_dir():
+            fail(args, f"--summary-json {target}: no such directory {target.parent}")
+        if target.is_dir():
+            fail(args, f"--summary-json {target}: a directory, not a file")
+    try:
+        doc = asyncio.run(
+            daemon.run_daemon(
+                cfg, duration_s=args.duration, impacts=args.impacts, status_line=args.status
+            )
+        )
+    except OSError as exc:  # the Zenoh session could not open (a port taken, …)
+        fail(args, str(exc))
+    daemon.write_summary(doc, args.summary_json)
+    reason = str(doc["exit_reason"])
+    if reason.startswith("fault") or reason.startswith("exception"):
+        return EXIT_SAFETY_STOP
+    return EXIT_OK

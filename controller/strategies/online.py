@@ -1,0 +1,213 @@
+"""Online: the daemon's strategies (thesis ch. 4 made to run on a bench). Each is driven by
+the loop (controller/loop.py) through the guarded HAL: `start` when the drive begins,
+`on_impact` for every impact event, `on_tick` every tick. `ideal` and `partial` arm the
+device's reflex and leave the switching to it; `auto` re-arms the partial reflex with the
+tuner's t_s after every impact; the open loops drive the coils from the host, time-tagged.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from typing import Protocol
+
+from controller.config import DaemonConfig
+from controller.simulation import default_t_s
+from controller.tuner import ImpactRecord, Tuner, TunerSettings
+from firmware_sim.plant import laser_beam_x
+from hal.base import Hal
+from hal.types import CoilCommand, ImpactEvent, ReflexPolicy
+
+NS = 1_000_000_000
+
+
+class Strategy(Protocol):
+    name: str
+
+    async def start(self, hal: Hal) -> None: ...
+
+    async def on_impact(self, hal: Hal, event: ImpactEvent) -> None: ...
+
+    async def on_tick(self, hal: Hal, now_ns: int) -> None: ...
+
+    def warm_up(self) -> None:
+        """Before the loop runs: whatever would otherwise stall the first ticks."""
+        ...
+
+    @property
+    def t_s(self) -> float | None:
+        """The switching time in force, s (None: an open-loop drive has none)."""
+        ...
+
+
+class FixedReflex:
+    """`partial` at a fixed t_s, or `ideal`: the device's reflex does all the switching."""
+
+    def __init__(self, mode: str, t_s: float = 0.0, current_A: float = 15.0) -> None:
+        self.name = mode
+        self._policy = ReflexPolicy(mode, t_s, current_A)  # type: ignore[arg-type]
+
+    @property
+    def t_s(self) -> float:
+        return self._policy.t_s
+
+    def warm_up(self) -> None:
+        """Nothing to compile: the device does the switching."""
+
+    async def start(self, hal: Hal) -> None:
+        await hal.command(self._policy)
+
+    async def on_impact(self, hal: Hal, event: ImpactEvent) -> None:
+        pass
+
+    async def on_tick(self, hal: Hal, now_ns: int) -> None:
+        pass
+
+
+class OpenLoop:
+    """`open-square` / `open-sine` at freq_hz (thesis §4.3): the host drives the coils,
+    time-tagged up to `lookahead_ns` ahead so that the waveform carries none of the loop's
+    jitter. Square: posterior for the first half period, then anterior. Sine: F = −F_mag·
+    sin(2πft), held over each loop period at its value in the middle of the period (a
+    zero-order hold without the half-period delay); each coil's current is I·√|F/F_mag|."""
+
+    def __init__(
+        self,
+        kind: str,
+        freq_hz: float,
+        current_A: float = 15.0,
+        period_ns: int = 1_000_000,
+        lookahead_ns: int = 10_000_000,
+    ) -> None:
+        if kind not in ("square", "sine"):
+            raise ValueError(f"open loop kind = {kind!r}: choose square or sine")
+        if not (math.isfinite(freq_hz) and 0 < freq_hz <= 1000):
+            raise ValueError(f"freq_hz = {freq_hz!r}: must be in (0, 1000] Hz")
+        self.name = f"open-{kind}"
+        self.kind, self.freq_hz, self.current_A = kind, freq_hz, current_A
+        self.period_ns, self.lookahead_ns = period_ns, lookahead_ns
+        self._t0 = 0
+        self._k = 0  # the next edge (square) or hold (sine) to send
+
+    @property
+    def t_s(self) -> float | None:
+        return None
+
+    def _command(self, k: int) -> CoilCommand:
+        i = self.current_A
+        if self.kind == "square":
+            at = self._t0 + round(k * NS / (2.0 * self.freq_hz))
+            return CoilCommand(i, 0.0, at) if k % 2 else CoilCommand(0.0, i, at)
+        at = self._t0 + k * self.period_ns
+        level = -math.sin(2.0 * math.pi * self.freq_hz * (k + 0.5) * self.period_ns / NS)
+        return CoilCommand(i * math.sqrt(max(level, 0.0)), i * math.sqrt(max(-level, 0.0)), at)
+
+    async def _send_ahead(self, hal: Hal, now_ns: int) -> None:
+        while True:
+            cmd = self._command(self._k)
+            if cmd.at_ns is None or cmd.at_ns > now_ns + self.lookahead_ns:
+                return
+            await hal.command(cmd)
+            self._k += 1
+
+    def warm_up(self) -> None:
+        """Nothing to compile."""
+
+    async def start(self, hal: Hal) -> None:
+        self._t0, self._k = hal.now(), 0
+        await self._send_ahead(hal, self._t0)
+
+    async def on_impact(self, hal: Hal, event: ImpactEvent) -> None:
+        pass
+
+    async def on_tick(self, hal: Hal, now_ns: int) -> None:
+        await self._send_ahead(hal, now_ns)
+
+
+class AutoStrategy:
+    """The partial reflex with t_s from the tuner after every impact record; an impact
+    overdue by the tuner's deadline restarts the reflex (if the device saw none either).
+
+    offload: run the tuner (its identification is a least-squares fit) in a worker thread,
+    so that a slow fit never holds up a tick; the answer is sent when it is ready, well
+    before t_s. Off in virtual time, where the run must be deterministic."""
+
+    name = "auto"
+
+    def __init__(self, tuner: Tuner, current_A: float = 15.0, offload: bool = False) -> None:
+        self.tuner = tuner
+        self.current_A = current_A
+        self.offload = offload
+        self._last_ns = 0
+        self._last_seq = 0
+        self._pending: asyncio.Future[float] | None = None
+        self._queued: list[ImpactRecord] = []
+
+    @property
+    def t_s(self) -> float:
+        return self.tuner.t_s
+
+    def warm_up(self) -> None:
+        self.tuner.warm_up()
+
+    async def start(self, hal: Hal) -> None:
+        self._last_ns = hal.now()
+        await hal.command(ReflexPolicy("partial", self.tuner.t_s, self.current_A))
+
+    async def on_impact(self, hal: Hal, event: ImpactEvent) -> None:
+        rec = ImpactRecord(
+            seq=event.seq,
+            dt=None if event.dt_ns is None else event.dt_ns / NS,
+            t_s=event.t_s,
+            v_pre=event.v_pre,
+            v_post_prev=event.v_post_prev,
+        )
+        self._last_ns, self._last_seq = event.t_ns, event.seq
+        if not self.offload:
+            await hal.command(ReflexPolicy("partial", self.tuner.on_impact(rec), self.current_A))
+            return
+        self._queued.append(rec)
+        await self._pump(hal)
+
+    async def _pump(self, hal: Hal) -> None:
+        if self._pending is not None and self._pending.done():
+            t_s = self._pending.result()
+            self._pending = None
+            await hal.command(ReflexPolicy("partial", t_s, self.current_A))
+        if self._pending is None and self._queued:
+            rec = self._queued.pop(0)
+            self._pending = asyncio.get_running_loop().run_in_executor(
+                None, self.tuner.on_impact, rec
+            )
+
+    async def on_tick(self, hal: Hal, now_ns: int) -> None:
+        if self.offload:
+            await self._pump(hal)
+        if self._pending is None and now_ns - self._last_ns > self.tuner.deadline_s() * NS:
+            t_s = self.tuner.on_missed()
+            await hal.command(ReflexPolicy("partial", t_s, self.current_A))
+            await hal.restart(self._last_seq)
+            self._last_ns = now_ns
+
+
+def daemon_strategy(cfg: DaemonConfig, name: str, t_s: float | None) -> Strategy:
+    """The daemon's strategy by its config name, with t_s (None: the config's, else the ideal
+    loop's)."""
+    params = cfg.robot
+    if t_s is None:
+        t_s = cfg.loop.t_s if cfg.loop.t_s is not None else default_t_s(params)
+    if name == "auto":
+        beam = laser_beam_x(params) if cfg.sensors.laser else None
+        tuner = Tuner(params, t_s, TunerSettings(laser_x=beam))
+        # in real time a fit runs in a worker thread; in virtual time the run is deterministic
+        return AutoStrategy(tuner, cfg.coils.current_A, offload=cfg.loop.clock == "real")
+    if name in ("open-square", "open-sine"):
+        return OpenLoop(
+            name.removeprefix("open-"),
+            cfg.loop.freq_hz,
+            cfg.coils.current_A,
+            period_ns=round(1e9 / cfg.loop.rate_hz),
+        )
+    if name in ("ideal", "partial"):
+        return FixedReflex(name, t_s, cfg.coils.current_A)
+    raise ValueError(f"strategy = {name!r}: choose ideal, partial, auto, open-square or open-sine")

@@ -1,0 +1,44 @@
+"""Configuration files as the board and the host both read them: TOML, every error naming the
+file (and the key). The `[robot]` section is validated by the physics
+(`HammerParams.from_mapping`); the daemon's own sections by the controller's config."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from estimator.params import HammerParams, ParamsError
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; the message names the file and key, or the flag."""
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: a directory, not a TOML file") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file (TOML is UTF-8 text)") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def robot_from_file(path: Path) -> HammerParams:
+    """The `[robot]` section of a TOML file (a daemon config or a params file; the board reads
+    no other section, but a top-level key outside any section is refused)."""
+    doc = read_toml(path)
+    for key, value in doc.items():
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: {key}: a key outside any section (put it under [robot])")
+    try:
+        return HammerParams.from_mapping(doc.get("robot", {}))
+    except ParamsError as err:
+        raise ConfigError(err.named(f"{path}: robot.{err.key}")) from None
