@@ -1,1 +1,3 @@
-"""The bench controller: strategies, offline simulation commands, and (later) the daemon."""
+"""The bench controller: the daemon (`daemon.py`: the loop, the supervisor, the strategies,
+config, telemetry and commands over Zenoh), the offline simulation and analysis commands, and
+the `hammer` command line (`cli/`)."""

@@ -13,7 +13,7 @@ import math
 import signal
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 import structlog
@@ -30,10 +30,50 @@ from hal.base import open_backend
 from hal.clock import RealClock, VirtualClock
 
 
-def configure_logging() -> structlog.stdlib.BoundLogger:
+class StatusLine:
+    """The live status line (`--status`) and the log lines on one stream: a log line first
+    wipes the status line, then the status line is drawn again under it, so neither
+    overwrites the other on a terminal."""
+
+    WIPE = "\r\x1b[K"  # to the start of the line, and clear it
+
+    def __init__(self, stream: TextIO) -> None:
+        self.stream = stream
+        self.text = ""
+
+    def show(self, text: str) -> None:
+        self.text = text
+        self.stream.write(self.WIPE + text)
+        self.stream.flush()
+
+    def log(self, line: str) -> None:
+        self.stream.write((self.WIPE if self.text else "") + line + "\n" + self.text)
+        self.stream.flush()
+
+    def end(self) -> None:
+        """The status line stays as it was last drawn; what follows goes below it."""
+        if self.text:
+            self.stream.write("\n")
+            self.stream.flush()
+        self.text = ""
+
+
+class _LineLogger:
+    """structlog's logger for one rendered line per event, written through the status line."""
+
+    def __init__(self, status: StatusLine) -> None:
+        self._status = status
+
+    def msg(self, message: str) -> None:
+        self._status.log(message)
+
+    debug = info = warning = warn = error = critical = exception = fatal = failure = msg
+
+
+def configure_logging(status: StatusLine) -> structlog.stdlib.BoundLogger:
     renderer: Any = (
         structlog.dev.ConsoleRenderer(colors=False)
-        if sys.stderr.isatty()
+        if status.stream.isatty()
         else structlog.processors.JSONRenderer()
     )
     structlog.configure(
@@ -42,7 +82,7 @@ def configure_logging() -> structlog.stdlib.BoundLogger:
             structlog.processors.TimeStamper(fmt="iso"),
             renderer,
         ],
-        logger_factory=structlog.PrintLoggerFactory(file=sys.stderr),
+        logger_factory=lambda *_args: _LineLogger(status),
         cache_logger_on_first_use=False,
     )
     log: structlog.stdlib.BoundLogger = structlog.get_logger("hammerd")
@@ -56,7 +96,8 @@ async def run_daemon(
     impacts: int | None,
     status_line: bool = False,
 ) -> dict[str, Any]:
-    log = configure_logging()
+    status = StatusLine(sys.stderr)
+    log = configure_logging(status)
     params = cfg.robot
     clock: VirtualClock | RealClock = (
         VirtualClock()
@@ -127,11 +168,10 @@ async def run_daemon(
             t_s_ms = math.nan if lp.strategy.t_s is None else lp.strategy.t_s * 1e3
             recent = lp.lateness[-1000:]
             p99 = float(np.percentile(recent, 99)) / 1e3 if recent else 0.0
-            sys.stderr.write(
-                f"\rimpacts {lp.impacts:5d}  v_last {v:6.3f} m/s  t_s {t_s_ms:7.3f} ms  "
-                f"loop p99 {p99:7.1f} µs "
+            status.show(
+                f"impacts {lp.impacts:5d}  v_last {v:6.3f} m/s  t_s {t_s_ms:7.3f} ms  "
+                f"loop p99 {p99:7.1f} µs"
             )
-            sys.stderr.flush()
 
     wake = clock.wake if isinstance(clock, RealClock) else "virtual"
     log.info(
@@ -163,8 +203,7 @@ async def run_daemon(
             running.remove_signal_handler(sig)
         clock.close()
         notifier.close()
-    if status_line:
-        sys.stderr.write("\n")
+    status.end()
     for fault in summary.faults:
         log.warning("fault", **fault)
     doc = summary.as_json()
@@ -208,7 +247,7 @@ def _backend_args(cfg: DaemonConfig, clock: VirtualClock | RealClock) -> dict[st
 def write_summary(doc: dict[str, Any], target: str | None) -> None:
     if target is None:
         return
-    text = json.dumps(doc, allow_nan=False) + "\n"
+    text = json.dumps(doc, allow_nan=False, indent=2) + "\n"  # for people too: make demo
     if target == "-":
         sys.stdout.write(text)
         sys.stdout.flush()

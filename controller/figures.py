@@ -36,11 +36,18 @@ from firmware_sim.plant import EventKind
 Progress = Callable[[str], None]
 
 
-def _params_note(p: HammerParams) -> str:
-    return (
-        f"k = {p.k:g} N/m, e = {p.e:g}, F = {p.force:g} N, L = {p.length:g} m, "
-        f"m = {p.mass:g} kg, friction = {p.friction:g} N"
-    )
+def _params_note(p: HammerParams, drawn: dict[str, str] | None = None) -> str:
+    """The parameters of a figure's plant; `drawn` names those the figure varies instead."""
+    values = {
+        "k": f"k = {p.k:g} N/m",
+        "e": f"e = {p.e:g}",
+        "force": f"F = {p.force:g} N",
+        "length": f"L = {p.length:g} m",
+        "mass": f"m = {p.mass:g} kg",
+        "friction": f"friction = {p.friction:g} N",
+    }
+    values |= drawn or {}
+    return ", ".join(values.values())
 
 
 def subplots(*args: Any, **kwargs: Any) -> Any:
@@ -65,7 +72,8 @@ def fig_4_1(p: HammerParams, out: Path) -> Path:
     """Ideal closed-loop impact speed over 150 impacts for several e."""
     fig, ax = plt.subplots(figsize=(7, 4.5))
     data: dict[str, Any] = {"impact": list(range(1, 151)), "series": []}
-    for e in (0.5, 0.6, 0.7, 0.8, 0.9):
+    drawn_e = (0.5, 0.6, 0.7, 0.8, 0.9)
+    for e in drawn_e:
         q = dataclasses.replace(p, e=e)
         traj = run_strategy(q, "ideal", 150)
         v = traj.impact_speeds
@@ -78,7 +86,8 @@ def fig_4_1(p: HammerParams, out: Path) -> Path:
     ax.set_title("Fig. 4.1: ideal closed loop from rest (dotted: v_res, eq. 4.1)")
     ax.legend(title="coefficient of restitution", loc="center right")
     ax.grid(alpha=0.3)
-    fig.text(0.01, -0.02, _params_note(p), fontsize=7)
+    e_values = ", ".join(f"{e:g}" for e in drawn_e)
+    fig.text(0.01, -0.02, _params_note(p, {"e": f"e = {e_values} (drawn)"}), fontsize=7)
     return _save(fig, out, "fig4_1", data)
 
 
@@ -147,7 +156,8 @@ def fig_4_6(p: HammerParams, out: Path, progress: Progress) -> Path:
     freqs = linspace(1.0, 20.0, 40)
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     data: dict[str, Any] = {"freq_hz": freqs, "avg_from": 100, "avg_to": 200, "series": []}
-    for share in (0.0, 0.1, 0.2, 0.3, 0.4):
+    drawn_shares = (0.0, 0.1, 0.2, 0.3, 0.4)
+    for share in drawn_shares:
         q = dataclasses.replace(p, friction=share * p.force)
         progress(f"fig4_6: friction {share:.0%} of F")
         res = sweep(q, "partial", freqs, 100, 200)
@@ -169,6 +179,8 @@ def fig_4_6(p: HammerParams, out: Path, progress: Progress) -> Path:
     ax.set_title("Fig. 4.6: partial loop with Coulomb friction (circles: ideal loop)")
     ax.legend(title="friction")
     ax.grid(alpha=0.3)
+    shares = ", ".join(f"{100 * share:g}" for share in drawn_shares) + " % of F (drawn)"
+    fig.text(0.01, -0.02, _params_note(p, {"friction": f"friction = {shares}"}), fontsize=7)
     return _save(fig, out, "fig4_6", data)
 
 
@@ -206,20 +218,28 @@ def fig_4_5(p: HammerParams, out: Path) -> Path:
         ax.plot([], [], color=colour, lw=6, alpha=0.5, label=CASE_NAMES[case])
     highlight = [0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5]
     data: dict[str, Any] = {"t_s": ts[:, 0].tolist(), "curves": []}
+    ends: list[tuple[float, float]] = []  # (Δt at the right edge, v0+) of each black curve
     for v0 in highlight:
         cyc = delta_t(ts[:, 0], v0, plant)
         ax.plot(ts[:, 0], cyc.dt, color="k", lw=1.0)
-        j = int(np.argmin(np.abs(ts[:, 0] - 0.27)))
-        ax.annotate(
-            f"{v0:g} m/s",
-            (ts[j, 0], cyc.dt[j]),
-            fontsize=7,
-            xytext=(2, 2),
-            textcoords="offset points",
-        )
+        ends.append((float(cyc.dt[-1]), v0))
         tc3 = float(thresholds(np.array(v0), plant).t_c3)
         ax.plot([tc3], [float(delta_t(tc3, v0, plant).dt)], "ko", ms=3)
         data["curves"].append({"v0": v0, "dt": cyc.dt.tolist(), "case": cyc.case.tolist()})
+    # labels beside the right edge, pushed apart where the curves crowd (fast v0+ bunch up)
+    gap, floor = 0.016, -1.0
+    for y_end, v0 in sorted(ends):
+        y_text = max(y_end, floor + gap)
+        floor = y_text
+        ax.annotate(
+            f"{v0:g} m/s",
+            (ts[-1, 0], y_end),
+            xytext=(ts[-1, 0] + 0.006, y_text),
+            fontsize=7,
+            va="center",
+            annotation_clip=False,
+            arrowprops={"arrowstyle": "-", "lw": 0.5, "color": "0.4"},
+        )
     ax.plot(ts[:, 0], (2 + np.sqrt(2)) * ts[:, 0], "k--", lw=0.8, label="Δt = (2 + √2)·t_s")
     ax.plot([], [], "ko", ms=3, label="iv: t_s = t_c3 (ideal switch)")
     ax.set_xlim(0, 0.3)
@@ -233,9 +253,9 @@ def fig_4_5(p: HammerParams, out: Path) -> Path:
     return _save(fig, out, "fig4_5", data)
 
 
-def solution_count(ts: Array, dt_levels: Array, v0: Array, p: Plant) -> npt.NDArray[np.int64]:
+def solution_count(t_s: Array, dt_levels: Array, v0: Array, p: Plant) -> npt.NDArray[np.int64]:
     """How many v0+ in the sampled range give each (t_s, Δt): 0, 1 (region B), 2+ (A)."""
-    surf = delta_t(ts[:, None], v0[None, :], p).dt  # (n_ts, n_v0)
+    surf = delta_t(t_s[:, None], v0[None, :], p).dt  # (n_ts, n_v0)
     diff = surf[:, None, :] - dt_levels[None, :, None]  # (n_ts, n_levels, n_v0)
     sign = np.sign(diff)
     crossings: npt.NDArray[np.int64] = np.sum(sign[:, :, 1:] * sign[:, :, :-1] < 0, axis=2)
@@ -422,4 +442,18 @@ def coil_axis_plot(bench: Bench, args: Any, path: Path) -> Path:
         f"Bench coils ({args.energised}, {args.current:g} A, gap {bench.gap * 1e3:g} mm, "
         f"{bench.turns:g} turns); sphere r = {args.sphere_radius * 1e3:g} mm"
     )
-    return save_png(fig, path)
+    data = {
+        "z_m": z.tolist(),
+        "B_z_T": np.asarray(b).tolist(),
+        "dBz_dz_T_per_m": np.asarray(g).tolist(),
+        "force_N": np.asarray(f).tolist(),
+        "energised": args.energised,
+        "current_A": args.current,
+        "gap_m": bench.gap,
+        "sphere_radius_m": args.sphere_radius,
+        "mu_r": args.mu_r,
+        "ms_A_per_m": args.ms,
+    }
+    png = save_png(fig, path)
+    path.with_suffix(".json").write_text(json.dumps(data, indent=1, allow_nan=False) + "\n")
+    return png

@@ -24,7 +24,7 @@ from estimator.partial_loop import Plant
 from estimator.velocity import estimate_v0
 from hal.base import Hal
 from hal.clock import Clock
-from hal.types import CurrentSamples, FaultEvent, ImpactEvent, ReflexPolicy
+from hal.types import CurrentSamples, DeviceInfo, FaultEvent, ImpactEvent, ReflexPolicy
 
 NS = 1_000_000_000
 HEARTBEAT_NS = 10_000_000  # the device's watchdog trips after 50 ms without one
@@ -120,6 +120,7 @@ class BenchLoop:
         self._faults_sent = 0
         self._last_currents = (0.0, 0.0)
         self._t0 = 0
+        self.device: DeviceInfo | None = None  # what the device said of itself at open
 
     def request_stop(self, reason: str) -> None:
         if self.stop_reason is None:
@@ -223,6 +224,13 @@ class BenchLoop:
                 "overruns": self.overruns,
             },
             "faults": self.supervisor.faults[-10:],
+            "device": None
+            if self.device is None
+            else {
+                "name": self.device.name,
+                "protocol_version": self.device.protocol_version,
+                "capabilities": sorted(self.device.capabilities),
+            },
         }
 
     # --- records out ------------------------------------------------------------------------
@@ -290,7 +298,7 @@ class BenchLoop:
     ) -> RunSummary:
         hal, clock = self.hal, self.clock
         self._warm_up()
-        await hal.open()
+        self.device = await hal.open()
         t0 = self._t0 = clock.now_ns()
         dev0 = hal.now()  # device time: events, deadlines
         self.supervisor.restart_stall_clock(dev0)

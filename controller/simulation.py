@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controller.config import OPEN_LOOP_FREQ_HZ
 from controller.strategies import plant_policy
 from estimator import closed_form as cf
 from estimator.bench_coils import Bench
@@ -52,7 +53,7 @@ def run_strategy(
     n_impacts: int,
     *,
     t_s: float | None = None,
-    freq: float = 7.5,
+    freq: float = OPEN_LOOP_FREQ_HZ,
     beams: tuple[float, ...] = (),
     log_events: bool = False,
 ) -> Trajectory:
@@ -98,7 +99,7 @@ def run_bench_strategy(
     drive: BenchDrive,
     *,
     t_s: float | None = None,
-    freq: float = 7.5,
+    freq: float = OPEN_LOOP_FREQ_HZ,
     rtol: float = 1e-8,
 ) -> Trajectory:
     """One run from rest on the plate, numeric mode with the bench force law and coil

@@ -56,7 +56,7 @@ def t_pos1(
 ) -> FloatOrArray:
     """Plate to spring, s: (√(v²+2aL) − v)/a with v = e·v_res at resonance."""
     v1 = spring_entry_speed(v_post, force, length, m, friction)
-    # eq. 4.3 as corrected in ERRATA (the − e·v is outside the root); written as
+    # eq. 4.3 as corrected (docs/closed_form.md errata: the − e·v is outside the root); written as
     # 2L/(v1 + v) to avoid the cancellation of v1 − v when v² ≫ 2aL
     return _out(2.0 * length / (v1 + np.asarray(v_post)))
 

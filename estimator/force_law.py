@@ -60,7 +60,7 @@ def axial_force_point(
     i_post: float,
 ) -> float:
     """F_z (N) on the sphere at axial z from both coils (eq. 3.12, moment as corrected in
-    ERRATA 3.10/3.11; saturated beyond moment_sat)."""
+    errata 3.10/3.11 in docs/closed_form.md; saturated beyond moment_sat)."""
     ba, ga = unit_axis_field(ant, z)
     bp, gp = unit_axis_field(post, z)
     b = i_ant * ba + i_post * bp

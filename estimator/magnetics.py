@@ -2,7 +2,7 @@
 
 Pure, vectorised functions of numbers and arrays (SI units; axisymmetric: ρ radial, z
 axial). The loop field avoids the cancellations of the Smythe form (thesis eqs. 3.5–3.6,
-garbled in print; ERRATA) near the axis and far away: with D₂ = (a+ρ)² + z²,
+garbled in print; errata in docs/closed_form.md) near the axis and far away: with D₂ = (a+ρ)² + z²,
 D₁ = (a−ρ)² + z², m = 4aρ/D₂ and
 
     g(m) = [m·K(m) − (2 − m)(K(m) − E(m))]/m²   (from the AGM without cancellation),
@@ -219,7 +219,7 @@ def coil_self_inductance(coil: ThickCoil, n: int = 24) -> float:
 
 def effective_susceptibility(mu_r: float) -> float:
     """M = χ_eff·H_app for a linear sphere, with its demagnetising field H_d = −M/3
-    (ERRATA for eqs. 3.10/3.11): χ_eff = 3(μr − 1)/(μr + 2)."""
+    (eqs. 3.10/3.11 corrected: docs/closed_form.md): χ_eff = 3(μr − 1)/(μr + 2)."""
     return 3.0 * (mu_r - 1.0) / (mu_r + 2.0)
 
 
@@ -241,7 +241,8 @@ def axial_force_on_sphere(
     """F_z (N) on the sphere on the axis, and whether it saturated.
 
     Induced (linear) moment: (m·∇)B = χ_eff·V/μ0·B_z·dB_z/dz — half of ∇(m·B) with m(B)
-    differentiated too (ERRATA 3.12). Saturated: ∇(m·B) with m = Ms·V fixed along B.
+    differentiated too (eq. 3.12: docs/closed_form.md). Saturated: ∇(m·B) with m = Ms·V
+    fixed along B.
     """
     bz = np.asarray(bz, dtype=np.float64)
     moment, saturated = sphere_moment(bz, radius, mu_r, ms)

@@ -3,10 +3,10 @@
 The cycle starts just after an impact: x = L, moving posterior at v0 = v0+ ≥ 0, force
 posterior; at t_s the force turns anterior and stays so until the next impact. Δt is the
 time to that impact. Derived phase by phase from first principles (the printed forms are
-cross-checks; ERRATA lists where they are garbled), with Coulomb friction f < F built in:
-the acceleration is a1 = (F − f)/m when the force is along the motion and a2 = (F + f)/m
-against it; on the spring each phase is a harmonic arc about its own equilibrium. With
-f = 0 both are a = F/m and the seven cases of eq. 4.9 come out.
+cross-checks; docs/closed_form.md lists where they are garbled), with Coulomb friction f <
+F built in: the acceleration is a1 = (F − f)/m when the force is along the motion and a2 =
+(F + f)/m against it; on the spring each phase is a harmonic arc about its own
+equilibrium. With f = 0 both are a = F/m and the seven cases of eq. 4.9 come out.
 
 Cases (eq. 4.9): 1 turns back before the spring (t_s < t_c1); 2 switch before the spring,
 still reaches it (t_c1 ≤ t_s ≤ t_c2); 3 switch during compression; 4 at maximum compression
@@ -124,7 +124,7 @@ def _stage_spring(v0: float, a1: float, a2: float, L: float) -> tuple[float, flo
     """t_c1 (NaN: absent), t_c2 and the speed v1 on reaching the spring."""
     # t_c1: the turning point after the switch lies exactly on the spring's free end;
     # a1(a1+a2)t² + 2v0(a1+a2)t + v0² − 2a2L = 0, written without cancellation
-    # (eq. 4.10 as corrected in ERRATA when f = 0; exists only if v0² < 2·a2·L)
+    # (eq. 4.10 as corrected, docs/closed_form.md errata, when f = 0; exists only if v0² < 2·a2·L)
     s = a1 + a2
     t_c1 = math.nan
     if v0 * v0 < 2.0 * a2 * L:
@@ -220,7 +220,7 @@ def _case1(ts: float, v0: float, a1: float, a2: float) -> tuple[float, float]:
 def _case2(
     ts: float, v0: float, k: float, F: float, f: float, L: float, m: float
 ) -> tuple[float, float]:
-    # eqs. 4.18–4.22 (4.19–4.21 as corrected in ERRATA)
+    # eqs. 4.18–4.22 (4.19–4.21 as corrected: docs/closed_form.md errata)
     w = math.sqrt(k / m)
     a1, a2, fe, fr = (F - f) / m, (F + f) / m, F - f, F + f
     x_s = L - v0 * ts - 0.5 * a1 * ts * ts
@@ -240,7 +240,8 @@ def _case3(
     ts: float, t_c2: float, v1: float, k: float, F: float, f: float, L: float, m: float
 ) -> tuple[float, float]:
     # switch while compressing: go on compressing against F + f, then rebound with F − f
-    # (eq. 4.25 is wrong in print, ERRATA; the energy form below replaces 4.25–4.32)
+    # (eq. 4.25 is wrong in print, docs/closed_form.md errata; the energy form below
+    # replaces 4.25–4.32)
     w = math.sqrt(k / m)
     a1, fe, fr = (F - f) / m, F - f, F + f
     tau = ts - t_c2

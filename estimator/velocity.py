@@ -54,7 +54,9 @@ def _brent(
     L: float,
     m: float,
 ) -> float:
-    """Root of the residual in [lo, hi] with g_lo, g_hi of opposite signs (Brent, 1973)."""
+    """Root of the residual in [lo, hi] with g_lo, g_hi of opposite signs (Brent, 1973).
+    Not shared with the exact kernel's Brent: numba (0.68) caches no function that takes
+    another compiled function as an argument, so every process would compile both anew."""
     a, b, fa, fb = lo, hi, g_lo, g_hi
     c, fc = a, fa
     d = e = b - a
@@ -268,7 +270,7 @@ class Estimate:
 
 def estimate_v0(
     dt: float,
-    ts: float,
+    t_s: float,
     plant: Plant,
     spring_contact: bool | None = None,
     prior: float | None = None,
@@ -276,7 +278,11 @@ def estimate_v0(
     """v0+ from one (Δt s, t_s s); spring_contact None: unknown."""
     contact = CONTACT_UNKNOWN if spring_contact is None else int(bool(spring_contact))
     v, case, branch, ok = estimate_scalar(
-        float(dt), float(ts), contact, math.nan if prior is None else float(prior), *plant.constants
+        float(dt),
+        float(t_s),
+        contact,
+        math.nan if prior is None else float(prior),
+        *plant.constants,
     )
     return Estimate(float(v), int(case), BRANCHES[branch], bool(ok))
 
@@ -291,14 +297,14 @@ class Estimates:
 
 def estimate_v0_many(
     dt: npt.ArrayLike,
-    ts: npt.ArrayLike,
+    t_s: npt.ArrayLike,
     plant: Plant,
     spring_contact: npt.ArrayLike | None = None,
     prior: npt.ArrayLike | None = None,
 ) -> Estimates:
     """Vectorised `estimate_v0` over broadcast arrays (contact: 1, 0 or −1 unknown)."""
     dt_a = np.asarray(dt, dtype=np.float64)
-    ts_a = np.asarray(ts, dtype=np.float64)
+    ts_a = np.asarray(t_s, dtype=np.float64)
     contact_a = np.asarray(CONTACT_UNKNOWN if spring_contact is None else spring_contact)
     prior_a = np.asarray(math.nan if prior is None else prior, dtype=np.float64)
     shape = np.broadcast_shapes(dt_a.shape, ts_a.shape, contact_a.shape, prior_a.shape)

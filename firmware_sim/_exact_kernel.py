@@ -72,7 +72,9 @@ def _qderiv(c: np.ndarray, w: float, om: float, out: np.ndarray) -> None:
 
 @njit
 def _brent(c: np.ndarray, w: float, om: float, a: float, b: float, fa: float, fb: float) -> float:
-    """Root of the quasi-polynomial c in [a, b], fa·fb ≤ 0 (Brent 1973, inverse quadratic)."""
+    """Root of the quasi-polynomial c in [a, b], fa·fb ≤ 0 (Brent 1973, inverse quadratic).
+    Not shared with the estimator's Brent: numba (0.68) caches no function that takes
+    another compiled function as an argument, so every process would compile both anew."""
     if fa == 0.0:
         return a
     if fb == 0.0:

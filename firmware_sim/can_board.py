@@ -80,11 +80,13 @@ def can_board_thread(
     settings: DeviceSettings | None = None,
     log: list[dict[str, Any]] | None = None,
 ) -> Iterator[CanBoard]:
-    """A board on a python-can bus, run by a thread of this process (tests, benchmarks)."""
+    """A board on a python-can bus, run by a thread of this process (tests, benchmarks). On
+    `hammer_tcp` the board serves the bus (channel port 0: a free one, `bus.channel_info`)."""
     settings = settings or DeviceSettings()
     records = log if log is not None else []
     board = Board.warmed_up(params, settings, Injection(), records.append)
-    bus = can.Bus(interface=interface, channel=channel)
+    extra: dict[str, Any] = {"serve": True} if interface == "hammer_tcp" else {}
+    bus = can.Bus(interface=interface, channel=channel, **extra)
     shell = CanBoard(board, bus)
     try:
         with in_thread(shell):

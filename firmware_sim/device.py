@@ -121,7 +121,8 @@ class SimDevice:
         self._direct = (0.0, 0.0)  # coil currents of the open-loop drive, A
         self._pending: list[tuple[int, float, float]] = []  # time-tagged coil commands
         self._hold = False  # an undetected impact: the force stays anterior, no reflex
-        self.true_speeds: list[float] = []
+        self.true_speeds: list[float] = []  # the truth, for tests: every impact's speed
+        self.true_impact_ns: list[int] = []  # …and its device time
         self._scaled = (math.nan, params)  # (reflex current, the params at its force)
 
     # --- host commands ----------------------------------------------------------------------
@@ -432,6 +433,7 @@ class SimDevice:
     def _impact(self, plan: Trajectory, t_imp_ns: int) -> None:
         v = float(plan.impact_speeds[0])
         self.true_speeds.append(v)
+        self.true_impact_ns.append(t_imp_ns)
         after = Start.after_impact(self.params, self.params.e * v)
         if self.rng.random() < self.settings.miss_rate:
             self._beam_log.clear()

@@ -1,7 +1,9 @@
-"""`hammer sim` and `hammer sweep`: contracts (JSON keys, defaults), errors (exit 2, one line)."""
+"""The command line: `hammer sim`, `sweep`, `model`, … contracts (JSON keys, defaults), errors
+(exit 2, one line), and what a newcomer meets (help, versions, the status line)."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import subprocess
@@ -342,3 +344,158 @@ def test_sim_keeps_one_list_of_edges_per_beam(capsys: pytest.CaptureFixture[str]
             assert abs(abs(edges[t] - xb) - 0.0025) < 1e-9
     logged = sorted(e["t"] for e in doc["events"] if e["kind"] == "beam_block")
     assert sorted(doc["beam_block_times"][0] + doc["beam_block_times"][1]) == logged
+
+
+# --- the command line as a newcomer meets it ---------------------------------------------------
+
+
+def _parsers() -> list[tuple[str, argparse.ArgumentParser]]:
+    from controller.cli import build_parser, daemon_parser
+
+    top = build_parser()
+    found: list[tuple[str, argparse.ArgumentParser]] = [
+        ("hammer", top),
+        ("hammerd", daemon_parser()),
+    ]
+    for action in top._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            found += sorted(action.choices.items())
+    return found
+
+
+def test_every_option_has_a_help_text_and_shows_its_default() -> None:
+    skip = (argparse._HelpAction, argparse._VersionAction, argparse._SubParsersAction)
+    for name, parser in _parsers():
+        text = parser.format_help()
+        for action in parser._actions:
+            if isinstance(action, skip):
+                continue
+            flag = "/".join(action.option_strings) or action.dest
+            assert action.help, f"{name} {flag}: no help text"
+            default = action.default
+            if default not in (None, False, argparse.SUPPRESS, []):
+                assert str(default) in text, f"{name} {flag}: the help does not show {default}"
+
+
+@pytest.mark.parametrize("prog", ["hammer", "hammerd"])
+def test_version_and_the_name_in_the_help(prog: str) -> None:
+    from importlib import metadata
+
+    exe = Path(sys.executable).parent / prog
+    version = subprocess.run([exe, "--version"], capture_output=True, text=True, timeout=60)
+    assert version.returncode == 0
+    assert version.stdout.strip() == f"{prog} {metadata.version('magnetic-hammer')}"
+    usage = subprocess.run([exe, "--help"], capture_output=True, text=True, timeout=60)
+    assert usage.returncode == 0 and usage.stdout.startswith(f"usage: {prog} ")
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["sim", "--freq", "0"],
+        ["sim", "--freq", "1e12"],
+        ["sim", "--impacts", "0"],
+        [
+            "sweep",
+            "--strategy",
+            "partial",
+            "--freq-min",
+            "5",
+            "--freq-max",
+            "1",
+            "--points",
+            "3",
+            "--avg-from",
+            "1",
+            "--avg-to",
+            "2",
+        ],
+        ["sim", "--params", "/no/such/file.toml"],
+        ["model", "--k", "-5"],
+        ["buoyancy", "--volume", "1e-300", "--mass", "1e300", "--json"],
+    ],
+)
+def test_errors_are_one_line_named_after_the_command(
+    argv: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, err = run(capsys, *argv)
+    assert code == 2 and out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"hammer {argv[0]}: error: "), err
+
+
+def test_the_old_flag_names_still_work(capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["sim", "--strategy", "partial", "--impacts", "5", "--json"]
+    _, old, _ = run(capsys, *args, "--ts", "0.03")
+    _, new, _ = run(capsys, *args, "--t-s", "0.03")
+    assert json.loads(old) == json.loads(new) and json.loads(new)["t_s"] == 0.03
+
+
+def test_status_rounds_to_sensible_digits() -> None:
+    from controller.cli.client import status_rows
+
+    reply = {
+        "ok": True,
+        "mode": "auto",
+        "driving": True,
+        "stopped_reason": None,
+        "impacts": 12,
+        "t_s": 0.028612345678,
+        "v_last": 1.23456789,
+        "coils_off": False,
+        "uptime_s": 3.14159,
+        "loop": {"lateness_us": {"p50": 27.4, "p99": 151.2}, "overruns": 0},
+        "device": {"name": "firmware_sim", "protocol_version": 1},
+    }
+    rows = dict(status_rows(reply, "bench0"))
+    assert rows["t_s [ms]"] == "28.612" and rows["v_last [m/s]"] == "1.235"
+    assert rows["uptime [s]"] == "3.1" and rows["lateness p50/p99 [us]"] == "27 / 151"
+    assert rows["protocol version"] == "1"
+
+
+def _terminal(text: str) -> list[str]:
+    """What a terminal shows after `text`: \\r returns to the line's start, ESC[K clears to its
+    end, \\n starts a new line."""
+    lines, col = [""], 0
+    k = 0
+    while k < len(text):
+        if text.startswith("\x1b[K", k):
+            lines[-1] = lines[-1][:col]
+            k += 3
+            continue
+        ch = text[k]
+        if ch == "\r":
+            col = 0
+        elif ch == "\n":
+            lines.append("")
+            col = 0
+        else:
+            line = lines[-1]
+            lines[-1] = line[:col] + ch + line[col + 1 :]
+            col += 1
+        k += 1
+    return lines
+
+
+def test_the_status_line_and_the_log_lines_do_not_overwrite_each_other() -> None:
+    import io
+
+    from controller.daemon import StatusLine
+
+    stream = io.StringIO()
+    status = StatusLine(stream)
+    status.log("start")
+    status.show("impacts     1  v_last  0.100 m/s")
+    status.log("a much longer log line than the status line that was drawn before it")
+    status.show("impacts     2")  # shorter than the last one: nothing of it may remain
+    status.log("fault")
+    status.end()
+    status.log("stop")
+    assert _terminal(stream.getvalue()) == [
+        "start",
+        "a much longer log line than the status line that was drawn before it",
+        "fault",
+        "impacts     2",
+        "stop",
+        "",
+    ]

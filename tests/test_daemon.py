@@ -1,5 +1,6 @@
-"""The daemon core on the simulated bench: the HAL contract, the device watchdog, auto
-against ideal (HIL, virtual time), config errors, and SIGTERM in a real-time run."""
+"""The daemon core on the simulated bench: the backend registry, the device watchdog, auto
+against ideal (HIL, virtual time), config errors, and SIGTERM in a real-time run. (The HAL
+contract that every backend passes: tests/test_hal_contract.py.)"""
 
 from __future__ import annotations
 
@@ -11,11 +12,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -29,28 +26,20 @@ from controller.supervisor import SafetyLimits, Supervisor
 from controller.tune_sim import impacts_to_fraction
 from controller.tuner import Tuner, TunerSettings
 from estimator.params import HammerParams
-from firmware_sim.can_board import can_board_thread
 from firmware_sim.device import DeviceSettings, SimDevice
 from firmware_sim.plant import Start, simulate_exact
 from firmware_sim.policies import OpenLoopSine, OpenLoopSquare
-from firmware_sim.serial_board import board_thread
 from hal.base import open_backend
-from hal.can import CanHal
-from hal.clock import Clock, RealClock, VirtualClock, Wake
-from hal.link import LinkSettings
-from hal.serial import SerialHal
+from hal.clock import RealClock, VirtualClock, Wake
 from hal.types import (
     CoilCommand,
     CurrentSamples,
-    Event,
-    FaultEvent,
     ImpactEvent,
     ReflexPolicy,
 )
 
 REPO = Path(__file__).resolve().parents[1]
 PARAMS = HammerParams()
-BACKENDS = ["sim", "serial", "can"]
 
 
 def _samples(t0_ms: int, i_ant: list[float], i_post: list[float]) -> CurrentSamples:
@@ -63,96 +52,7 @@ def _hal(name: str, clock: VirtualClock, **settings: object) -> object:
     return open_backend(name, params=PARAMS, clock=clock, settings=DeviceSettings(**settings))
 
 
-# --- the HAL contract (every backend) ---------------------------------------------------------
-
-
-@dataclass
-class Bench:
-    """A backend with the board behind it: the device model itself (to see what the plant
-    did), its clock, and a way to let device time pass with the host looking."""
-
-    hal: Any
-    clock: Clock
-    device: SimDevice
-    device_now: Callable[[], int]
-
-    async def run_for(self, seconds: float, heartbeats: bool = True) -> list[Event]:
-        events: list[Event] = []
-        t0 = self.clock.now_ns()
-        for k in range(1, round(seconds * 1000)):
-            await self.clock.sleep_until(t0 + k * 1_000_000)
-            if heartbeats and k % 10 == 0:
-                await self.hal.heartbeat()
-            events += self.hal.drain()
-        return events
-
-
-@contextmanager
-def _bench(backend: str) -> Iterator[Bench]:
-    if backend == "sim":
-        clock = VirtualClock()
-        hal = _hal("sim", clock)
-        yield Bench(hal, clock, hal.device, clock.now_ns)  # type: ignore[attr-defined]
-        return
-    clock = RealClock()
-    # the board is a thread of this (busy) test process: a watchdog and a link timeout that a
-    # starved thread does not trip, since either stops the drive under test (both are tested
-    # on their own: the device watchdog below, the links in test_link_hil.py)
-    link = LinkSettings(link_timeout_s=2.0)
-    patient = DeviceSettings(watchdog_ns=500_000_000)
-    try:
-        if backend == "serial":  # the board on a pty, in a thread of this process
-            with board_thread(PARAMS, patient) as shell:
-                hal = SerialHal(shell.link.name, link=link)
-                yield Bench(hal, clock, shell.board.device, shell.device_ns)
-        else:  # the board on python-can's virtual bus, in a thread of this process
-            channel = f"contract-{os.getpid()}"
-            with can_board_thread(PARAMS, "virtual", channel, patient) as can_shell:
-                hal = CanHal("virtual", channel, link=link)
-                yield Bench(hal, clock, can_shell.board.device, can_shell.device_ns)
-    finally:
-        clock.close()
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_hal_contract(backend: str) -> None:
-    async def go(bench: Bench) -> None:
-        hal = bench.hal
-        info = await hal.open()
-        assert info.protocol_version >= 1 and "reflex_partial" in info.capabilities
-        await hal.command(ReflexPolicy("partial", default_t_s(PARAMS)))
-        events = await bench.run_for(1.5)
-        for kind in (ImpactEvent, CurrentSamples):  # each kind in device-time order
-            times = [e.t_ns for e in events if isinstance(e, kind)]
-            assert times == sorted(times)
-        impacts = [e for e in events if isinstance(e, ImpactEvent)]
-        faults = [e for e in events if isinstance(e, FaultEvent)]
-        assert len(impacts) >= 4, faults
-        assert [e.seq for e in impacts] == list(range(1, len(impacts) + 1))
-        assert all(e.dt_ns is not None and e.dt_ns > 0 for e in impacts)
-        batches = [e for e in events if isinstance(e, CurrentSamples)]
-        i_post = np.concatenate([b.i_post_A for b in batches])
-        assert np.max(np.abs(i_post)) == pytest.approx(15.0, rel=1e-6)
-        sample_times = np.concatenate([b.times_ns for b in batches])
-        assert np.all(np.diff(sample_times) == 1_000_000)  # 1 kHz, none lost or repeated
-        assert abs(hal.now() - bench.device_now()) <= 2_000_000  # the host knows device time
-        await hal.close()
-        assert hal.coils_off and bench.device.mode == "off"
-        # and off means off: no force, the sphere only loses energy
-        n_before = len(bench.device.true_speeds)
-        await bench.run_for(0.5, heartbeats=False)
-        # from the impact that ended the cycle the close cut short: each bounce slower
-        coasting = bench.device.true_speeds[n_before:]
-        assert len(coasting) >= 3 and np.all(np.diff(coasting) < 0)
-
-    async def closing(bench: Bench) -> None:
-        try:
-            await go(bench)
-        finally:
-            await bench.hal.close()  # again, or for the first time if an assertion failed
-
-    with _bench(backend) as bench:
-        asyncio.run(closing(bench))
+# --- the HAL contract itself: tests/test_hal_contract.py ----------------------------------
 
 
 def test_open_backend_names_the_choices() -> None:

@@ -153,3 +153,17 @@ def test_force_law_figure_shows_the_pull_growing_toward_each_coil(figures: Path)
     # the stroke ends sit closer to the coils, where the pull is several times the mean
     assert bench[-1] > const[-1]
     assert (figures / "coil_axis.png").stat().st_size > 10_000
+
+
+def test_coil_axis_figure_has_its_data_and_the_field_peaks_in_the_posterior_winding(
+    figures: Path,
+) -> None:
+    from estimator.bench_coils import Bench
+
+    doc = _data(figures, "coil_axis")
+    z, bz = np.array(doc["z_m"]), np.array(doc["B_z_T"])
+    coil = Bench(gap=doc["gap_m"]).posterior
+    peak = z[np.argmax(np.abs(bz))]
+    assert abs(peak - coil.z_center) <= coil.length / 2  # posterior energised: its winding
+    # the pull points toward the energised coil on both sides of the midpoint
+    assert np.all(np.array(doc["force_N"])[(z > coil.z_center + coil.length) & (z < 0.05)] < 0)

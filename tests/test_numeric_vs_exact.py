@@ -79,9 +79,10 @@ def test_first_100_impacts_agree(strategy: str, friction_share: float) -> None:
 
 @pytest.mark.parametrize("make", [lambda: OpenLoopSquare(7.5), lambda: OpenLoopSine(7.5)])
 def test_open_loop_drives_agree_and_converge(make: object) -> None:
-    # open loop is chaotic (ERRATA): a 1e-15 m change of the start moves a later impact by
-    # orders of magnitude more. Compare to 1e-8 where the plant itself is insensitive
-    # (< 1e-9 for that nudge), and require convergence with the tolerance beyond.
+    # open loop is chaotic (docs/closed_form.md, errata): a 1e-15 m change of the start
+    # moves a later impact by orders of magnitude more. Compare to 1e-8 where the plant
+    # itself is insensitive (< 1e-9 for that nudge), and require convergence with the
+    # tolerance beyond.
     n = 6
     exact = simulate_exact(P, make(), n).impact_times  # type: ignore[operator]
     nudged = simulate_exact(P, make(), n, start=Start(P.length - 1e-15, 0.0, True)).impact_times  # type: ignore[operator]

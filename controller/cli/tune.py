@@ -96,6 +96,7 @@ def cmd_tune_sim(args: argparse.Namespace) -> int:
         "impact_velocities": speeds,
         "v_best": v_best,
         "ts_best": ts_best,
+        "t_s_best": ts_best,
         "impacts_to_99pct": ts_mod.impacts_to_fraction(speeds, v_best),
         "ideal_impacts_to_99pct": ts_mod.ideal_impacts_to_99(plant, v_best),
         "t_s0": t_s0,
@@ -111,6 +112,7 @@ def cmd_tune_sim(args: argparse.Namespace) -> int:
         doc |= {
             "v_best_after_step": v_after,
             "ts_best_after_step": ts_after,
+            "t_s_best_after_step": ts_after,
             "impacts_to_99pct_after_step": None if back is None else back - args.force_step_at,
         }
     if args.plot is not None:

@@ -1,0 +1,197 @@
+"""One contract for every HAL backend (python-can's back-to-back tests; ros2_control's mock
+hardware passing the real hardware's tests): the in-process `sim`, `serial` to a board on a
+pty, `can` to a board on python-can's `virtual` bus and on `hammer_tcp` (loopback TCP). Each
+test runs the same assertions on all four; the board behind the link is firmware_sim's, in a
+thread of this process, so the device's own state can be checked against what the host saw.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pytest
+
+from controller.simulation import default_t_s
+from estimator.params import HammerParams
+from firmware_sim.can_board import can_board_thread
+from firmware_sim.device import DeviceSettings, SimDevice
+from firmware_sim.serial_board import board_thread
+from hal.base import open_backend
+from hal.can import CanHal
+from hal.clock import Clock, RealClock, VirtualClock
+from hal.link import LinkSettings
+from hal.serial import SerialHal
+from hal.types import CoilCommand, CurrentSamples, Event, FaultEvent, ImpactEvent, ReflexPolicy
+
+PARAMS = HammerParams()
+BACKENDS = ["sim", "serial", "can-virtual", "can-hammer_tcp"]
+# the boards are threads of this (busy) test process: a watchdog that a starved thread does
+# not trip by accident (the trip itself is tested below, on purpose, with this same value)
+WATCHDOG_NS = 300_000_000
+
+
+@dataclass
+class Bench:
+    """A backend with the board behind it: the device model itself (to see what the plant
+    did), its clock, and a way to let device time pass with the host looking."""
+
+    hal: Any
+    clock: Clock
+    device: SimDevice
+    device_now: Callable[[], int]
+
+    async def run_for(self, seconds: float, heartbeats: bool = True) -> list[Event]:
+        events: list[Event] = []
+        t0 = self.clock.now_ns()
+        for k in range(1, round(seconds * 1000)):
+            await self.clock.sleep_until(t0 + k * 1_000_000)
+            if heartbeats and k % 10 == 0:
+                await self.hal.heartbeat()
+            events += self.hal.drain()
+        return events
+
+
+@contextmanager
+def bench(backend: str) -> Iterator[Bench]:
+    settings = DeviceSettings(watchdog_ns=WATCHDOG_NS)
+    if backend == "sim":
+        virtual = VirtualClock()
+        hal: Any = open_backend("sim", params=PARAMS, clock=virtual, settings=settings)
+        yield Bench(hal, virtual, hal.device, virtual.now_ns)
+        return
+    clock = RealClock()
+    link = LinkSettings(link_timeout_s=2.0)  # not what is tested here: tests/test_link_hil.py
+    try:
+        if backend == "serial":
+            with board_thread(PARAMS, settings) as shell:
+                hal = SerialHal(shell.link.name, link=link)
+                yield Bench(hal, clock, shell.board.device, shell.device_ns)
+        elif backend == "can-virtual":
+            channel = f"contract-{os.getpid()}"
+            with can_board_thread(PARAMS, "virtual", channel, settings) as can_shell:
+                hal = CanHal("virtual", channel, link=link)
+                yield Bench(hal, clock, can_shell.board.device, can_shell.device_ns)
+        else:
+            with can_board_thread(PARAMS, "hammer_tcp", "127.0.0.1:0", settings) as can_shell:
+                hal = CanHal("hammer_tcp", can_shell.bus.channel_info, link=link)
+                yield Bench(hal, clock, can_shell.board.device, can_shell.device_ns)
+    finally:
+        clock.close()
+
+
+def run(backend: str, test: Callable[[Bench], Any]) -> None:
+    """`test` against the backend, which is closed whatever happens."""
+
+    async def closing(b: Bench) -> None:
+        try:
+            await test(b)
+        finally:
+            await b.hal.close()  # again, or for the first time if an assertion failed
+
+    with bench(backend) as b:
+        asyncio.run(closing(b))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_the_partial_reflex_reports_impacts_and_samples_in_device_time(backend: str) -> None:
+    async def go(b: Bench) -> None:
+        hal = b.hal
+        info = await hal.open()
+        assert info.protocol_version >= 1 and "reflex_partial" in info.capabilities
+        await hal.command(ReflexPolicy("partial", default_t_s(PARAMS)))
+        events = await b.run_for(1.5)
+        for kind in (ImpactEvent, CurrentSamples):  # each kind in device-time order
+            times = [e.t_ns for e in events if isinstance(e, kind)]
+            assert times == sorted(times)
+        impacts = [e for e in events if isinstance(e, ImpactEvent)]
+        faults = [e for e in events if isinstance(e, FaultEvent)]
+        assert len(impacts) >= 4, faults
+        assert [e.seq for e in impacts] == list(range(1, len(impacts) + 1))
+        assert all(e.dt_ns is not None and e.dt_ns > 0 for e in impacts)
+        # the host's impact times are the device's own, to the link's resolution (CAN frames
+        # carry whole microseconds, the serial frames and the in-process device nanoseconds)
+        resolution_ns = 1000 if backend.startswith("can") else 1
+        true_ns = np.array(b.device.true_impact_ns[: len(impacts)])
+        assert np.all(np.abs(np.array([e.t_ns for e in impacts]) - true_ns) < resolution_ns)
+        batches = [e for e in events if isinstance(e, CurrentSamples)]
+        i_post = np.concatenate([s.i_post_A for s in batches])
+        assert np.max(np.abs(i_post)) == pytest.approx(15.0, rel=1e-6)
+        sample_times = np.concatenate([s.times_ns for s in batches])
+        assert np.all(np.diff(sample_times) == 1_000_000)  # 1 kHz, none lost or repeated
+        assert abs(hal.now() - b.device_now()) <= 2_000_000  # the host knows device time
+
+    run(backend, go)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> None:
+    async def go(b: Bench) -> None:
+        await b.hal.open()
+        await b.hal.command(ReflexPolicy("partial", default_t_s(PARAMS)))
+        await b.run_for(0.8)
+        await b.hal.close()
+        assert b.hal.coils_off and b.device.mode == "off"
+        n_before = len(b.device.true_speeds)
+        await b.run_for(0.5, heartbeats=False)
+        # from the impact that ended the cycle the close cut short: each bounce slower
+        coasting = b.device.true_speeds[n_before:]
+        assert len(coasting) >= 3 and np.all(np.diff(coasting) < 0)
+
+    run(backend, go)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_time_tagged_coil_command_applies_at_its_device_time(backend: str) -> None:
+    async def go(b: Bench) -> None:
+        await b.hal.open()
+        on_ns = b.hal.now() + 30_500_000  # well ahead of any link's delay
+        await b.hal.command(CoilCommand(0.0, 15.0, on_ns))
+        events = await b.run_for(0.1)
+        batches = [e for e in events if isinstance(e, CurrentSamples)]
+        times = np.concatenate([s.times_ns for s in batches])
+        i_post = np.concatenate([s.i_post_A for s in batches])
+        assert np.all(i_post[times < on_ns] == 0.0)  # nothing before its time
+        rising = times[(times > on_ns) & (i_post > 0.0)]
+        assert rising.size and rising[0] - on_ns <= 1_000_000  # the first sample after it
+        assert np.all(i_post[times >= on_ns + 3_000_000] == pytest.approx(15.0))
+        assert b.device.mode == "direct"
+
+    run(backend, go)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_restart_starts_a_cycle_only_if_no_impact_came(backend: str) -> None:
+    async def go(b: Bench) -> None:
+        await b.hal.open()
+        await b.hal.command(ReflexPolicy("partial", default_t_s(PARAMS)))
+        events = await b.run_for(0.6)
+        impacts = [e for e in events if isinstance(e, ImpactEvent)]
+        assert impacts
+        last = impacts[-1].seq
+        assert not await b.hal.restart(last - 1)  # the device has seen one since: left alone
+        assert await b.hal.restart(b.device.seq)  # none since the newest: a cycle starts now
+
+    run(backend, go)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_silent_host_trips_the_device_watchdog_and_the_host_hears_of_it(backend: str) -> None:
+    async def go(b: Bench) -> None:
+        await b.hal.open()
+        await b.hal.command(ReflexPolicy("partial", default_t_s(PARAMS)))
+        await b.run_for(0.2)
+        events = await b.run_for(WATCHDOG_NS / 1e9 + 0.3, heartbeats=False)
+        trips = [e for e in events if isinstance(e, FaultEvent) and e.code == "watchdog_trip"]
+        assert len(trips) == 1, events
+        assert b.device.mode == "off" and b.device.tripped
+        # …and a command is refused until the host is heard from again
+        await b.hal.command(ReflexPolicy("partial", 0.03))
+        assert b.device.mode == "off"
+
+    run(backend, go)
