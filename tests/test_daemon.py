@@ -13,6 +13,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -221,48 +222,20 @@ def test_virtual_run_summary_contract(capsys: pytest.CaptureFixture[str]) -> Non
     assert doc["coils_off_at_exit"] is True and doc["v_avg_last100"] > 0.5
 
 
-def test_sigterm_mid_run_exits_0_with_coils_off(tmp_path: Path) -> None:
+def test_sigterm_mid_run_exits_0_with_coils_off(tmp_path: Path, hammer_daemon: Any) -> None:
     summary = tmp_path / "summary.json"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "controller.cli",
-            "run",
-            "--clock",
-            "real",
-            "--strategy",
-            "auto",
-            "--no-telemetry",
-            "--duration",
-            "60",
-            "--summary-json",
-            str(summary),
-        ],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    daemon = hammer_daemon(
+        clock="real", strategy="auto", duration=60, telemetry=False, summary_json=summary
     )
-    try:
-        deadline = time.monotonic() + 60
-        started = False
-        while time.monotonic() < deadline and not started:  # wait for the loop to run
-            line = proc.stderr.readline() if proc.stderr else ""
-            started = '"event": "ready"' in line
-        assert started
-        time.sleep(3.0)
-        os.kill(proc.pid, signal.SIGTERM)
-        _, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, err
+    daemon.ready(timeout=60)
+    time.sleep(3.0)
+    daemon.signal(signal.SIGTERM)
+    assert daemon.wait(timeout=30) == 0, daemon.tail()
     doc = json.loads(summary.read_text())
     assert doc["exit_reason"] == "signal SIGTERM"
     assert doc["coils_off_at_exit"] is True
     assert doc["impacts"] >= 5
-    assert '"event": "stop"' in err
+    assert any(d.get("event") == "stop" for d in daemon.log())
 
 
 # --- the supervisor ----------------------------------------------------------------------------

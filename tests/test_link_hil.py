@@ -9,87 +9,23 @@ from __future__ import annotations
 
 import asyncio
 import functools
-import json
 import signal
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from procs import DaemonProcess, Process
 
 from controller.config import load_config
 from controller.daemon import run_daemon
+from controller.hil import Board, Daemon
 from estimator.params import HammerParams
 from firmware_sim.device import DeviceSettings
 from firmware_sim.serial_board import SerialBoard, board_thread
 from hal.link import LinkSettings
 from hal.serial import SerialHal
 from hal.types import FaultEvent, ReflexPolicy
-
-WARM_UP_S = 240.0  # numba compiles the plant in each new process (10–30 s here, more on CI)
-
-
-class Board(Process):
-    """`python -m firmware_sim` on a pty (with a stable symlink) or serving a hammer_tcp bus."""
-
-    def __init__(self, link: str, symlink: Path, *args: str) -> None:
-        argv = [sys.executable, "-m", "firmware_sim"]
-        if link == "serial":
-            argv += ["--serial-pty", "--symlink", str(symlink)]
-        else:
-            argv += ["--can-interface", "hammer_tcp", "--can-channel", "127.0.0.1:0"]
-        super().__init__([*argv, *args], "stdout", stdin=True)
-        self.link = link
-        self.first: dict[str, Any] | None = None
-
-    def ready(self) -> Board:
-        key = "port" if self.link == "serial" else "can_channel"
-        self.first = self.wait_for(lambda d: key in d, WARM_UP_S)
-        assert self.first is self.lines[0]
-        return self
-
-    def hal_args(self) -> list[str]:
-        """How a daemon reaches this board."""
-        assert self.first is not None
-        if self.link == "serial":
-            return ["--hal", "serial", "--port", self.first["port"]]
-        return [
-            "--hal",
-            "can",
-            "--can-interface",
-            "hammer_tcp",
-            "--can-channel",
-            self.first["can_channel"],
-        ]
-
-    def device_s(self, host_ns: int) -> float:
-        """A host monotonic time on the board's clock (the same machine: one CLOCK_MONOTONIC)."""
-        assert self.first is not None
-        return float((host_ns - self.first["t0_monotonic_ns"]) / 1e9)
-
-    def inject(self, name: str, value: float) -> None:
-        assert self.proc.stdin is not None
-        self.proc.stdin.write(json.dumps({"inject": name, "value": value}) + "\n")
-        self.proc.stdin.flush()
-        self.wait_for(lambda d: d.get("event") == "inject" and d["kind"] == name, 5.0)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(10)
-
-
-class Daemon(DaemonProcess):
-    def __init__(self, *args: str) -> None:
-        super().__init__(["--no-telemetry", *args])
-
-
-def _host(board: Board, *args: str) -> Daemon:
-    return Daemon(*board.hal_args(), *args)
-
 
 LINKS = ["serial", "can"]
 
@@ -98,10 +34,11 @@ LINKS = ["serial", "can"]
 def board(
     request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[Board]:
-    """One board per link for the module's host sessions, as a powered bench keeps its board."""
-    b = Board(request.param, tmp_path_factory.mktemp("board") / "hammer-board")
+    """One board per link for the module's host sessions, as a powered bench keeps its board
+    (the HIL kit's Board, which the `hammer_board` fixture makes per test)."""
+    b = Board.start(request.param, workdir=tmp_path_factory.mktemp("board"))
     try:
-        yield b.ready()
+        yield b
     finally:
         b.stop()
 
@@ -116,9 +53,11 @@ def _in_process_auto_300() -> dict[str, Any]:
     return asyncio.run(run_daemon(cfg, duration_s=None, impacts=300))
 
 
-def test_auto_over_the_link_reaches_the_in_process_run_over_300_impacts(board: Board) -> None:
-    mark = len(board.lines)
-    host = _host(board, "--strategy", "auto", "--impacts", "300")
+def test_auto_over_the_link_reaches_the_in_process_run_over_300_impacts(
+    board: Board, hammer_daemon: Any
+) -> None:
+    mark = len(board.docs())
+    host = hammer_daemon(board=board, strategy="auto", telemetry=False, impacts=300)
     sim = _in_process_auto_300()  # meanwhile
     rc, remote = host.finish(timeout=300)
     assert rc == 0, remote
@@ -131,21 +70,22 @@ def test_auto_over_the_link_reaches_the_in_process_run_over_300_impacts(board: B
     board.wait_for(lambda d: d.get("event") == "mode" and d["mode"] == "off", 5.0, after=mark)
 
 
-def test_a_killed_daemon_leaves_the_board_to_its_watchdog_and_ready(board: Board) -> None:
-    mark = len(board.lines)
-    daemon = _host(board, "--strategy", "partial", "--duration", "60")
-    try:
-        board.wait_for(lambda d: d.get("mode") == "partial", 60.0, after=mark)
-        time.sleep(0.5)
-        killed = len(board.lines)
-        daemon.kill()  # SIGKILL: no goodbye, no coils-off command
-        trip = board.wait_for(lambda d: d.get("event") == "watchdog_trip", 5.0, after=killed)
-    finally:
-        daemon.kill()
+def test_a_killed_daemon_leaves_the_board_to_its_watchdog_and_ready(
+    board: Board, hammer_daemon: Any
+) -> None:
+    mark = len(board.docs())
+    daemon = hammer_daemon(board=board, strategy="partial", telemetry=False, duration=60)
+    board.wait_for(lambda d: d.get("mode") == "partial", 60.0, after=mark)
+    time.sleep(0.5)
+    killed = len(board.docs())
+    daemon.kill()  # SIGKILL: no goodbye, no coils-off command
+    trip = board.wait_for(lambda d: d.get("event") == "watchdog_trip", 5.0, after=killed)
     assert trip["since_heartbeat_s"] <= 0.055
     board.wait_for(lambda d: d.get("mode") == "off", 1.0, after=killed)
     # a new host session finds the board ready
-    rc, doc = _host(board, "--strategy", "partial", "--impacts", "10").finish(timeout=120)
+    rc, doc = hammer_daemon(board=board, strategy="partial", telemetry=False, impacts=10).finish(
+        timeout=120
+    )
     assert rc == 0 and doc["exit_reason"] == "impacts" and doc["impacts"] >= 10
 
 
@@ -156,72 +96,75 @@ def _config(tmp_path: Path, on_link_loss: str) -> str:
 
 
 @pytest.mark.parametrize("link", LINKS)
-def test_a_killed_board_is_a_lost_link_the_daemon_stops_or_waits(link: str, tmp_path: Path) -> None:
-    boards = {m: Board(link, tmp_path / f"board-{m}") for m in ("stop", "wait")}
+def test_a_killed_board_is_a_lost_link_the_daemon_stops_or_waits(
+    link: str, tmp_path: Path, hammer_board: Any, hammer_daemon: Any
+) -> None:
+    boards = {m: hammer_board(link, ready=False) for m in ("stop", "wait")}  # side by side
     daemons: dict[str, Daemon] = {}
-    try:
-        for mode, b in boards.items():
-            b.ready()
-            daemons[mode] = _host(
-                b, "--config", _config(tmp_path, mode), "--strategy", "partial", "--duration", "60"
-            )
-        kill_s = {}
-        for mode, b in boards.items():
-            b.wait_for(lambda d: d.get("mode") == "partial", 60.0)
-            time.sleep(0.3)
-            kill_ns = time.monotonic_ns()
-            b.kill()
-            kill_s[mode] = b.device_s(kill_ns)
-        rc, doc = daemons["stop"].finish(timeout=30)
-        assert rc == 1 and doc["exit_reason"] == "fault: link_lost"
-        lost = next(f for f in doc["faults"] if f["code"] == "link_lost")
-        assert 0 <= lost["t"] - kill_s["stop"] <= 2 * 0.1  # within 2× link_timeout_s
-        assert doc["coils_off_at_exit"]  # the board is beyond its own watchdog by then
-        waiting = daemons["wait"]
-        time.sleep(1.0)
-        assert waiting.proc.poll() is None  # still there, for the board to come back
-        waiting.proc.send_signal(signal.SIGTERM)
-        rc, doc = waiting.finish(timeout=30)
-        assert rc == 0 and doc["exit_reason"] == "signal SIGTERM"
-        lost = next(f for f in doc["faults"] if f["code"] == "link_lost")
-        assert 0 <= lost["t"] - kill_s["wait"] <= 2 * 0.1
-        assert doc["link"]["reconnects"] == 0
-    finally:
-        for d in daemons.values():
-            d.kill()
-        for b in boards.values():
-            b.kill()
+    for mode, b in boards.items():
+        b.ready()
+        daemons[mode] = hammer_daemon(
+            board=b,
+            strategy="partial",
+            duration=60,
+            telemetry=False,
+            config=_config(tmp_path, mode),
+        )
+    kill_s = {}
+    for mode, b in boards.items():
+        b.wait_for(lambda d: d.get("mode") == "partial", 60.0)
+        time.sleep(0.3)
+        kill_ns = time.monotonic_ns()
+        b.kill()
+        kill_s[mode] = b.device_s(kill_ns)
+    rc, doc = daemons["stop"].finish(timeout=30)
+    assert rc == 1 and doc["exit_reason"] == "fault: link_lost"
+    lost = next(f for f in doc["faults"] if f["code"] == "link_lost")
+    assert 0 <= lost["t"] - kill_s["stop"] <= 2 * 0.1  # within 2× link_timeout_s
+    assert doc["coils_off_at_exit"]  # the board is beyond its own watchdog by then
+    waiting = daemons["wait"]
+    time.sleep(1.0)
+    assert waiting.running  # still there, for the board to come back
+    waiting.signal(signal.SIGTERM)
+    rc, doc = waiting.finish(timeout=30)
+    assert rc == 0 and doc["exit_reason"] == "signal SIGTERM"
+    lost = next(f for f in doc["faults"] if f["code"] == "link_lost")
+    assert 0 <= lost["t"] - kill_s["wait"] <= 2 * 0.1
+    assert doc["link"]["reconnects"] == 0
 
 
-def test_injected_faults_are_reported_and_no_coil_is_left_on(board: Board, tmp_path: Path) -> None:
-    mark = len(board.lines)
-    daemon = _host(
-        board, "--config", _config(tmp_path, "wait"), "--strategy", "auto", "--duration", "120"
+def test_injected_faults_are_reported_and_no_coil_is_left_on(
+    board: Board, tmp_path: Path, hammer_daemon: Any
+) -> None:
+    mark = len(board.docs())
+    daemon = hammer_daemon(
+        board=board,
+        strategy="auto",
+        telemetry=False,
+        duration=120,
+        config=_config(tmp_path, "wait"),
     )
-    try:
-        board.wait_for(lambda d: d.get("mode") == "partial", 60.0, after=mark)
-        phases = [  # (injections, seconds): each phase ends with the daemon still running
-            ({"corrupt_rate": 2e-3, "drop_rate": 1e-3, "delay_ms": 3.0}, 3.0),
-            ({"corrupt_rate": 0.0, "drop_rate": 0.0, "delay_ms": 0.0}, 1.0),
-            ({"stuck_laser": 1.0, "miss_rate": 0.2}, 3.0),
-            ({"stuck_laser": 0.0, "miss_rate": 0.0}, 1.0),
-        ]
-        for injections, seconds in phases:
-            for name, value in injections.items():
-                board.inject(name, value)
-            time.sleep(seconds)
-            assert daemon.proc.poll() is None, "".join(daemon.raw[-20:])
-        back = len(board.lines)
-        board.inject("disconnect_s", 0.5)  # the port goes away (CAN: bus-off) and comes back
-        if board.link == "serial":
-            board.wait_for(lambda d: d.get("event") == "port", 5.0, after=back)
-        board.wait_for(lambda d: d.get("event") == "host_hello", 10.0, after=back)
-        board.wait_for(lambda d: d.get("mode") == "partial", 10.0, after=back)  # driving again
-        time.sleep(1.0)
-        board.inject("power_trip", 1.0)
-        rc, doc = daemon.finish(timeout=30)
-    finally:
-        daemon.kill()
+    board.wait_for(lambda d: d.get("mode") == "partial", 60.0, after=mark)
+    phases = [  # (injections, seconds): each phase ends with the daemon still running
+        ({"corrupt_rate": 2e-3, "drop_rate": 1e-3, "delay_ms": 3.0}, 3.0),
+        ({"corrupt_rate": 0.0, "drop_rate": 0.0, "delay_ms": 0.0}, 1.0),
+        ({"stuck_laser": 1.0, "miss_rate": 0.2}, 3.0),
+        ({"stuck_laser": 0.0, "miss_rate": 0.0}, 1.0),
+    ]
+    for injections, seconds in phases:
+        for name, value in injections.items():
+            board.inject(name, value)
+        time.sleep(seconds)
+        assert daemon.running, daemon.tail()
+    back = len(board.docs())
+    board.inject("disconnect_s", 0.5)  # the port goes away (CAN: bus-off) and comes back
+    if board.link == "serial":
+        board.wait_for(lambda d: d.get("event") == "port", 5.0, after=back)
+    board.wait_for(lambda d: d.get("event") == "host_hello", 10.0, after=back)
+    board.wait_for(lambda d: d.get("mode") == "partial", 10.0, after=back)  # driving again
+    time.sleep(1.0)
+    board.inject("power_trip", 1.0)
+    rc, doc = daemon.finish(timeout=30)
     codes = [f["code"] for f in doc["faults"]]
     for code in ("laser_stuck", "link_lost", "link_restored", "power_stage_trip"):
         assert code in codes, codes
@@ -229,7 +172,7 @@ def test_injected_faults_are_reported_and_no_coil_is_left_on(board: Board, tmp_p
     link = doc["link"]
     assert link["bad_frames"] + link.get("error_frames", 0) > 0 and link["reconnects"] == 1
     assert doc["coils_off_at_exit"]
-    tail = [d for d in board.lines[mark:] if d.get("event") == "mode"]
+    tail = [d for d in board.docs()[mark:] if d.get("event") == "mode"]
     assert tail[-1]["mode"] == "off"
 
 

@@ -5,7 +5,6 @@ starts the daemon as a separate process on its own ports."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
 import socket
@@ -13,157 +12,93 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pytest
-import zenoh
-from procs import REPO, DaemonProcess
 
 from controller.cli import main
-from controller.telemetry import Telemetry, open_session, query
+from controller.hil import Daemon, HilError, free_port, loopback
+from controller.telemetry import Telemetry
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-def _ep(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
-
-
-class Daemon(DaemonProcess):
-    """`hammer run` in a subprocess, listening on its own loopback port."""
-
-    def __init__(self, *args: str, connect: str | None = None, env: dict[str, str] | None = None):
-        self.port = _free_port()
-        self.endpoint = _ep(self.port)
-        argv = ["--clock", "real", "--zenoh-listen", self.endpoint, *args]
-        if connect:
-            argv += ["--zenoh-connect", connect]
-        super().__init__(argv, env=env)
-
-
-@pytest.fixture
-def client() -> Iterator[tuple[zenoh.Session, str]]:
-    """A session of the test's own, listening on a loopback port for daemons to join."""
-    port = _free_port()
-    session = open_session([_ep(port)], [])
-    yield session, _ep(port)
-    session.close()  # type: ignore[no-untyped-call]
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_every_impact_record_arrives_in_order_and_liveliness_follows_the_daemon(
-    client: tuple[zenoh.Session, str],
+    hammer_daemon: Any,
 ) -> None:
-    session, endpoint = client
-    records: list[tuple[int, dict[str, Any]]] = []
-    alive: list[str] = []
-    sub = session.declare_subscriber(
-        "hammer/hil/impact",
-        lambda s: records.append((time.monotonic_ns(), json.loads(s.payload.to_bytes()))),
+    daemon = hammer_daemon(clock="real", strategy="ideal", impacts=200)
+    _, doc = daemon.finish(timeout=120)
+    tel = daemon.telemetry
+    tel.wait_for(
+        lambda t: len(t.impacts()) >= doc["impacts"] and t.alive_events[-1:] == ["DELETE"],
+        5.0,
+        "every impact record and the token's withdrawal",
     )
-    live = session.liveliness().declare_subscriber(
-        "hammer/hil/alive", lambda s: alive.append(str(s.kind))
-    )
-    daemon = Daemon(
-        "--strategy", "ideal", "--impacts", "200", "--bench-id", "hil", connect=endpoint
-    )
-    try:
-        _, doc = daemon.finish(timeout=120)
-    finally:
-        daemon.kill()
-    deadline = time.monotonic() + 5
-    while time.monotonic() < deadline and (len(records) < doc["impacts"] or len(alive) < 2):
-        time.sleep(0.05)
-    sub.undeclare()  # type: ignore[no-untyped-call]
-    live.undeclare()  # type: ignore[no-untyped-call]
     assert doc["exit_reason"] == "impacts" and doc["impacts"] >= 200
-    seqs = [r["seq"] for _, r in records]
-    assert seqs == list(range(1, doc["impacts"] + 1))  # every one, in order
-    first = records[0][1]
+    records = tel.impacts()
+    assert [r["seq"] for r in records] == list(range(1, doc["impacts"] + 1))  # every one, in order
+    first = records[0]
     assert first["schema"] == 1 and first["mode"] == "ideal"
     assert set(first) >= {"seq", "t", "dt", "t_s", "v_pre", "v_post", "v0_est", "branch", "mode"}
-    latency_us = np.array([(t - r["t_host_ns"]) / 1e3 for t, r in records])
+    latency_us = np.array([(r["_host_ns"] - r["t_host_ns"]) / 1e3 for r in records])
     assert np.all(latency_us > 0)
     print(
         f"impact -> subscriber latency p50 {np.percentile(latency_us, 50):.0f} us, "
         f"p99 {np.percentile(latency_us, 99):.0f} us"
     )
-    assert alive[:1] == ["SampleKind.PUT"] and alive[-1] == "SampleKind.DELETE"
+    assert tel.alive_events[:1] == ["PUT"] and tel.alive_events[-1] == "DELETE"
 
 
-def _wait_answering(session: zenoh.Session, bench: str, timeout: float = 90.0) -> None:
+def _wait_answering(daemon: Daemon, timeout: float = 90.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        reply = query(session, bench, "status", timeout_s=1.0)
-        if reply is not None and reply["ok"]:
-            return
+        try:
+            if daemon.cmd("status", timeout=1.0)["ok"]:
+                return
+        except HilError:
+            pass  # not there yet
         time.sleep(0.2)
-    raise AssertionError("the daemon never answered cmd/status")
+    daemon.fail("never answered cmd/status")
 
 
-def test_commands_t_s_estop_start_rearm(client: tuple[zenoh.Session, str]) -> None:
-    session, endpoint = client
-    records: list[dict[str, Any]] = []
-    session.declare_subscriber(
-        "hammer/cmds/impact", lambda s: records.append(json.loads(s.payload.to_bytes()))
-    )
-    daemon = Daemon(
-        "--strategy",
-        "partial",
-        "--ts",
-        "0.0285",
-        "--duration",
-        "60",
-        "--bench-id",
-        "cmds",
-        connect=endpoint,
-    )
-    try:
-        _wait_answering(session, "cmds")
-        reply = query(session, "cmds", "t_s", 0.027)
-        assert reply == {"schema": 1, "ok": True, "mode": "partial", "t_s": 0.027}
-        n_then = len(records)
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and len(records) < n_then + 4:
-            time.sleep(0.05)
-        assert [r["t_s"] for r in records[n_then + 2 : n_then + 4]] == [0.027, 0.027]
-        for bad, needle in ((-1, "t_s"), ("fast", "t_s"), (5.0, "(0, 1]")):
-            reply = query(session, "cmds", "t_s", bad)
-            assert reply is not None and reply["ok"] is False and needle in reply["error"]
-        reply = query(session, "cmds", "frobnicate")
-        assert reply is not None and not reply["ok"] and "unknown command" in reply["error"]
-        assert query(session, "cmds", "estop") == {"schema": 1, "ok": True, "coils_off": True}
-        status = query(session, "cmds", "status")
-        assert status is not None and status["driving"] is False
-        assert status["stopped_reason"] == "estop" and status["coils_off"] is True
-        reply = query(session, "cmds", "start")
-        assert reply is not None and not reply["ok"] and "rearm" in reply["error"]
-        time.sleep(0.5)
-        status = query(session, "cmds", "status")
-        assert status is not None and max(status["i_ant_A"], status["i_post_A"]) < 0.1
-        assert query(session, "cmds", "rearm") == {"schema": 1, "ok": True, "driving": False}
-        assert query(session, "cmds", "start") == {"schema": 1, "ok": True, "driving": True}
-        config = query(session, "cmds", "config")
-        assert config is not None and config["config"]["telemetry"]["bench_id"] == "cmds"
-        # and the command-line clients
-        args = ["--connect", daemon.endpoint, "--bench-id", "cmds"]
-        assert main(["cmd", "t_s", "0.5", *args]) == 0
-        assert main(["cmd", "mode", "ideal", *args]) == 0
-        assert main(["cmd", "t_s", "0.03", *args]) == 1  # refused: ideal takes no t_s
-        assert main(["status", *args]) == 0
-        daemon.proc.send_signal(signal.SIGTERM)
-        _, doc = daemon.finish()
-        assert doc["exit_reason"] == "signal SIGTERM" and doc["coils_off_at_exit"] is True
-    finally:
-        daemon.kill()
-    no_one = ["--connect", _ep(_free_port()), "--bench-id", "cmds", "--timeout", "1"]
+def test_commands_t_s_estop_start_rearm(hammer_daemon: Any) -> None:
+    daemon = hammer_daemon(clock="real", strategy="partial", t_s=0.0285, duration=60)
+    tel = daemon.telemetry
+    _wait_answering(daemon)
+    reply = daemon.cmd("t_s", 0.027)
+    assert reply == {"schema": 1, "ok": True, "mode": "partial", "t_s": 0.027}
+    n_then = len(tel.impacts())
+    tel.wait_for(lambda t: len(t.impacts()) >= n_then + 4, 10.0, "four more impacts")
+    assert [r["t_s"] for r in tel.impacts()[n_then + 2 : n_then + 4]] == [0.027, 0.027]
+    for bad, needle in ((-1, "t_s"), ("fast", "t_s"), (5.0, "(0, 1]")):
+        reply = daemon.cmd("t_s", bad)
+        assert reply["ok"] is False and needle in reply["error"]
+    reply = daemon.cmd("frobnicate")
+    assert not reply["ok"] and "unknown command" in reply["error"]
+    assert daemon.cmd("estop") == {"schema": 1, "ok": True, "coils_off": True}
+    status = daemon.cmd("status")
+    assert status["driving"] is False
+    assert status["stopped_reason"] == "estop" and status["coils_off"] is True
+    reply = daemon.cmd("start")
+    assert not reply["ok"] and "rearm" in reply["error"]
+    time.sleep(0.5)
+    status = daemon.cmd("status")
+    assert max(status["i_ant_A"], status["i_post_A"]) < 0.1
+    assert daemon.cmd("rearm") == {"schema": 1, "ok": True, "driving": False}
+    assert daemon.cmd("start") == {"schema": 1, "ok": True, "driving": True}
+    config = daemon.cmd("config")
+    assert config["config"]["telemetry"]["bench_id"] == daemon.bench_id
+    # and the command-line clients
+    args = ["--connect", daemon.endpoint, "--bench-id", daemon.bench_id]
+    assert main(["cmd", "t_s", "0.5", *args]) == 0
+    assert main(["cmd", "mode", "ideal", *args]) == 0
+    assert main(["cmd", "t_s", "0.03", *args]) == 1  # refused: ideal takes no t_s
+    assert main(["status", *args]) == 0
+    daemon.signal(signal.SIGTERM)
+    _, doc = daemon.finish(timeout=60)
+    assert doc["exit_reason"] == "signal SIGTERM" and doc["coils_off_at_exit"] is True
+    no_one = ["--connect", loopback(free_port()), "--bench-id", "cmds", "--timeout", "1"]
     assert main(["status", *no_one]) == 3
 
 
@@ -177,28 +112,24 @@ time.sleep(120)
 """
 
 
-def test_a_stalled_subscriber_does_not_hold_up_the_loop() -> None:
-    def run(connect: str | None) -> dict[str, Any]:
-        daemon = Daemon(
-            "--strategy", "ideal", "--duration", "8", "--bench-id", "bp", connect=connect
+def test_a_stalled_subscriber_does_not_hold_up_the_loop(hammer_daemon: Any) -> None:
+    def run(connect: list[str]) -> dict[str, Any]:
+        daemon = hammer_daemon(
+            clock="real", strategy="ideal", duration=8, bench_id="bp", zenoh_connect=connect
         )
-        try:
-            return daemon.finish(timeout=120)[1]
-        finally:
-            daemon.kill()
+        return daemon.summary(timeout=120)
 
-    alone = run(None)
-    port = _free_port()
+    alone = run([])
+    port = free_port()
     stalled = subprocess.Popen(
-        [sys.executable, "-c", STALLED_SUBSCRIBER, _ep(port)],
+        [sys.executable, "-c", STALLED_SUBSCRIBER, loopback(port)],
         cwd=REPO,
         stdout=subprocess.PIPE,
         text=True,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
     )
     try:
         assert stalled.stdout is not None and stalled.stdout.readline().strip() == "ready"
-        with_it = run(_ep(port))
+        with_it = run([loopback(port)])
     finally:
         stalled.kill()
         stalled.wait(10)
@@ -278,17 +209,18 @@ def test_the_unit_renders_and_systemd_accepts_it(tmp_path: Path) -> None:
     assert bad.returncode != 0  # the check can fail
 
 
-def test_notify_messages_reach_the_socket_systemd_would_give(tmp_path: Path) -> None:
+def test_notify_messages_reach_the_socket_systemd_would_give(
+    tmp_path: Path, hammer_daemon: Any
+) -> None:
     path = tmp_path / "notify.sock"
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(str(path))
     sock.settimeout(0.5)
-    daemon = Daemon(
-        "--strategy",
-        "ideal",
-        "--duration",
-        "60",
-        "--no-telemetry",
+    daemon = hammer_daemon(
+        clock="real",
+        strategy="ideal",
+        duration=60,
+        telemetry=False,
         env={"NOTIFY_SOCKET": str(path)},
     )
     messages: list[str] = []
@@ -298,16 +230,15 @@ def test_notify_messages_reach_the_socket_systemd_would_give(tmp_path: Path) -> 
             try:
                 messages.append(sock.recv(4096).decode())
             except TimeoutError:
-                assert daemon.proc.poll() is None, "".join(daemon.raw)
-        daemon.proc.send_signal(signal.SIGTERM)
-        _, doc = daemon.finish()
+                assert daemon.running, daemon.tail()
+        daemon.signal(signal.SIGTERM)
+        _, doc = daemon.finish(timeout=60)
         while True:
             try:
                 messages.append(sock.recv(4096).decode())
             except TimeoutError:
                 break
     finally:
-        daemon.kill()
         sock.close()
     assert messages[0].startswith("READY=1")
     assert messages.count("WATCHDOG=1") >= 2 and messages[-1] == "STOPPING=1"
