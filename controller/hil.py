@@ -335,7 +335,7 @@ class Board(Process):
     def inject(self, name: str, value: float = 1.0, timeout: float = 5.0) -> None:
         """A fault from now on (firmware_sim.protocol.INJECTIONS), once the board confirms."""
         if not self.running or self.proc.stdin is None:
-            self.fail(f"cannot inject {name}: the board is not running")
+            self.fail(f"cannot inject {name}: exited (code {self.proc.poll()})")
         mark = len(self.docs())
         try:
             self.proc.stdin.write(json.dumps({"inject": name, "value": value}) + "\n")

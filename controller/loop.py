@@ -27,7 +27,9 @@ from hal.clock import Clock
 from hal.types import CurrentSamples, DeviceInfo, FaultEvent, ImpactEvent, ReflexPolicy
 
 NS = 1_000_000_000
-HEARTBEAT_NS = 10_000_000  # the device's watchdog trips after 50 ms without one
+# the device's watchdog trips after 50 ms without one: ten in that time, so that a link that
+# loses one frame in ten (1 % of its bytes corrupted) still never starves it
+HEARTBEAT_NS = 5_000_000
 
 
 @dataclass

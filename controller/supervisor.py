@@ -9,6 +9,7 @@ the strategies ask for and lets only `off` through while a stop holds.
 
 from __future__ import annotations
 
+import asyncio
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -164,11 +165,13 @@ class GuardedHal:
             command = ReflexPolicy(command.mode, command.t_s, self._clamp(command.current_A))
         await self.hal.command(command)
 
-    async def restart(self, since_seq: int) -> bool:
+    def restart(self, since_seq: int) -> asyncio.Future[bool]:
         if self.supervisor.stopped_reason is not None:
             self.refused += 1
-            return False
-        return await self.hal.restart(since_seq)
+            refused: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
+            refused.set_result(False)
+            return refused
+        return self.hal.restart(since_seq)
 
     async def open(self) -> DeviceInfo:
         return await self.hal.open()

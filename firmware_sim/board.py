@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -20,6 +21,9 @@ from firmware_sim import protocol as p
 from firmware_sim.device import DeviceSettings, SimDevice
 
 Log = Callable[[dict[str, Any]], None]
+# host sequence numbers within which a command seen again is a retransmission: the host
+# retries within ~80 ms, while heartbeats (every 5 ms) and a few commands go by
+RETRANSMIT_WINDOW = 32
 
 
 @dataclass
@@ -48,7 +52,10 @@ class Board:
         self.log = log
         self.power_tripped = False
         self._seq = 0
-        self._last: tuple[int, int, list[p.Message]] | None = None  # (type, seq, replies)
+        self.host_seq_mask = 0xFFFF  # the host's sequence numbers wrap here (CAN: 0xFF)
+        # the replies to the host's recent commands, to answer a retransmission again
+        self._answered: OrderedDict[tuple[int, int], list[p.Message]] = OrderedDict()
+        self._newest_host_seq: int | None = None
         self._laser_flagged = False
         self._mode = "off"
 
@@ -75,14 +82,26 @@ class Board:
     # --- host messages ------------------------------------------------------------------------
 
     def handle(self, msg: p.Message, t_ns: int) -> list[p.Message]:
-        """The replies to one host message (a repeated sequence number is answered again,
-        not executed again: the host retransmits when an ack is lost)."""
+        """The replies to one host message. A command seen again within the last
+        RETRANSMIT_WINDOW sequence numbers is answered again, not executed again: the host
+        retransmits when an ack is lost, and other commands may have come in between (it
+        pipelines them). A hello begins a new session and forgets the old one's answers."""
         key = (msg.TYPE, msg.seq)
-        if self._last is not None and self._last[:2] == key and not isinstance(msg, p.Heartbeat):
-            return self._last[2]
+        mask = self.host_seq_mask
+        newest = self._newest_host_seq
+        if newest is None or 0 < (msg.seq - newest) & mask <= mask // 2:
+            self._newest_host_seq = msg.seq
+        recent = newest is not None and (newest - msg.seq) & mask < RETRANSMIT_WINDOW
+        if isinstance(msg, p.Hello):
+            self._answered.clear()
+        elif recent and key in self._answered:
+            return self._answered[key]
         self.device.advance_to(t_ns)
         replies = self._execute(msg, t_ns)
-        self._last = (*key, replies)
+        if not isinstance(msg, p.Heartbeat | p.Hello):
+            self._answered[key] = replies
+            while len(self._answered) > 2 * RETRANSMIT_WINDOW:
+                self._answered.popitem(last=False)
         return replies
 
     def _execute(self, msg: p.Message, t_ns: int) -> list[p.Message]:
@@ -157,8 +176,8 @@ class Board:
         dev.advance_to(due if dev.now_ns < due <= t_ns else t_ns)
         impacts, faults, (times, i_ant, i_post) = dev.drain()
         for f in faults:
-            if f.code == "watchdog_trip":
-                since = (t_ns - dev.last_heartbeat_ns) / 1e9
+            if f.code == "watchdog_trip":  # the silence as the board's loop measured it
+                since = (t_ns - dev.tripped_on_heartbeat_ns) / 1e9
                 self.log(
                     {
                         "event": "watchdog_trip",

@@ -21,6 +21,7 @@ from firmware_sim.shell import BoardShell, in_thread
 class CanBoard(BoardShell):
     def __init__(self, board: Board, bus: can.BusABC) -> None:
         super().__init__(board)
+        board.host_seq_mask = 0xFF  # a CAN frame carries the low byte
         self.bus = bus
         self.decoder = cp.CanDecoder()
         self.error_frames = 0

@@ -94,6 +94,7 @@ class SimDevice:
         self.current_A = 15.0
         self.last_heartbeat_ns = 0
         self.tripped = False
+        self.tripped_on_heartbeat_ns = 0  # the last heartbeat before the latest trip
         self.seq = 0
         self._last_detected_ns: int | None = None
         self._cycle_start_ns = 0
@@ -222,13 +223,15 @@ class SimDevice:
             due_ns = self._pending[0][0] if self._pending else _NEVER
             if not self.tripped and t_ns > trip_ns and trip_ns <= due_ns:
                 self._run_plant_to(trip_ns)
-                self._faults.append(
-                    DeviceFault(
-                        trip_ns,
-                        "watchdog_trip",
-                        f"{self.settings.watchdog_ns / 1e6:g} ms without a heartbeat",
+                if self.mode != "off" or self._pending:  # an idle board has nothing to cut
+                    self._faults.append(
+                        DeviceFault(
+                            trip_ns,
+                            "watchdog_trip",
+                            f"{self.settings.watchdog_ns / 1e6:g} ms without a heartbeat",
+                        )
                     )
-                )
+                self.tripped_on_heartbeat_ns = self.last_heartbeat_ns
                 self._pending.clear()
                 self._set_off(at_ns=trip_ns)
                 self.tripped = True

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import importlib
 from collections.abc import Callable
 from typing import Any, Protocol
@@ -22,15 +23,17 @@ class Hal(Protocol):
 
     async def command(self, command: Command) -> None:
         """Arm a reflex policy (or `off`) on the device, or set the coil currents now or at a
-        device time."""
+        device time. Returns once it is sent, not when the device has it: a link delivers
+        and retries on its own, and reports what it could not deliver as a fault event."""
         ...
 
-    async def restart(self, since_seq: int) -> bool:
-        """Start a cycle now if the device detected no impact since `since_seq`."""
+    def restart(self, since_seq: int) -> asyncio.Future[bool]:
+        """Start a cycle now if the device detected no impact since `since_seq`. Returns at
+        once (a tick never waits on the device); the future holds the device's answer."""
         ...
 
     async def heartbeat(self) -> None:
-        """The host is alive (every 10 ms; the device's watchdog zeroes the coils after 50)."""
+        """The host is alive (every 5 ms; the device's watchdog zeroes the coils after 50)."""
         ...
 
     def now(self) -> int:

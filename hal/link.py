@@ -1,10 +1,15 @@
 """The host's side of the board protocol (docs/protocol.md), over any transport: serial
 (hal/serial.py) or CAN (hal/can.py). A transport turns messages into its frames and back and
 hands received messages to the link on the event loop's thread as they arrive; `drain`
-hands over the events among them. Commands wait for their ack (retransmitted with the same sequence
-number, which the board answers without executing twice); heartbeats do not. Device time is
-the board's: `now()` is the host clock plus the largest (device time − receipt time) of the
-recent acks, the estimate with the least transport delay in it.
+hands over the events among them. Commands are pipelined: `command` writes the frame and
+returns, so a tick never waits on the link. The ack, a retransmission after `ack_timeout_s`
+(with the same sequence number, which the board answers without executing twice) and the
+`unacked` fault after `retries` of them are the link's business, on event-loop timers. A
+command that a newer one supersedes (a reflex or an immediate coil setting after another, a
+time-tagged setting whose time has passed) is not sent again: an old state must never land
+after a new one. Heartbeats are not acknowledged. Device time is the board's: `now()` is the
+host clock plus the largest (device time − receipt time) of the recent acks, the estimate with
+the least transport delay in it.
 
 A link silent for `link_timeout_s` (or a port that fails) becomes a `link_lost` fault; the
 driver then reopens the transport with exponential backoff and, when the board answers its hello,
@@ -18,7 +23,7 @@ import asyncio
 import contextlib
 import math
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -38,6 +43,7 @@ from hal.types import (
 )
 
 WATCHDOG_S = 0.05  # the board zeroes its coils this long after the last heartbeat
+_MISSING_KEPT = 256  # the recent gaps remembered, to tell a late frame from a lost one
 
 
 class LinkError(ConnectionError):
@@ -72,7 +78,10 @@ class Transport(Protocol):
 @dataclass(frozen=True)
 class LinkSettings:
     link_timeout_s: float = 0.1
+    # retransmission timeout: from the measured round trip (Jacobson/Karels, as TCP), at least
+    # ack_min_s and at most ack_timeout_s (the timeout until the first ack has been measured)
     ack_timeout_s: float = 0.02
+    ack_min_s: float = 0.003
     retries: int = 3  # retransmissions of an unacknowledged command
     open_timeout_s: float = 5.0  # open(): keep trying this long
     backoff_s: tuple[float, float] = (0.02, 1.0)  # reconnect: first and longest wait
@@ -86,6 +95,23 @@ def frames_missed(last_seq: int, seq: int, mask: int) -> int | None:
     return None if gap > mask // 2 else gap
 
 
+@dataclass
+class _Pending:
+    """A command sent and not yet acknowledged."""
+
+    msg: p.Message
+    future: asyncio.Future[p.Message | None]  # the reply, or None (no reply; link down)
+    report: bool  # an unacked fault when the retries run out (not for a hello)
+    tries: int = 1
+    timer: asyncio.TimerHandle | None = None
+    sent_ns: int = 0  # host monotonic time of the first try
+
+
+def _supersedes(msg: p.Message) -> bool:
+    """A command that sets the coils' state from now on (not a time-tagged setting)."""
+    return isinstance(msg, p.SetReflex) or (isinstance(msg, p.SetCurrents) and msg.at_ns == 0)
+
+
 class LinkHal:
     """The HAL contract over a transport to a board."""
 
@@ -95,13 +121,19 @@ class LinkHal:
         self.link = link or LinkSettings()
         self.frames_lost = self.retransmits = self.reconnects = self.nacks = self.unsent = 0
         self.repeats = 0  # replies received again (the answer to a retransmitted command)
+        self.superseded = 0  # unacked commands a newer one made moot (not sent again)
+        self.reordered = 0  # frames that came after a later one (counted lost, then found)
+        self._missing: OrderedDict[int, None] = OrderedDict()  # recent gaps, by seq
+        self._srtt_s: float | None = None  # smoothed round trip of first tries, and its spread
+        self._rttvar_s = 0.0
+        self.rto_s = self.link.ack_timeout_s  # the retransmission timeout in force
         self._up = False  # the transport is open
         self._handshaking = False  # …and a hello is under way: not a link to lose yet
         self._events: list[Event] = []
         self._samples: list[p.Samples] = []  # current samples since the last drain
         self._seq = 0
         self._rx_seq: int | None = None
-        self._waiting: dict[int, asyncio.Future[p.Message]] = {}
+        self._pending: dict[int, _Pending] = {}  # by sequence number
         self._offsets: deque[int] = deque(maxlen=64)
         self._offset = 0
         self._synced = False  # an ack has set _offset (kept across reconnects: same board)
@@ -139,19 +171,29 @@ class LinkHal:
         return sorted(events, key=lambda e: e.t_ns)
 
     async def command(self, command: Command) -> None:
+        """Sent now; acknowledged (or retried, or reported unacked) by the link later."""
+        self._send(self._command_message(command))
+
+    def _command_message(self, command: Command) -> p.Message:
         if isinstance(command, CoilCommand):
-            msg: p.Message = p.SetCurrents(
+            return p.SetCurrents(
                 self._next_seq(), _mA(command.i_ant_A), _mA(command.i_post_A), command.at_ns or 0
             )
-        else:
-            mode = p.MODES.index(command.mode)
-            t_s_ns = round(command.t_s * 1e9) if command.mode == "partial" else 0
-            msg = p.SetReflex(self._next_seq(), mode, t_s_ns, _mA(command.current_A))
-        await self._transact(msg)
+        mode = p.MODES.index(command.mode)
+        t_s_ns = round(command.t_s * 1e9) if command.mode == "partial" else 0
+        return p.SetReflex(self._next_seq(), mode, t_s_ns, _mA(command.current_A))
 
-    async def restart(self, since_seq: int) -> bool:
-        reply = await self._transact(p.Restart(self._next_seq(), since_seq & 0xFFFFFFFF))
-        return isinstance(reply, p.Ack) and reply.result
+    def restart(self, since_seq: int) -> asyncio.Future[bool]:
+        """Sent now; the future holds the board's answer once its ack is in."""
+        reply = self._send(p.Restart(self._next_seq(), since_seq & 0xFFFFFFFF))
+        answer: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
+
+        def settle(done: asyncio.Future[p.Message | None]) -> None:
+            msg = done.result()
+            answer.set_result(isinstance(msg, p.Ack) and msg.result)
+
+        reply.add_done_callback(settle)
+        return answer
 
     async def heartbeat(self) -> None:
         if self._up:
@@ -174,8 +216,8 @@ class LinkHal:
             self._reconnect.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._reconnect
-        if self._up:
-            await self.command(ReflexPolicy("off"))
+        if self._up:  # the goodbye waits for its ack: the coils off, said by the board
+            await self._transact(self._command_message(ReflexPolicy("off")))
         if not self._up:  # no one to tell: the board's watchdog zeroes the coils, wait it out
             wait_ns = self._last_heartbeat_ns + round(WATCHDOG_S * 1e9) - time.monotonic_ns()
             await asyncio.sleep(max(wait_ns, 0) / 1e9 + 0.005)
@@ -194,6 +236,8 @@ class LinkHal:
             "frames_lost": self.frames_lost,
             "repeats": self.repeats,
             "retransmits": self.retransmits,
+            "superseded": self.superseded,
+            "reordered": self.reordered,
             "reconnects": self.reconnects,
             "nacks": self.nacks,
             "unsent": self.unsent,
@@ -233,10 +277,9 @@ class LinkHal:
         if self._up:
             self.transport.close()
         self._up = False
-        for future in self._waiting.values():
-            if not future.done():
-                future.set_exception(LinkError(f"{self.name}: link lost"))
-        self._waiting.clear()
+        pending, self._pending = self._pending, {}
+        for entry in pending.values():  # no reply will come on this connection
+            self._settle(entry, None)
 
     def _lose_link(self, why: str) -> None:
         if not self._up:
@@ -278,43 +321,94 @@ class LinkHal:
         except OSError as err:
             self._lose_link(f"send failed: {err}")
 
-    async def _transact(self, msg: p.Message) -> p.Message | None:
-        """Send and wait for the reply (None: the link is down, or no reply came)."""
+    def _send(self, msg: p.Message, report: bool = True) -> asyncio.Future[p.Message | None]:
+        """Write now and track the ack; the future holds the reply (None: none came)."""
+        future: asyncio.Future[p.Message | None] = asyncio.get_running_loop().create_future()
         if not self._up:
             self.unsent += 1
-            return None
-        future: asyncio.Future[p.Message] = asyncio.get_running_loop().create_future()
-        self._waiting[msg.seq] = future
-        try:
-            for attempt in range(self.link.retries + 1):
-                if attempt:
-                    self.retransmits += 1
-                self._write(msg)
-                try:
-                    reply = await asyncio.wait_for(asyncio.shield(future), self.link.ack_timeout_s)
-                except TimeoutError:
-                    continue
-                if isinstance(reply, p.Nack):
-                    self.nacks += 1
-                    what = f"{type(msg).__name__} refused: {p.NACK_CODES[reply.code]}"
-                    self._events.append(FaultEvent(self.now(), "nack", f"{what}: {reply.detail}"))
-                return reply
-        except LinkError:
-            if isinstance(msg, p.Hello):
-                raise
-            return None
-        finally:
-            self._waiting.pop(msg.seq, None)
-        if isinstance(msg, p.Hello):
+            future.set_result(None)
+            return future
+        if _supersedes(msg):
+            for seq, older in list(self._pending.items()):
+                if _supersedes(older.msg):
+                    self.superseded += 1
+                    del self._pending[seq]
+                    self._settle(older, None)
+        entry = _Pending(msg, future, report, sent_ns=time.monotonic_ns())
+        self._pending[msg.seq] = entry
+        self._write(msg)
+        self._arm(entry)
+        return future
+
+    def _arm(self, entry: _Pending) -> None:
+        loop = asyncio.get_running_loop()
+        entry.timer = loop.call_later(self.rto_s, self._ack_overdue, entry)
+
+    def _measured(self, entry: _Pending, t_rx: int) -> None:
+        """A first try's round trip (a retried one's is ambiguous: Karn), into the timeout."""
+        if entry.tries != 1:
+            return
+        sample = (t_rx - entry.sent_ns) / 1e9
+        if self._srtt_s is None:
+            self._srtt_s, self._rttvar_s = sample, sample / 2
+        else:
+            self._rttvar_s = 0.75 * self._rttvar_s + 0.25 * abs(self._srtt_s - sample)
+            self._srtt_s = 0.875 * self._srtt_s + 0.125 * sample
+        rto = self._srtt_s + 4.0 * self._rttvar_s
+        self.rto_s = min(max(rto, self.link.ack_min_s), self.link.ack_timeout_s)
+
+    def _ack_overdue(self, entry: _Pending) -> None:
+        msg = entry.msg
+        if self._pending.get(msg.seq) is not entry:
+            return  # answered, superseded, or the link went down meanwhile
+        moot = isinstance(msg, p.SetCurrents) and 0 < msg.at_ns < self._device_estimate()
+        if moot:  # its time has passed: the settings after it are already on their way
+            self.superseded += 1
+        elif entry.tries <= self.link.retries:
+            entry.tries += 1
+            self.retransmits += 1
+            self._write(msg)
+            self._arm(entry)
+            return
+        elif entry.report:
+            what = f"{type(msg).__name__}: no ack after {entry.tries} tries"
+            self._events.append(FaultEvent(self.now(), "unacked", what))
+        del self._pending[msg.seq]
+        self._settle(entry, None)
+
+    @staticmethod
+    def _settle(entry: _Pending, reply: p.Message | None) -> None:
+        if entry.timer is not None:
+            entry.timer.cancel()
+        if not entry.future.done():
+            entry.future.set_result(reply)
+
+    async def _transact(self, msg: p.Message) -> p.Message | None:
+        """Send and wait for the reply (None: the link is down, or no reply came; a hello
+        without an answer is a LinkError)."""
+        hello = isinstance(msg, p.Hello)
+        reply = await self._send(msg, report=not hello)
+        if hello and reply is None:
             raise LinkError(f"{self.name}: no answer to the hello")
-        self._events.append(
-            FaultEvent(
-                self.now(),
-                "unacked",
-                f"{type(msg).__name__}: no ack after {self.link.retries + 1} tries",
-            )
-        )
-        return None
+        return reply
+
+    def _gap(self, seq: int, missed: int) -> None:
+        """`missed` frames before `seq` have not come (yet)."""
+        self.frames_lost += missed
+        for k in range(min(missed, _MISSING_KEPT), 0, -1):
+            self._missing[(seq - k) & self.transport.seq_mask] = None
+        while len(self._missing) > _MISSING_KEPT:
+            self._missing.popitem(last=False)
+
+    def _late(self, seq: int) -> None:
+        """A frame numbered before the newest: one counted lost arrives after all (not lost,
+        reordered), or the board answers a retransmitted command again (a repeat)."""
+        if seq in self._missing:
+            del self._missing[seq]
+            self.frames_lost -= 1
+            self.reordered += 1
+        else:
+            self.repeats += 1
 
     def _on_message(self, msg: p.Message, t_rx: int) -> None:
         self._last_rx_ns = t_rx
@@ -324,19 +418,24 @@ class LinkHal:
                 if self._rx_seq is None
                 else frames_missed(self._rx_seq, msg.seq, self.transport.seq_mask)
             )
-            if missed is None:  # an old number again: not 65,535 lost frames
-                self.repeats += 1
+            if missed is None:  # an old number: a late frame, or a reply sent again
+                self._late(msg.seq)
             else:
-                self.frames_lost += missed
+                self._gap(msg.seq, missed)
                 self._rx_seq = msg.seq
         if isinstance(msg, p.Ack):  # (device time from acks only: a CAN hello reply has none)
             self._offsets.append(msg.device_ns - t_rx)
             self._offset, self._synced = max(self._offsets), True
             self._coils_off = msg.coils_off
         if isinstance(msg, p.Ack | p.HelloReply | p.Nack):
-            future = self._waiting.get(msg.ref)
-            if future is not None and not future.done():
-                future.set_result(msg)
+            entry = self._pending.pop(msg.ref, None)
+            if entry is not None:
+                self._measured(entry, t_rx)
+                if isinstance(msg, p.Nack):
+                    self.nacks += 1
+                    what = f"{type(entry.msg).__name__} refused: {p.NACK_CODES[msg.code]}"
+                    self._events.append(FaultEvent(self.now(), "nack", f"{what}: {msg.detail}"))
+                self._settle(entry, msg)
         elif isinstance(msg, p.Impact):
             self._events.append(
                 ImpactEvent(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+
 from estimator.params import HammerParams
 from firmware_sim.device import DeviceSettings, SimDevice
 from hal.base import register
@@ -60,9 +62,11 @@ class SimHal:
         else:
             self.device.set_reflex(command.mode, command.t_s, command.current_A)
 
-    async def restart(self, since_seq: int) -> bool:
+    def restart(self, since_seq: int) -> asyncio.Future[bool]:
         self.device.advance_to(self.clock.now_ns())
-        return self.device.restart(since_seq)
+        answer: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
+        answer.set_result(self.device.restart(since_seq))
+        return answer
 
     async def heartbeat(self) -> None:
         self.device.advance_to(self.clock.now_ns())

@@ -125,8 +125,11 @@ class OpenLoop:
 
 
 class AutoStrategy:
-    """The partial reflex with t_s from the tuner after every impact record; an impact
-    overdue by the tuner's deadline restarts the reflex (if the device saw none either).
+    """The partial reflex with t_s from the tuner after every impact record. An impact
+    overdue by the tuner's deadline asks the device to restart its cycle; only if it did (it
+    saw no impact either) does the tuner start again from rest, its t_s sent right after
+    (the device re-plans a switch still ahead). If the device had seen the impact, the record
+    was lost on the way: the device's cycle and t_s are left as they are.
 
     offload: run the tuner (its identification is a least-squares fit) in a worker thread,
     so that a slow fit never holds up a tick; the answer is sent when it is ready, well
@@ -142,6 +145,8 @@ class AutoStrategy:
         self._last_seq = 0
         self._pending: asyncio.Future[float] | None = None
         self._queued: list[ImpactRecord] = []
+        self._restart: asyncio.Future[bool] | None = None  # asked, answer not yet handled
+        self.lost_records = 0  # overdue impacts the device had seen (their records lost)
 
     @property
     def t_s(self) -> float:
@@ -183,10 +188,16 @@ class AutoStrategy:
     async def on_tick(self, hal: Hal, now_ns: int) -> None:
         if self.offload:
             await self._pump(hal)
-        if self._pending is None and now_ns - self._last_ns > self.tuner.deadline_s() * NS:
-            t_s = self.tuner.on_missed()
-            await hal.command(ReflexPolicy("partial", t_s, self.current_A))
-            await hal.restart(self._last_seq)
+        overdue = now_ns - self._last_ns > self.tuner.deadline_s() * NS
+        if self._restart is None and self._pending is None and overdue:
+            self._restart = hal.restart(self._last_seq)
+        if self._restart is not None and self._restart.done():  # in process: at once
+            restarted = self._restart.result()
+            self._restart = None
+            if restarted:
+                await hal.command(ReflexPolicy("partial", self.tuner.on_missed(), self.current_A))
+            else:
+                self.lost_records += 1
             self._last_ns = now_ns
 
 
