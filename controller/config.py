@@ -85,6 +85,8 @@ class SafetyConfig(BaseModel):
     stall_s: Annotated[float, Field(gt=0, le=60)] = 2.0
     max_overrun_share: Annotated[float, Field(gt=0, le=1)] = 0.2
     watchdog_ms: Annotated[float, Field(gt=0, le=1000)] = 50.0
+    # a safety stop kept here until cmd/rearm, across restarts (None: not kept)
+    latch_file: Annotated[Path | None, Field(strict=False)] = None
 
 
 CAN_LOG_SUFFIXES = (".blf", ".asc", ".log", ".csv", ".trc")  # python-can's loggers, by suffix
@@ -129,6 +131,8 @@ class TelemetryConfig(BaseModel):
     bench_id: Annotated[str, Field(pattern=BENCH_ID_PATTERN)] = "bench0"
     listen: list[Endpoint] = [DEFAULT_LISTEN]
     connect: list[Endpoint] = []
+    # impact and fault records kept for late joiners (zenoh-ext's advanced publisher)
+    history: Annotated[int, Field(ge=0, le=1_000_000)] = 10_000
 
 
 class DaemonConfig(BaseModel):
@@ -142,10 +146,15 @@ class DaemonConfig(BaseModel):
     hal: HalConfig = HalConfig()
 
     @model_validator(mode="after")
-    def _real_time_device(self) -> DaemonConfig:
+    def _consistent(self) -> DaemonConfig:
         if self.hal.backend != "sim" and self.loop.clock == "virtual":
             raise ValueError(
                 f"loop.clock = 'virtual': the {self.hal.backend} board runs in real time (use real)"
+            )
+        if not self.loop.autostart and not self.telemetry.enabled:
+            raise ValueError(
+                "loop.autostart = false with telemetry.enabled = false: nothing could send "
+                "cmd/start"
             )
         return self
 

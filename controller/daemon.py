@@ -18,16 +18,21 @@ from typing import Any, TextIO
 import numpy as np
 import structlog
 
+from controller.commands import Command, preview
 from controller.config import DaemonConfig
 from controller.loop import BenchLoop
 from controller.sdnotify import Notifier
 from controller.strategies.online import daemon_strategy
-from controller.supervisor import SafetyLimits, Supervisor
-from controller.telemetry import CommandServer, Telemetry, open_session
+from controller.supervisor import SafetyLatch, SafetyLimits, Supervisor
+from controller.telemetry import CommandServer, Telemetry, bench_id_taken, open_session
 from estimator.partial_loop import Plant
 from firmware_sim.device import DeviceSettings
 from hal.base import open_backend
 from hal.clock import RealClock, VirtualClock
+
+# a clean stop (coils off, summary) on each: SIGHUP too, since the terminal or the ssh session
+# that started a daemon going away must not kill it without a word (the default action)
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
 
 class StatusLine:
@@ -114,7 +119,8 @@ async def run_daemon(
             stall_s=cfg.safety.stall_s,
             max_overrun_share=cfg.safety.max_overrun_share,
             stop_on_link_loss=cfg.hal.on_link_loss == "stop",
-        )
+        ),
+        latch=None if cfg.safety.latch_file is None else SafetyLatch(cfg.safety.latch_file),
     )
     telemetry: Telemetry | None = None
     server: CommandServer | None = None
@@ -122,7 +128,14 @@ async def run_daemon(
     running = asyncio.get_running_loop()
     if cfg.telemetry.enabled:
         session = open_session(cfg.telemetry.listen, cfg.telemetry.connect)
-        telemetry = Telemetry(session, cfg.telemetry.bench_id)
+        if bench_id_taken(session, cfg.telemetry.bench_id):
+            session.close()  # type: ignore[no-untyped-call]
+            raise OSError(
+                f"bench id {cfg.telemetry.bench_id!r} is held by another daemon on this Zenoh "
+                f"network (hammer/{cfg.telemetry.bench_id}/alive): stop it, or choose another "
+                "--bench-id"
+            )
+        telemetry = Telemetry(session, cfg.telemetry.bench_id, history=cfg.telemetry.history)
     loop = BenchLoop(
         clock,
         hal,
@@ -133,10 +146,12 @@ async def run_daemon(
         plant=Plant.from_params(params, capped=True),
         make_strategy=lambda name, t_s: daemon_strategy(cfg, name, t_s),
         autostart=cfg.loop.autostart,
+        on_fault=lambda fault: log_fault(log, supervisor, fault),
     )
     if session is not None:
 
-        def handle(name: str, value: Any) -> dict[str, Any]:
+        def handle(command: Command) -> dict[str, Any]:
+            name, value = command.name, command.value
             if name == "config":
                 return {"ok": True, "config": cfg.model_dump(mode="json")}
             if not loop.running:
@@ -144,21 +159,24 @@ async def run_daemon(
                     "ok": False,
                     "error": f"{name}: the loop is not running (starting or stopped)",
                 }
-            log.info("command", name=name, value=value)
+            log.info("command", name=name, value=preview(value))
             future = asyncio.run_coroutine_threadsafe(loop.execute(name, value), running)
             reply = future.result(timeout=2.0)
             if not reply["ok"]:
                 log.warning("command refused", name=name, error=reply["error"])
             return reply
 
-        server = CommandServer(session, cfg.telemetry.bench_id, handle)
+        def refused(name: str, why: str) -> None:
+            log.warning("command refused", name=name, error=why)
+
+        server = CommandServer(session, cfg.telemetry.bench_id, handle, refused)
     notifier = Notifier()
 
     def ready() -> None:
         log.info("ready", device=cfg.hal.backend)
         notifier.ready("loop running")
 
-    for sig in (signal.SIGTERM, signal.SIGINT):
+    for sig in STOP_SIGNALS:
         running.add_signal_handler(sig, loop.request_stop, f"signal {signal.Signals(sig).name}")
 
     def show(lp: BenchLoop) -> None:
@@ -199,13 +217,11 @@ async def run_daemon(
             telemetry.close()
         if session is not None:
             session.close()  # type: ignore[no-untyped-call]
-        for sig in (signal.SIGTERM, signal.SIGINT):
+        for sig in STOP_SIGNALS:
             running.remove_signal_handler(sig)
         clock.close()
         notifier.close()
     status.end()
-    for fault in summary.faults:
-        log.warning("fault", **fault)
     doc = summary.as_json()
     log.info(
         "stop",
@@ -214,6 +230,14 @@ async def run_daemon(
         coils_off=doc["coils_off_at_exit"],
     )
     return doc
+
+
+def log_fault(
+    log: structlog.stdlib.BoundLogger, supervisor: Supervisor, fault: dict[str, Any]
+) -> None:
+    """A fault as it happens: an error when it stopped the drive, a warning otherwise."""
+    stopped = supervisor.stopped_reason == fault["code"]
+    (log.error if stopped else log.warning)("fault", **fault, stops=stopped)
 
 
 def _backend_args(cfg: DaemonConfig, clock: VirtualClock | RealClock) -> dict[str, Any]:

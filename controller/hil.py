@@ -38,6 +38,8 @@ BOARD_FAULTS = {  # firmware_sim's fault flags, by keyword
     "stuck_laser": bool,
 }
 T = TypeVar("T")
+RECORD_KINDS = ("impact", "fault")  # never dropped, with history for late joiners
+STREAM_KINDS = ("state", "samples/current", "loop")
 
 
 class HilError(AssertionError):
@@ -364,10 +366,12 @@ class Board(Process):
 
 
 class Telemetry:
-    """A collector on one daemon's keys, `hammer/<bench_id>/**`, and its liveliness token.
+    """A collector on one daemon's keys, `hammer/<bench_id>/…`, and its liveliness token.
     By default it listens on its own loopback port (`endpoint`), so that a daemon told to
     connect there (`--zenoh-connect`) has it subscribed before its first record; `connect`
-    joins a running daemon instead (a late joiner)."""
+    joins a running daemon instead (a late joiner). Impact and fault records come through
+    zenoh-ext's advanced subscriber: the daemon's history from its first record, and the
+    records missed on the way asked for again (`misses` counts those that never came)."""
 
     def __init__(
         self, bench_id: str, *, listen: str | None = None, connect: Iterable[str] = ()
@@ -381,13 +385,37 @@ class Telemetry:
         self._lock = threading.Lock()
         self._records: dict[str, list[dict[str, Any]]] = {}
         self.malformed = 0
+        self.misses = 0  # records a gap said were sent and recovery did not bring
         self.alive_events: list[str] = []  # "PUT" when the daemon appears, "DELETE" when gone
         prefix = f"hammer/{bench_id}/"
         self._prefix = prefix
-        self._sub = self.session.declare_subscriber(prefix + "**", self._on_sample)
+        self._miss_listeners: list[Any] = []
+        self._subs: list[Any] = [
+            self._records_subscriber(prefix + kind) for kind in RECORD_KINDS
+        ] + [
+            self.session.declare_subscriber(prefix + kind, self._on_sample) for kind in STREAM_KINDS
+        ]
         self._live = self.session.liveliness().declare_subscriber(
             prefix + "alive", self._on_alive, history=True
         )
+
+    def _records_subscriber(self, key: str) -> Any:
+        import zenoh.ext as ze
+
+        sub = ze.declare_advanced_subscriber(
+            self.session,
+            key,
+            self._on_sample,
+            history=ze.HistoryConfig(detect_late_publishers=True),
+            recovery=ze.RecoveryConfig(periodic_queries=None, heartbeat=True),
+            subscriber_detection=True,
+        )
+        self._miss_listeners.append(sub.sample_miss_listener(self._on_miss))
+        return sub
+
+    def _on_miss(self, miss: Any) -> None:
+        with self._lock:
+            self.misses += int(miss.nb)
 
     def _on_sample(self, sample: Any) -> None:
         kind = str(sample.key_expr).removeprefix(self._prefix)
@@ -451,7 +479,10 @@ class Telemetry:
 
     def close(self) -> None:
         try:
-            self._sub.undeclare()  # type: ignore[no-untyped-call]
+            for listener in self._miss_listeners:
+                listener.undeclare()
+            for sub in self._subs:
+                sub.undeclare()
             self._live.undeclare()  # type: ignore[no-untyped-call]
         finally:
             self.session.close()  # type: ignore[no-untyped-call]

@@ -9,6 +9,7 @@ missed ticks are skipped, not bunched). Dependencies come in through the constru
 
 from __future__ import annotations
 
+import asyncio
 import math
 import resource
 import time
@@ -18,12 +19,14 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from controller.commands import COMMANDS
 from controller.strategies.online import Strategy
-from controller.supervisor import GuardedHal, Supervisor
+from controller.supervisor import HOLDING, GuardedHal, Supervisor
 from estimator.partial_loop import Plant
 from estimator.velocity import estimate_v0
 from hal.base import Hal
 from hal.clock import Clock
+from hal.threads import in_daemon_thread
 from hal.types import CurrentSamples, DeviceInfo, FaultEvent, ImpactEvent, ReflexPolicy
 
 NS = 1_000_000_000
@@ -104,6 +107,7 @@ class BenchLoop:
         plant: Plant | None = None,
         make_strategy: StrategyFactory | None = None,
         autostart: bool = True,
+        on_fault: Callable[[dict[str, Any]], None] | None = None,
     ) -> None:
         if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 20_000.0):
             raise ValueError(f"rate_hz = {rate_hz!r}: must be in [1, 20000]")
@@ -112,9 +116,11 @@ class BenchLoop:
         self.period_ns = round(NS / rate_hz)
         self.rate_hz = rate_hz
         self.sink, self.plant, self.make_strategy = sink, plant, make_strategy
+        self.on_fault = on_fault  # each fault as it is recorded (the daemon logs it)
         self.driving = autostart
         self.running = False  # between the first tick and the last
         self.stop_reason: str | None = None
+        self._stopping = asyncio.Event()  # set with stop_reason: ends a warm-up or an open
         self.impacts = 0
         self.speeds: list[float] = []
         self.lateness: list[int] = []
@@ -127,6 +133,21 @@ class BenchLoop:
     def request_stop(self, reason: str) -> None:
         if self.stop_reason is None:
             self.stop_reason = reason
+        self._stopping.set()
+
+    async def _unless_stopped(self, work: asyncio.Future[Any]) -> bool:
+        """Wait for `work`, unless a stop is requested first (then it is cancelled, or, in a
+        thread, left to the process's exit): whether it finished."""
+        stop = asyncio.ensure_future(self._stopping.wait())
+        try:
+            await asyncio.wait({work, stop}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stop.cancel()
+        if not work.done():
+            work.cancel()
+            return False
+        work.result()  # its exception, if it failed
+        return True
 
     # --- commands (on the loop's event loop) ------------------------------------------------
 
@@ -155,8 +176,10 @@ class BenchLoop:
             return await self._set_mode(value)
         if name == "t_s":
             return await self._set_t_s(value)
-        known = "start, stop, estop, rearm, mode, t_s, status, config"
-        return {"ok": False, "error": f"unknown command {name!r}: choose one of {known}"}
+        return {
+            "ok": False,
+            "error": f"unknown command {name!r}: choose one of {', '.join(COMMANDS)}",
+        }
 
     async def _hold_off(self) -> None:
         self.driving = False
@@ -260,12 +283,19 @@ class BenchLoop:
             }
         )
 
-    def _publish_tick(self, n: int, now: int, state_every: int) -> None:
-        assert self.sink is not None
+    def _report_faults(self) -> None:
+        """The faults recorded since the last tick, to the sink and the fault log."""
         faults = self.supervisor.faults
         while self._faults_sent < len(faults):
-            self.sink.fault(faults[self._faults_sent])
+            fault = faults[self._faults_sent]
             self._faults_sent += 1
+            if self.sink is not None:
+                self.sink.fault(fault)
+            if self.on_fault is not None:
+                self.on_fault(fault)
+
+    def _publish_tick(self, n: int, now: int, state_every: int) -> None:
+        assert self.sink is not None
         if n % state_every == 0:
             self.sink.state({"t": now / NS, **self._state()})
 
@@ -299,8 +329,12 @@ class BenchLoop:
         on_ready: Any = None,
     ) -> RunSummary:
         hal, clock = self.hal, self.clock
-        self._warm_up()
-        self.device = await hal.open()
+        started = await self._unless_stopped(in_daemon_thread(self._warm_up))
+        opening = asyncio.ensure_future(hal.open()) if started else None
+        if opening is None or not await self._unless_stopped(opening):
+            await hal.close()  # a signal while compiling or reaching the device: nothing ran
+            return self._summary([], 0.0)
+        self.device = opening.result()
         t0 = self._t0 = clock.now_ns()
         dev0 = hal.now()  # device time: events, deadlines
         self.supervisor.restart_stall_clock(dev0)
@@ -360,7 +394,7 @@ class BenchLoop:
                     await self.strategy.on_tick(hal, dev)
                     supervisor.check(dev)
                 reason = supervisor.stopped_reason
-                if reason == "estop":
+                if reason in HOLDING:
                     if self.driving or not hal.coils_off:
                         await self._hold_off()
                 elif reason is not None:
@@ -369,6 +403,8 @@ class BenchLoop:
                     self.request_stop("impacts")
                 if end_ns is not None and dev >= end_ns:
                     self.request_stop("duration")
+                if len(supervisor.faults) > self._faults_sent:
+                    self._report_faults()
                 if sink is not None:
                     self._publish_tick(n, dev, state_every)
                 if n % every_second == 0:
@@ -391,22 +427,26 @@ class BenchLoop:
         finally:
             self.running = False
             await hal.close()
+            self._report_faults()
             if sink is not None:
                 self._publish_tick(0, hal.now(), 1)
         wall = time.monotonic() - wall0
         cpu = 100.0 * (_cpu_s() - cpu0) / wall if wall > 0 else 0.0
+        return self._summary(lateness, cpu)
+
+    def _summary(self, lateness: list[int], cpu_percent: float) -> RunSummary:
         return RunSummary(
             self.impacts,
             self.speeds,
             self.strategy.t_s,
             np.array(lateness, dtype=np.float64),
             self.overruns,
-            cpu,
+            cpu_percent,
             self.rate_hz,
             self.supervisor.faults,
-            hal.coils_off,
+            self.hal.coils_off,
             self.stop_reason or "done",
-            hal.counters(),
+            self.hal.counters(),
         )
 
 

@@ -10,9 +10,12 @@ the strategies ask for and lets only `off` through while a stop holds.
 from __future__ import annotations
 
 import asyncio
+import json
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -47,6 +50,44 @@ class SafetyLimits:
 
 # device faults that end a run; the others are reported and the run goes on
 STOPPING_FAULTS = frozenset({"power_stage_trip", "overcurrent"})
+# stops that hold the coils off with the loop still running (an operator's rearm lifts them);
+# any other stop ends the run
+HOLDING = frozenset({"estop", "latched"})
+
+
+class SafetyLatch:
+    """A safety stop kept in a file until an operator's rearm, so that a restarted daemon
+    (systemd's Restart=on-failure, a reboot) starts with the coils off instead of driving
+    again with nobody at the bench. Written when the stop happens (it survives a SIGKILL),
+    atomically; a file that cannot be read still holds."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def held(self) -> dict[str, Any] | None:
+        """What the latched stop was, or None."""
+        try:
+            text = self.path.read_text()
+        except FileNotFoundError:
+            return None
+        except OSError as err:
+            return {"code": "unreadable", "detail": f"{self.path}: {err.strerror}"}
+        try:
+            doc = json.loads(text)
+        except ValueError:
+            doc = None
+        if not isinstance(doc, dict):
+            return {"code": "unreadable", "detail": f"{self.path}: not a latch record"}
+        return doc
+
+    def hold(self, code: str, detail: str) -> None:
+        record = {"code": code, "detail": detail, "at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        partial = self.path.with_name(self.path.name + ".new")
+        partial.write_text(json.dumps(record) + "\n")
+        partial.replace(self.path)
+
+    def release(self) -> None:
+        self.path.unlink(missing_ok=True)
 
 
 @dataclass
@@ -64,11 +105,21 @@ class Supervisor:
     _last_sample_ns: int | None = None
     _overruns: list[int] = field(default_factory=list)
     link_down: bool = False  # waiting for a lost link: no stall verdicts meanwhile
+    latch: SafetyLatch | None = None  # stops kept across restarts until a rearm
+
+    def __post_init__(self) -> None:
+        held = self.latch.held() if self.latch is not None else None
+        if held is not None:  # a stop from before this start: coils off until a rearm
+            what = f"{held.get('code')} ({held.get('detail')}) at {held.get('at', '?')}"
+            self.faults.append({"t": 0.0, "code": "latched", "detail": f"{what}: rearm to lift"})
+            self.stopped_reason = "latched"
 
     def fault(self, t_ns: int, code: str, detail: str, stop: bool) -> None:
         self.faults.append({"t": t_ns / NS, "code": code, "detail": detail})
         if stop and self.stopped_reason is None:
             self.stopped_reason = code
+            if self.latch is not None:
+                self.latch.hold(code, detail)
 
     def estop(self, t_ns: int, why: str = "operator") -> None:
         self.fault(t_ns, "estop", why, stop=True)
@@ -79,7 +130,9 @@ class Supervisor:
         i2t_heat(np.zeros(1, np.int64), np.zeros(1), 0, 0.0, 1.0, 1.0)
 
     def rearm(self) -> None:
-        """The explicit step back after an e-stop or a safety stop."""
+        """The explicit step back after an e-stop or a safety stop (latched or not)."""
+        if self.latch is not None:
+            self.latch.release()
         self.stopped_reason = None
         self._last_impact_ns = self._last_sample_ns or self._last_impact_ns
 

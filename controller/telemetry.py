@@ -24,6 +24,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import zenoh
+import zenoh.ext as ze
+
+from controller.commands import MAX_PAYLOAD_BYTES, Command, CommandError, oversize, parse
 
 SCHEMA = 1
 RELIABLE_KINDS = ("impact", "fault")
@@ -68,7 +71,12 @@ class Drops:
 
 class Telemetry:
     """Publishers on hammer/<bench_id>/{impact, fault, state, samples/current, loop} and the
-    token hammer/<bench_id>/alive; `close()` flushes the records still queued (bounded)."""
+    token hammer/<bench_id>/alive; `close()` flushes the records still queued (bounded).
+
+    Impact and fault records go out through zenoh-ext's advanced publisher: the last
+    `history` of each are kept for late joiners (a recorder, a dashboard started mid-run),
+    numbered so that a subscriber detects a gap and asks for what it missed (`history = 0`:
+    plain publishers, as in the tests that fake the network)."""
 
     def __init__(
         self,
@@ -78,19 +86,23 @@ class Telemetry:
         state_queue: int = 64,
         samples_queue: int = 64,
         flush_s: float = 0.04,
+        history: int = 10_000,
     ) -> None:
         self.session = session
         self.flush_s = flush_s
         self.prefix = f"hammer/{bench_id}"
-        block, drop = zenoh.CongestionControl.BLOCK, zenoh.CongestionControl.DROP
-        reliable = zenoh.Reliability.RELIABLE
-        self._pubs = {
+        drop = zenoh.CongestionControl.DROP
+        self._pubs: dict[str, Any] = {
+            kind: self._reliable_publisher(f"{self.prefix}/{kind}", history)
+            for kind in RELIABLE_KINDS
+        }
+        self._pubs |= {
             kind: session.declare_publisher(
                 f"{self.prefix}/{kind}",
-                reliability=reliable,
-                congestion_control=block if kind in RELIABLE_KINDS else drop,
+                reliability=zenoh.Reliability.RELIABLE,
+                congestion_control=drop,
             )
-            for kind in (*RELIABLE_KINDS, *DROPPABLE_KINDS)
+            for kind in DROPPABLE_KINDS
         }
         self._reliable: collections.deque[tuple[str, bytes]] = collections.deque()
         self._droppable: dict[str, collections.deque[bytes]] = {
@@ -156,6 +168,26 @@ class Telemetry:
             if self._closing and not self._reliable:
                 return
 
+    def _reliable_publisher(self, key: str, history: int) -> Any:
+        """Reliable, blocking (a stalled subscriber holds up the writer thread, never the
+        loop), with a cache of the last `history` records for late joiners."""
+        block, reliable = zenoh.CongestionControl.BLOCK, zenoh.Reliability.RELIABLE
+        if history <= 0:
+            return self.session.declare_publisher(
+                key, reliability=reliable, congestion_control=block
+            )
+        return ze.declare_advanced_publisher(
+            self.session,
+            key,
+            reliability=reliable,
+            congestion_control=block,
+            cache=ze.CacheConfig(history),
+            # the last record's number every 0.5 s, when it changed: a subscriber that lost
+            # the last ones learns of it and asks
+            sample_miss_detection=ze.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=0.5),
+            publisher_detection=True,
+        )
+
     def pending(self) -> int:
         return len(self._reliable)
 
@@ -166,41 +198,54 @@ class Telemetry:
         self._writer.join(flush_s)
         self._token.undeclare()  # type: ignore[no-untyped-call]
         for pub in self._pubs.values():
-            pub.undeclare()  # type: ignore[no-untyped-call]
+            pub.undeclare()
 
 
-Handler = Callable[[str, Any], dict[str, Any]]
+Handler = Callable[[Command], dict[str, Any]]
 
 
 class CommandServer:
-    """Queryables on hammer/<bench_id>/cmd/<name>: the payload `{"value": …}` (or none) goes to
-    `handle(name, value)`, which answers `{"ok": true, …}` or `{"ok": false, "error": …}`.
-    Runs on Zenoh's threads; `handle` must be thread-safe (the daemon hands it to its loop)."""
+    """Queryables on hammer/<bench_id>/cmd/<name>. The payload is checked here, on Zenoh's
+    thread (controller/commands.py: at most 4 KiB, `{"value": …}` or empty, a value of the
+    command's kind); `handle(command)` gets only what passed, and answers `{"ok": true, …}` or
+    `{"ok": false, "error": …}`. Every query gets exactly one reply, whatever happens.
+    `handle` must be thread-safe (the daemon hands it to its loop)."""
 
-    def __init__(self, session: zenoh.Session, bench_id: str, handle: Handler) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        bench_id: str,
+        handle: Handler,
+        refused: Callable[[str, str], None] | None = None,
+    ) -> None:
         self.prefix = f"hammer/{bench_id}/cmd"
         self._handle = handle
+        self._refused = refused  # (name, why) of each command refused here
         self._queryable = session.declare_queryable(f"{self.prefix}/*", self._on_query)
 
     def _on_query(self, query: zenoh.Query) -> None:
-        name = str(query.key_expr).removeprefix(self.prefix + "/")
-        reply = self._answer(name, query.payload.to_bytes() if query.payload else b"")
-        query.reply(query.key_expr, json.dumps({"schema": SCHEMA, **reply}).encode())
-
-    def _answer(self, name: str, raw: bytes) -> dict[str, Any]:
-        value: Any = None
-        if raw.strip():
-            try:
-                doc = json.loads(raw)
-            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                return {"ok": False, "error": f"payload: not JSON ({exc})"}
-            if not isinstance(doc, dict) or set(doc) - {"value"}:
-                return {"ok": False, "error": 'payload: must be {"value": …} or empty'}
-            value = doc.get("value")
         try:
-            return self._handle(name, value)
+            name = str(query.key_expr).removeprefix(self.prefix + "/")
+            reply = self._answer(name, query.payload)
+            text = json.dumps({"schema": SCHEMA, **reply}, allow_nan=False)
+        except Exception as exc:  # one reply, whatever went wrong (never the value back)
+            text = json.dumps({"schema": SCHEMA, "ok": False, "error": type(exc).__name__})
+        query.reply(query.key_expr, text.encode())
+
+    def _answer(self, name: str, payload: zenoh.ZBytes | None) -> dict[str, Any]:
+        size = len(payload) if payload is not None else 0
+        try:
+            if size > MAX_PAYLOAD_BYTES:  # refused by its length, never copied out
+                raise oversize(name, size)
+            command = parse(name, payload.to_bytes() if payload is not None else b"")
+        except CommandError as exc:
+            if self._refused is not None:
+                self._refused(name[:32], str(exc))
+            return {"ok": False, "error": str(exc)}
+        try:
+            return self._handle(command)
         except Exception as exc:  # a command must answer, whatever went wrong
-            return {"ok": False, "error": f"{name}: {type(exc).__name__}: {exc}"}
+            return {"ok": False, "error": f"{command.name}: {type(exc).__name__}"}
 
     def close(self) -> None:
         self._queryable.undeclare()  # type: ignore[no-untyped-call]
@@ -217,3 +262,40 @@ def query(
             doc: dict[str, Any] = json.loads(reply.ok.payload.to_bytes())
             return doc
     return None
+
+
+def recent_records(
+    session: zenoh.Session, bench_id: str, kind: str, n: int, timeout_s: float = 0.5
+) -> list[dict[str, Any]]:
+    """The last n records of `kind` (impact, fault) from the daemon's history, oldest first:
+    zenoh-ext's advanced subscriber asks the daemon's cache for them."""
+    got: list[dict[str, Any]] = []
+    done = threading.Event()
+
+    def take(sample: zenoh.Sample) -> None:
+        try:
+            doc = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        if isinstance(doc, dict):
+            got.append(doc)
+            if len(got) >= n:
+                done.set()
+
+    sub = ze.declare_advanced_subscriber(
+        session,
+        f"hammer/{bench_id}/{kind}",
+        take,
+        history=ze.HistoryConfig(detect_late_publishers=True, max_samples=n),
+    )
+    try:
+        done.wait(timeout_s)
+    finally:
+        sub.undeclare()  # type: ignore[no-untyped-call]
+    return got[-n:]
+
+
+def bench_id_taken(session: zenoh.Session, bench_id: str, timeout_s: float = 0.5) -> bool:
+    """Another daemon's liveliness token for this bench id is on the network."""
+    replies = session.liveliness().get(f"hammer/{bench_id}/alive", timeout=timeout_s)
+    return any(reply.ok is not None for reply in replies)

@@ -210,6 +210,8 @@ class Tuner:
         """Square dither of ±amplitude on t_s; the impact speed it produced, high-passed
         by the mean of the recent ones, demodulated and integrated into the offset."""
         s = self.settings
+        if not v_impact > 0.0:  # a sphere that came back at rest: no speed to seek on
+            return
         self._speeds.append(v_impact)
         if s.es_amplitude == 0.0 or not consecutive:
             return

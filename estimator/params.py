@@ -70,6 +70,13 @@ class HammerParams:
             value = getattr(self, name)
             if not (ok and math.isfinite(value)):
                 raise ParamsError(name, why, value)
+        if not self.sphere_radius < self.length:
+            raise ParamsError(
+                "sphere_radius",
+                f"must be below length = {self.length!r} m (the sphere must fit the free "
+                "length, and a laser beam between the plate and the spring)",
+                self.sphere_radius,
+            )
         if self.friction_model not in FRICTION_MODELS:
             choices = " or ".join(FRICTION_MODELS)
             raise ParamsError("friction_model", f"choose {choices}", self.friction_model)

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from estimator.params import HammerParams
 from firmware_sim import protocol as p
+from firmware_sim.numba_cache import ensure_writable_cache
 
 if TYPE_CHECKING:  # the board and the plant load numba: not for --help
     from firmware_sim.board import Board
@@ -71,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.can_interface and not args.can_channel:
         ap.error("--can-interface needs --can-channel")
+    ensure_writable_cache()  # before the board loads numba
     from firmware_sim.board import Board, Injection
     from firmware_sim.config_file import ConfigError, robot_from_file
     from firmware_sim.device import DeviceSettings

@@ -8,6 +8,7 @@ from estimator.params import HammerParams
 from firmware_sim.device import DeviceSettings, SimDevice
 from hal.base import register
 from hal.clock import Clock
+from hal.threads import in_daemon_thread
 from hal.types import (
     CoilCommand,
     Command,
@@ -33,7 +34,7 @@ class SimHal:
         self.device = SimDevice(params, settings)
 
     async def open(self) -> DeviceInfo:
-        self.device.warm_up()
+        await in_daemon_thread(self.device.warm_up)  # seconds of compiling: signals still act
         self.device.power_on(self.clock.now_ns())
         return DeviceInfo("firmware_sim", PROTOCOL_VERSION, CAPABILITIES, 15.0)
 

@@ -83,12 +83,13 @@ def test_the_readme_folder_table_matches_the_tree() -> None:
     for room in (*ROOMS, "bench", "tests"):
         text = rows[room]
         named = set(re.findall(r"`([A-Za-z0-9_/]+\.(?:py|dbc))`", text))
-        present = {
+        files = {
             str(p.relative_to(ROOT / room))
             for p in (ROOT / room).rglob("*")
-            if p.suffix in (".py", ".dbc") and p.name not in ("__init__.py", "__main__.py")
+            if p.suffix in (".py", ".dbc")
         }
-        assert named <= present, f"{room}/: the README names what is not there: {named - present}"
+        assert named <= files, f"{room}/: the README names what is not there: {named - files}"
+        present = {f for f in files if Path(f).name not in ("__init__.py", "__main__.py")}
         if room == "tests":
             present = {p for p in present if not p.startswith("test_")}  # the tests are many
         assert present <= named, f"{room}/: the README does not name {sorted(present - named)}"

@@ -172,7 +172,7 @@ class _FakeSession:
 
 def test_telemetry_queues_records_and_drops_only_state_when_the_network_blocks() -> None:
     fake = _FakeSession()
-    tel = Telemetry(fake, "t", state_queue=8)  # type: ignore[arg-type]
+    tel = Telemetry(fake, "t", state_queue=8, history=0)  # type: ignore[arg-type]
     t0 = time.perf_counter()
     for k in range(500):
         tel.impact({"seq": k})

@@ -1,63 +1,46 @@
-"""`hammer`: the command line, one module per family of commands, each holding its parsers
-next to its handlers (as python-can's `can/cli.py` plus one module per tool):
-
-- `simulate`: sim, sweep (the plant offline) · `model`: model, estimate (closed forms)
-- `tune`: tune-sim · `magnets`: coil, mri, buoyancy · `figures`: figures, demo
-- `run`: run (the daemon, also `hammerd`) · `client`: status, cmd (a daemon over Zenoh)
-- `common`: the shared number types, robot flags, JSON output and the one error path.
-
-JSON on stdout with --json; logs, warnings and progress on stderr. Bad input: one line
-`hammer <command>: error: …` and exit code 2.
-"""
+"""`hammer` and `hammerd`, the console scripts. This module imports nothing but the
+standard library, so that a Ctrl-C while the rest loads is an exit code, not a traceback;
+the command line itself is `controller/cli/app.py`."""
 
 from __future__ import annotations
 
+import argparse
 import sys
 from collections.abc import Sequence
 
-from controller.cli import client, figures, magnets, model, run, simulate, tune
-from controller.cli.common import EXIT_OK, EXIT_USAGE, Parser, UsageError, version
-
-FAMILIES = (simulate, model, tune, magnets, figures, run, client)
+EXIT_INTERRUPTED = 130
 
 
-def build_parser() -> Parser:
-    parser = Parser(prog="hammer", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--version", action="version", version=f"hammer {version()}")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
-    for family in FAMILIES:
-        family.add_parsers(sub)
-    return parser
-
-
-def daemon_parser() -> Parser:
-    """`hammerd`: `hammer run` under its own name."""
-    parser = Parser(prog="hammerd", description="The bench daemon (the same as `hammer run`).")
-    parser.add_argument("--version", action="version", version=f"hammerd {version()}")
-    run.add_run_arguments(parser)
-    return parser
-
-
-def main(argv: Sequence[str] | None = None, parser: Parser | None = None) -> int:
-    prog = "hammer"
+def main(argv: Sequence[str] | None = None) -> int:
     try:
-        args = (parser or build_parser()).parse_args(argv)
-        prog = f"hammer {args.command}"
-        code: int = args.func(args)
-        return code
-    except UsageError as exc:
-        print(str(exc), file=sys.stderr)
-        return EXIT_USAGE
-    except ValueError as exc:  # ConfigError among them: the message names the field
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        from controller.cli.app import dispatch
+
+        return dispatch(argv)
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:
-        return EXIT_OK
+        print("hammer: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 def daemon_main() -> int:
     """`hammerd …` is `hammer run …`."""
-    return main(sys.argv[1:], daemon_parser())
+    try:
+        from controller.cli.app import dispatch, run_daemon_parser
+
+        return dispatch(sys.argv[1:], run_daemon_parser())
+    except KeyboardInterrupt:
+        print("hammerd: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `hammer` parser (for tools and tests that inspect it)."""
+    from controller.cli.app import build_parser as build
+
+    return build()
+
+
+def daemon_parser() -> argparse.ArgumentParser:
+    """The `hammerd` parser."""
+    from controller.cli.app import run_daemon_parser
+
+    return run_daemon_parser()

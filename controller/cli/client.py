@@ -9,8 +9,8 @@ import sys
 from typing import Any
 
 from controller.cli.common import EXIT_OK, POSITIVE, fail
+from controller.commands import COMMANDS
 
-COMMANDS = ("start", "stop", "estop", "rearm", "mode", "t_s", "status", "config")
 EXIT_REFUSED, EXIT_NO_DAEMON = 1, 3
 
 
@@ -42,7 +42,11 @@ def _add_client_flags(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _ask(args: argparse.Namespace, name: str, value: object) -> dict[str, Any] | None:
+def _ask(
+    args: argparse.Namespace, name: str, value: object, last_impact: bool = False
+) -> dict[str, Any] | None:
+    """The daemon's reply (None: none came); with last_impact, its newest impact record from
+    the daemon's history as reply["last_impact"]."""
     from controller.config import BENCH_ID_PATTERN, ENDPOINT_PATTERN
 
     if not re.match(ENDPOINT_PATTERN, args.connect):
@@ -53,7 +57,11 @@ def _ask(args: argparse.Namespace, name: str, value: object) -> dict[str, Any] |
 
     session = telemetry.open_client(args.connect)
     try:
-        return telemetry.query(session, args.bench_id, name, value, timeout_s=args.timeout)
+        reply = telemetry.query(session, args.bench_id, name, value, timeout_s=args.timeout)
+        if reply is not None and last_impact:
+            recent = telemetry.recent_records(session, args.bench_id, "impact", 1)
+            reply["last_impact"] = recent[-1] if recent else None
+        return reply
     finally:
         session.close()  # type: ignore[no-untyped-call]
 
@@ -84,6 +92,8 @@ def status_rows(reply: dict[str, Any], bench_id: str) -> list[tuple[str, str]]:
     device = _table(reply, "device")
     protocol = device.get("protocol_version")
     p50, p99 = _fixed(lat.get("p50"), 1.0, 0), _fixed(lat.get("p99"), 1.0, 0)
+    last = _table(reply, "last_impact")
+    last_text = "-" if not last else f"#{last.get('seq')}, {_sig(last.get('v_pre'), 4)} m/s"
     return [
         ("bench", bench_id),
         ("mode", f"{reply.get('mode')}"),
@@ -92,6 +102,7 @@ def status_rows(reply: dict[str, Any], bench_id: str) -> list[tuple[str, str]]:
         ("impacts", f"{reply.get('impacts')}"),
         ("t_s [ms]", _fixed(reply.get("t_s"), 1e3, 3)),
         ("v_last [m/s]", _sig(reply.get("v_last"), 4)),
+        ("last impact record", last_text),
         ("coils off", f"{reply.get('coils_off')}"),
         ("uptime [s]", _fixed(reply.get("uptime_s"), 1.0, 1)),
         ("lateness p50/p99 [us]", f"{p50} / {p99}"),
@@ -104,7 +115,7 @@ def status_rows(reply: dict[str, Any], bench_id: str) -> list[tuple[str, str]]:
 def cmd_status(args: argparse.Namespace) -> int:
     from controller.cli.common import print_rows
 
-    reply = _ask(args, "status", None)
+    reply = _ask(args, "status", None, last_impact=True)
     if reply is None:
         print(
             f"hammer status: no daemon answered on {args.connect} (bench {args.bench_id})",

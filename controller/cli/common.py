@@ -7,14 +7,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
+import tempfile
+import threading
 from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, TypeVar
 
 EXIT_OK = 0
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+T = TypeVar("T")
 
 
 class UsageError(Exception):
@@ -78,6 +83,37 @@ def number(
 
     parse.__name__ = kind.__name__
     return parse
+
+
+def output_file(args: argparse.Namespace, flag: str, path: Path) -> Path:
+    """A file the command will write at the end, checked before the work: its directory
+    exists and takes a new file, and it is not a directory itself."""
+    if path.is_dir():
+        fail(args, f"{flag} {path}: a directory, not a file")
+    if not path.parent.is_dir():
+        fail(args, f"{flag} {path}: no such directory {path.parent}")
+    existed = path.exists()
+    try:
+        with path.open("a"):
+            pass
+    except OSError as err:
+        fail(args, f"{flag} {path}: cannot write there ({err.strerror})")
+    if not existed:
+        path.unlink(missing_ok=True)
+    return path
+
+
+def output_dir(args: argparse.Namespace, flag: str, path: Path) -> Path:
+    """A directory the command will fill, made now if missing, and checked to take files."""
+    if path.exists() and not path.is_dir():
+        fail(args, f"{flag} {path}: exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as err:
+        fail(args, f"{flag} {path}: cannot write there ({err.strerror})")
+    return path
 
 
 def finite(x: float) -> bool:
@@ -144,6 +180,35 @@ def print_rows(rows: list[tuple[str, str]]) -> None:
 
 def warn(args: argparse.Namespace, msg: str) -> None:
     print(f"{prog(args)}: warning: {msg}", file=sys.stderr)
+
+
+def interruptible(args: argparse.Namespace, work: Callable[[], T]) -> T:
+    """work() in a daemon thread while this one waits: the compiled kernels release the GIL
+    but return to Python only when done, so a Ctrl-C would wait for a whole run (minutes).
+    Interrupted: one line, exit 130 at once (the work, and any pool it started, goes with the
+    process)."""
+    box: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            box["result"] = work()
+        except BaseException as exc:  # re-raised in the waiting thread
+            box["error"] = exc
+
+    thread = threading.Thread(target=run, name="work", daemon=True)
+    thread.start()
+    try:
+        while thread.is_alive():
+            thread.join(0.1)
+    except KeyboardInterrupt:
+        print(f"{prog(args)}: interrupted", file=sys.stderr)
+        sys.stderr.flush()
+        sys.stdout.flush()
+        os._exit(EXIT_INTERRUPTED)
+    if "error" in box:
+        raise box["error"]
+    result: T = box["result"]
+    return result
 
 
 def progress_bar(label: str) -> Callable[[int, int], None] | None:

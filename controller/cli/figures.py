@@ -8,7 +8,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from controller.cli.common import COUNT, EXIT_OK, add_robot_flags, robot
+from controller.cli.common import (
+    COUNT,
+    EXIT_OK,
+    add_robot_flags,
+    interruptible,
+    output_dir,
+    robot,
+)
 
 
 def add_parsers(sub: Any) -> None:
@@ -30,9 +37,14 @@ def cmd_figures(args: argparse.Namespace) -> int:
     from controller import figures  # matplotlib only when a picture is wanted
 
     params = robot(args)
-    for path in figures.write_all(
-        params, args.out, progress=lambda msg: print(msg, file=sys.stderr)
-    ):
+    output_dir(args, "--out", args.out)
+    paths = interruptible(
+        args,
+        lambda: figures.write_all(
+            params, args.out, progress=lambda msg: print(msg, file=sys.stderr)
+        ),
+    )
+    for path in paths:
         print(path)
     return EXIT_OK
 
@@ -40,7 +52,9 @@ def cmd_figures(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from controller import figures
 
-    table, png = figures.demo(robot(args), args.out, args.impacts)
+    params = robot(args)
+    output_dir(args, "--out", args.out)
+    table, png = interruptible(args, lambda: figures.demo(params, args.out, args.impacts))
     print(table)
     print(f"picture: {png}")
     return EXIT_OK

@@ -16,6 +16,7 @@ from controller.cli.common import (
     emit_json,
     fail,
     number,
+    output_file,
     print_rows,
 )
 from estimator.params import MS_STEEL_A_PER_M
@@ -88,6 +89,9 @@ def add_parsers(sub: Any) -> None:
 def cmd_coil(args: argparse.Namespace) -> int:
     from estimator.bench_coils import DRIVER_V, Bench, rise_time
 
+    if args.axis_plot is not None:
+        output_file(args, "--axis-plot", args.axis_plot)
+        output_file(args, "--axis-plot (its data)", args.axis_plot.with_suffix(".json"))
     bench = Bench(gap=args.gap)
     i_ant, i_post = bench.currents(args.energised, args.current)
     b, g = bench.axis_field(i_ant, i_post, 0.0)

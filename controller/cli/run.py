@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from controller.cli.common import COUNT, EXIT_OK, OPEN_LOOP_HZ, POSITIVE, SEED, fail
+from controller.cli.common import COUNT, EXIT_OK, OPEN_LOOP_HZ, POSITIVE, SEED, fail, output_file
 
 EXIT_SAFETY_STOP = 1  # a safety stop or a fault ended the run
 
@@ -107,19 +107,36 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.set_defaults(func=cmd_run, command="run")
 
 
+def _refuse_contradictions(args: argparse.Namespace) -> None:
+    """Flags given together that cannot both be meant."""
+    strategy = args.strategy
+    if args.t_s is not None and strategy in ("ideal", "open-square", "open-sine"):
+        fail(
+            args, f"--t-s: only the partial and auto strategies take a t_s (--strategy {strategy})"
+        )
+    if args.freq is not None and strategy in ("ideal", "partial", "auto"):
+        fail(
+            args, f"--freq: only the open-loop strategies take a frequency (--strategy {strategy})"
+        )
+    if args.autostart is False and args.telemetry is False:
+        fail(args, "--wait-start with --no-telemetry: nothing could send cmd/start")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     import asyncio
 
     from controller import daemon
     from controller.config import RUN_FLAGS, load_config
 
+    _refuse_contradictions(args)
     cfg = load_config(args.config, {dest: getattr(args, dest) for dest in RUN_FLAGS})
     if args.summary_json not in (None, "-"):
-        target = Path(args.summary_json)
-        if not target.parent.is_dir():
-            fail(args, f"--summary-json {target}: no such directory {target.parent}")
-        if target.is_dir():
-            fail(args, f"--summary-json {target}: a directory, not a file")
+        output_file(args, "--summary-json", Path(args.summary_json))
+    if cfg.hal.can_log is not None:
+        output_file(args, "hal.can_log", cfg.hal.can_log)
+    latch = cfg.safety.latch_file
+    if latch is not None and not latch.exists():  # (one that exists is a stop to honour)
+        output_file(args, "safety.latch_file", latch)
     try:
         doc = asyncio.run(
             daemon.run_daemon(

@@ -18,6 +18,7 @@ from controller.cli.common import (
     add_robot_flags,
     emit_json,
     fail,
+    interruptible,
     print_rows,
     progress_bar,
     robot,
@@ -44,9 +45,8 @@ def add_parsers(sub: Any) -> None:
     p.add_argument(
         "--freq",
         type=OPEN_LOOP_HZ,
-        default=OPEN_LOOP_FREQ_HZ,
         metavar="HZ",
-        help="open loop: drive frequency, (0, 100] Hz",
+        help=f"open loop: drive frequency, (0, 100] Hz; default {OPEN_LOOP_FREQ_HZ:g}",
     )
     p.add_argument("--impacts", type=COUNT, default=1000, metavar="N", help="impacts to run")
     p.add_argument(
@@ -120,6 +120,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from estimator.bench_coils import I_MAX_A
     from estimator.force_law import scaled_constant_force
 
+    if args.t_s is not None and args.strategy != "partial":
+        fail(args, f"--t-s: only the partial strategy takes a t_s (--strategy {args.strategy})")
+    if args.freq is not None and not args.strategy.startswith("open"):
+        fail(args, f"--freq: only the open-loop strategies take one (--strategy {args.strategy})")
+    args.freq = OPEN_LOOP_FREQ_HZ if args.freq is None else args.freq
     params = robot(args)
     if args.force_law == "bench":
         traj, t_s = _sim_bench(args, params)
@@ -133,14 +138,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
         for xb in args.beam:
             if not 0.0 <= xb <= params.length:
                 fail(args, f"--beam {xb}: must lie in the free region [0, L = {params.length}]")
-        traj = run_strategy(
-            params,
-            args.strategy,
-            args.impacts,
-            t_s=t_s,
-            freq=args.freq,
-            beams=tuple(args.beam),
-            log_events=args.events or bool(args.beam),
+        traj = interruptible(
+            args,
+            lambda: run_strategy(
+                params,
+                args.strategy,
+                args.impacts,
+                t_s=t_s,
+                freq=args.freq,
+                beams=tuple(args.beam),
+                log_events=args.events or bool(args.beam),
+            ),
         )
     n = traj.impact_speeds.size
     if n < args.impacts:
@@ -208,7 +216,12 @@ def _sim_bench(args: argparse.Namespace, params: HammerParams) -> tuple[Any, flo
     t_s = args.t_s if args.t_s is not None else default_t_s(drive.equivalent_params(params))
     if args.impacts > 200:
         warn(args, f"the numeric bench plant takes about 0.2 s per impact: {args.impacts} impacts")
-    traj = run_bench_strategy(params, args.strategy, args.impacts, drive, t_s=t_s, freq=args.freq)
+    traj = interruptible(
+        args,
+        lambda: run_bench_strategy(
+            params, args.strategy, args.impacts, drive, t_s=t_s, freq=args.freq
+        ),
+    )
     return traj, t_s
 
 
@@ -258,13 +271,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.avg_to < args.avg_from:
         fail(args, f"--avg-to {args.avg_to} must be >= --avg-from {args.avg_from}")
     freqs = linspace(args.freq_min, args.freq_max, args.points)
-    result = sweep(
-        params,
-        args.strategy,
-        freqs,
-        args.avg_from,
-        args.avg_to,
-        progress=progress_bar(f"sweep {args.strategy}"),
+    result = interruptible(
+        args,
+        lambda: sweep(
+            params,
+            args.strategy,
+            freqs,
+            args.avg_from,
+            args.avg_to,
+            progress=progress_bar(f"sweep {args.strategy}"),
+        ),
     )
     short = [f for f, ok in zip(result.freq, result.complete, strict=True) if not ok]
     if short:

@@ -19,6 +19,8 @@ from controller.cli.common import (
     add_robot_flags,
     emit_json,
     fail,
+    interruptible,
+    output_file,
     print_rows,
     progress_bar,
     robot,
@@ -67,6 +69,8 @@ def cmd_tune_sim(args: argparse.Namespace) -> int:
 
     plant = robot(args)
     closed_form_plant(args, plant)
+    if args.plot is not None:
+        output_file(args, "--plot", args.plot)
     if (args.force_step_at is None) != (args.force_step is None):
         fail(args, "--force-step-at and --force-step go together")
     if args.force_step_at is not None and args.force_step_at >= args.impacts:
@@ -88,8 +92,10 @@ def cmd_tune_sim(args: argparse.Namespace) -> int:
     )
     if sys.stderr.isatty():
         print("v_best: brute force over fixed t_s …", file=sys.stderr)
-    v_best, ts_best = ts_mod.best_fixed_t_s(plant)
-    result = ts_mod.run_tune_sim(cfg, progress=progress_bar("tune-sim"))
+    v_best, ts_best = interruptible(args, lambda: ts_mod.best_fixed_t_s(plant))
+    result = interruptible(
+        args, lambda: ts_mod.run_tune_sim(cfg, progress=progress_bar("tune-sim"))
+    )
     speeds = result.impact_velocities
     doc: dict[str, Any] = {
         "t_s": result.t_s,
@@ -98,7 +104,9 @@ def cmd_tune_sim(args: argparse.Namespace) -> int:
         "ts_best": ts_best,
         "t_s_best": ts_best,
         "impacts_to_99pct": ts_mod.impacts_to_fraction(speeds, v_best),
-        "ideal_impacts_to_99pct": ts_mod.ideal_impacts_to_99(plant, v_best),
+        "ideal_impacts_to_99pct": interruptible(
+            args, lambda: ts_mod.ideal_impacts_to_99(plant, v_best)
+        ),
         "t_s0": t_s0,
         "mean_50_300": float(np.mean(speeds[49:300])) if len(speeds) >= 50 else None,
         "missed": result.missed,
@@ -107,7 +115,7 @@ def cmd_tune_sim(args: argparse.Namespace) -> int:
     }
     if args.force_step_at is not None:
         stepped = dataclasses.replace(plant, force=plant.force * args.force_step)
-        v_after, ts_after = ts_mod.best_fixed_t_s(stepped)
+        v_after, ts_after = interruptible(args, lambda: ts_mod.best_fixed_t_s(stepped))
         back = ts_mod.impacts_to_fraction(speeds, v_after, start=args.force_step_at + 1)
         doc |= {
             "v_best_after_step": v_after,
