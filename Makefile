@@ -2,7 +2,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench lint setup
+.PHONY: demo test bench soak lint setup
 
 setup: $(STAMP)
 
@@ -22,6 +22,9 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bench
+
+soak: $(STAMP)
+	$(PY) -m bench soak_faults
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check estimator firmware_sim hal controller bench tests

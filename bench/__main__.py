@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from bench import link
+from bench import link, soak
 from bench.thesis_method import ideal_impact_speeds
 from controller.simulation import linspace, run_strategy, sweep
 from controller.strategies import PartiallyClosedLoop
@@ -475,11 +475,13 @@ BENCHMARKS = {
     "fuzz_frames": lambda: _emit(**link.fuzz_frames()),
     "serial_latency": lambda: _emit(**link.serial_latency()),
     "can_link": lambda: _emit(**link.can_link()),
+    "soak_faults": lambda: _emit(**soak.soak_faults()),
 }
+LONG = {"soak_faults"}  # 10 minutes: `make soak` (or `python -m bench soak_faults`)
 
 
 def main(argv: list[str]) -> int:
-    names = argv or list(BENCHMARKS)
+    names = argv or [name for name in BENCHMARKS if name not in LONG]
     for name in names:
         if name not in BENCHMARKS:
             print(

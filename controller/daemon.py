@@ -15,7 +15,6 @@ import sys
 from pathlib import Path
 from typing import Any, TextIO
 
-import numpy as np
 import structlog
 
 from controller.commands import Command, preview
@@ -184,8 +183,7 @@ async def run_daemon(
         if status_line:
             v = lp.speeds[-1] if lp.speeds else math.nan
             t_s_ms = math.nan if lp.strategy.t_s is None else lp.strategy.t_s * 1e3
-            recent = lp.lateness[-1000:]
-            p99 = float(np.percentile(recent, 99)) / 1e3 if recent else 0.0
+            p99 = lp.lateness.recent_us()["p99"]
             status.show(
                 f"impacts {lp.impacts:5d}  v_last {v:6.3f} m/s  t_s {t_s_ms:7.3f} ms  "
                 f"loop p99 {p99:7.1f} µs"

@@ -10,6 +10,7 @@ missed ticks are skipped, not bunched). Dependencies come in through the constru
 from __future__ import annotations
 
 import asyncio
+import collections
 import math
 import resource
 import time
@@ -30,17 +31,64 @@ from hal.threads import in_daemon_thread
 from hal.types import CurrentSamples, DeviceInfo, FaultEvent, ImpactEvent, ReflexPolicy
 
 NS = 1_000_000_000
+SPEEDS_KEPT = 1000  # impact speeds kept for the summary's last 100 and for tests
 # the device's watchdog trips after 50 ms without one: ten in that time, so that a link that
 # loses one frame in ten (1 % of its bytes corrupted) still never starves it
 HEARTBEAT_NS = 5_000_000
 
 
+_HISTOGRAM_US = 100_000  # the whole run's lateness to 1 µs, up to 100 ms (later: the last bin)
+
+
+class Lateness:
+    """Every tick's lateness, in bounded memory however long the daemon runs (a list of
+    every tick grew by 2.4 MB a minute): the last `recent` ticks exactly, for the 1 Hz
+    statistics and the status line, and the whole run as a histogram of 1 µs bins up to
+    100 ms, with the largest kept exactly."""
+
+    def __init__(self, recent: int) -> None:
+        self.recent: collections.deque[int] = collections.deque(maxlen=max(recent, 1))
+        self._unbinned: list[int] = []
+        self._bins = np.zeros(_HISTOGRAM_US + 1, dtype=np.int64)
+        self.count = 0
+        self.max_ns = 0
+
+    def add(self, lateness_ns: int) -> None:
+        self.recent.append(lateness_ns)
+        self._unbinned.append(lateness_ns)
+        if lateness_ns > self.max_ns:
+            self.max_ns = lateness_ns
+        if len(self._unbinned) >= 4096:
+            self._bin()
+
+    def _bin(self) -> None:
+        if self._unbinned:
+            us = np.minimum(np.asarray(self._unbinned, dtype=np.int64) // 1000, _HISTOGRAM_US)
+            self._bins += np.bincount(np.maximum(us, 0), minlength=self._bins.size)
+            self.count += len(self._unbinned)
+            self._unbinned.clear()
+
+    def percentiles_us(self) -> dict[str, float]:
+        """p50, p99, p999 of the whole run (to the 1 µs bin), and the exact max."""
+        self._bin()
+        if self.count == 0:
+            return {"p50": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0}
+        cumulative = np.cumsum(self._bins)
+        at = np.searchsorted(cumulative, np.array([0.5, 0.99, 0.999]) * self.count)
+        p50, p99, p999 = (float(min(k, self.max_ns / 1e3)) for k in at)
+        return {"p50": p50, "p99": p99, "p999": p999, "max": self.max_ns / 1e3}
+
+    def recent_us(self) -> dict[str, float]:
+        """The same of the last `recent` ticks, exactly."""
+        return _percentiles(np.array(self.recent, dtype=np.float64) / 1e3)
+
+
 @dataclass
 class RunSummary:
     impacts: int
-    speeds: list[float]
+    speeds: list[float]  # the last ones (at most SPEEDS_KEPT)
     t_s_final: float | None
-    lateness_ns: np.ndarray
+    lateness_us: dict[str, float]
     overruns: int
     cpu_percent: float
     rate_hz: float
@@ -57,7 +105,7 @@ class RunSummary:
             "t_s_final": self.t_s_final,
             "loop": {
                 "rate_hz": self.rate_hz,
-                "lateness_us": _percentiles(self.lateness_ns / 1e3),
+                "lateness_us": self.lateness_us,
                 "overruns": self.overruns,
                 "cpu_percent": self.cpu_percent,
             },
@@ -122,8 +170,8 @@ class BenchLoop:
         self.stop_reason: str | None = None
         self._stopping = asyncio.Event()  # set with stop_reason: ends a warm-up or an open
         self.impacts = 0
-        self.speeds: list[float] = []
-        self.lateness: list[int] = []
+        self.speeds: collections.deque[float] = collections.deque(maxlen=SPEEDS_KEPT)
+        self.lateness = Lateness(recent=int(rate_hz))
         self.overruns = 0
         self._faults_sent = 0
         self._last_currents = (0.0, 0.0)
@@ -235,8 +283,7 @@ class BenchLoop:
         }
 
     def _last_second_lateness_us(self) -> dict[str, float]:
-        recent = np.array(self.lateness[-int(self.rate_hz) :], dtype=np.float64) / 1e3
-        return _percentiles(recent)
+        return self.lateness.recent_us()
 
     def status(self) -> dict[str, Any]:
         return {
@@ -333,7 +380,7 @@ class BenchLoop:
         opening = asyncio.ensure_future(hal.open()) if started else None
         if opening is None or not await self._unless_stopped(opening):
             await hal.close()  # a signal while compiling or reaching the device: nothing ran
-            return self._summary([], 0.0)
+            return self._summary(0.0)
         self.device = opening.result()
         t0 = self._t0 = clock.now_ns()
         dev0 = hal.now()  # device time: events, deadlines
@@ -345,13 +392,16 @@ class BenchLoop:
         self.running = True
         if on_ready is not None:
             on_ready()
-        lateness: list[int] = []
-        self.lateness = lateness  # live, for status lines and the status command
         n = 0
         next_heartbeat = t0
         wall0, cpu0 = time.monotonic(), _cpu_s()
         wall_s, cpu_s = wall0, cpu0
-        period, supervisor, sink = self.period_ns, self.supervisor, self.sink
+        period, supervisor, sink, lateness = (
+            self.period_ns,
+            self.supervisor,
+            self.sink,
+            self.lateness,
+        )
         end_ns = dev0 + round(duration_s * NS) if duration_s is not None else None
         every_second = max(int(self.rate_hz), 1)
         state_every = max(int(self.rate_hz / STATE_HZ), 1)
@@ -360,7 +410,7 @@ class BenchLoop:
                 due = t0 + n * period
                 await clock.sleep_until(due)
                 now = clock.now_ns()
-                lateness.append(now - due)
+                lateness.add(now - due)
                 events = hal.drain()
                 if now >= next_heartbeat:
                     await hal.heartbeat()
@@ -432,14 +482,14 @@ class BenchLoop:
                 self._publish_tick(0, hal.now(), 1)
         wall = time.monotonic() - wall0
         cpu = 100.0 * (_cpu_s() - cpu0) / wall if wall > 0 else 0.0
-        return self._summary(lateness, cpu)
+        return self._summary(cpu)
 
-    def _summary(self, lateness: list[int], cpu_percent: float) -> RunSummary:
+    def _summary(self, cpu_percent: float) -> RunSummary:
         return RunSummary(
             self.impacts,
-            self.speeds,
+            list(self.speeds),
             self.strategy.t_s,
-            np.array(lateness, dtype=np.float64),
+            self.lateness.percentiles_us(),
             self.overruns,
             cpu_percent,
             self.rate_hz,

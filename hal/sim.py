@@ -32,10 +32,12 @@ class SimHal:
     def __init__(self, params: HammerParams, clock: Clock, settings: DeviceSettings) -> None:
         self.clock = clock
         self.device = SimDevice(params, settings)
+        self._powered = False  # open() done: before, the coils have never been on
 
     async def open(self) -> DeviceInfo:
         await in_daemon_thread(self.device.warm_up)  # seconds of compiling: signals still act
         self.device.power_on(self.clock.now_ns())
+        self._powered = True
         return DeviceInfo("firmware_sim", PROTOCOL_VERSION, CAPABILITIES, 15.0)
 
     def now(self) -> int:
@@ -74,6 +76,8 @@ class SimHal:
         self.device.heartbeat()
 
     async def close(self) -> None:
+        if not self._powered:  # stopped while warming up: nothing was ever on (and the plant
+            return  # may still be compiling in the warm-up thread)
         self.device.advance_to(self.clock.now_ns())
         self.device.coils_off()
 

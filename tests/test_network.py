@@ -190,12 +190,17 @@ def test_telemetry_queues_records_and_drops_only_state_when_the_network_blocks()
 # --- systemd ---------------------------------------------------------------------------------
 
 
-def test_the_unit_renders_and_systemd_accepts_it(tmp_path: Path) -> None:
+def test_install_unit_renders_it_and_systemd_accepts_it(tmp_path: Path) -> None:
     hammerd = shutil.which("hammerd", path=str(Path(sys.executable).parent))
     assert hammerd is not None
-    unit = (REPO / "deploy" / "hammerd.service").read_text().replace("@HAMMERD@", hammerd)
+    assert main(["install-unit", "--dest", str(tmp_path)]) == 0
     path = tmp_path / "hammerd.service"
-    path.write_text(unit)
+    unit = path.read_text()
+    assert f"ExecStart={hammerd} --config /etc/hammer/hammerd.toml" in unit
+    assert (REPO / "deploy" / "hammerd.service").read_text().replace("@HAMMERD@", hammerd) == unit
+    for directive in ("CacheDirectory=", "NUMBA_CACHE_DIR=", "LogsDirectory=", "StateDirectory="):
+        assert directive in unit
+    assert main(["install-unit", "--prefix", str(tmp_path / "nowhere"), "--dry-run"]) == 2
     check = subprocess.run(
         ["systemd-analyze", "verify", str(path)], capture_output=True, text=True, timeout=60
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,53 @@ EXIT_SAFETY_STOP = 1  # a safety stop or a fault ended the run
 def add_parsers(sub: Any) -> None:
     p = sub.add_parser("run", help="the bench daemon (also installed as hammerd)")
     add_run_arguments(p)
+
+    p = sub.add_parser("install-unit", help="install hammerd as a systemd service")
+    p.add_argument(
+        "--prefix",
+        type=Path,
+        metavar="DIR",
+        help="the environment hammerd is installed in (PREFIX/bin/hammerd; default: this one)",
+    )
+    p.add_argument(
+        "--dest",
+        type=Path,
+        default=Path("/etc/systemd/system"),
+        metavar="DIR",
+        help="where the unit goes",
+    )
+    p.add_argument("--dry-run", action="store_true", help="print the unit instead of writing it")
+    p.set_defaults(func=cmd_install_unit)
+
+
+def cmd_install_unit(args: argparse.Namespace) -> int:
+    """The packaged unit with @HAMMERD@ rendered as the installed hammerd."""
+    import shutil
+    import sys
+    from importlib import resources
+
+    if args.prefix is not None:
+        hammerd = args.prefix / "bin" / "hammerd"
+    else:
+        beside = Path(sys.executable).parent / "hammerd"
+        found = shutil.which("hammerd")
+        hammerd = beside if beside.exists() else Path(found) if found else beside
+    if not hammerd.is_file() or not os.access(hammerd, os.X_OK):
+        fail(args, f"{hammerd}: no hammerd there (install the package, or give --prefix)")
+    template = resources.files("controller").joinpath("hammerd.service").read_text()
+    unit = template.replace("@HAMMERD@", str(hammerd.absolute()))
+    if args.dry_run:
+        sys.stdout.write(unit)
+        return EXIT_OK
+    target = output_file(args, "--dest", args.dest / "hammerd.service")
+    target.write_text(unit)
+    print(f"wrote {target} (hammerd: {hammerd})", file=sys.stderr)
+    print(
+        "next: the config in /etc/hammer/hammerd.toml (deploy/hammerd.toml is the example), "
+        "then systemctl daemon-reload && systemctl enable --now hammerd",
+        file=sys.stderr,
+    )
+    return EXIT_OK
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
