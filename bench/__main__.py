@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from bench import link, soak
+from bench import link, soak, watch
 from bench.thesis_method import ideal_impact_speeds
 from controller.simulation import linspace, run_strategy, sweep
 from controller.strategies import PartiallyClosedLoop
@@ -475,6 +475,9 @@ BENCHMARKS = {
     "fuzz_frames": lambda: _emit(**link.fuzz_frames()),
     "serial_latency": lambda: _emit(**link.serial_latency()),
     "can_link": lambda: _emit(**link.can_link()),
+    "telemetry_to_page_ms": lambda: _emit(**watch.telemetry_to_page_ms()),
+    "record_records_per_s": lambda: _emit(**watch.record_records_per_s()),
+    "loop_1khz_record": lambda: _emit(**watch.loop_1khz_record()),
     "soak_faults": lambda: _emit(**soak.soak_faults()),
 }
 LONG = {"soak_faults"}  # 10 minutes: `make soak` (or `python -m bench soak_faults`)

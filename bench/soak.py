@@ -160,7 +160,8 @@ def soak_faults(minutes: float = 10.0, seed: int = 0) -> dict[str, Any]:
                 )
                 texts = [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
                 queries += 1
-                unanswered += not texts
+                if not texts and session.daemon.running:  # (one stopping meanwhile: not counted)
+                    unanswered += 1
                 refused += sum(not json.loads(t)["ok"] for t in texts)
                 next_query = now + 60.0 / HOSTILE_PER_MIN
             if not session.daemon.running:  # a power trip stopped it: restart it, as systemd

@@ -135,6 +135,12 @@ class TelemetryConfig(BaseModel):
     history: Annotated[int, Field(ge=0, le=1_000_000)] = 10_000
 
 
+class RecordingConfig(BaseModel):
+    model_config = _Strict
+    path: Annotated[Path | None, Field(strict=False)] = None  # an MCAP file of the whole run
+    force: bool = False  # overwrite an existing file
+
+
 class DaemonConfig(BaseModel):
     model_config = _Strict
     robot: Robot = HammerParams()
@@ -144,6 +150,7 @@ class DaemonConfig(BaseModel):
     safety: SafetyConfig = SafetyConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
     hal: HalConfig = HalConfig()
+    recording: RecordingConfig = RecordingConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> DaemonConfig:
@@ -181,6 +188,8 @@ RUN_FLAGS: Flags = {
     "zenoh_connect": ("telemetry", "connect"),
     "telemetry": ("telemetry", "enabled"),
     "autostart": ("loop", "autostart"),
+    "record": ("recording", "path"),
+    "force": ("recording", "force"),
 }
 
 # the analysis commands' robot flags: --k, --sphere-radius, … (dest = the [robot] key)

@@ -17,9 +17,11 @@ from typing import Any, TextIO
 
 import structlog
 
+from controller import package_version
 from controller.commands import Command, preview
 from controller.config import DaemonConfig
-from controller.loop import BenchLoop
+from controller.loop import BenchLoop, FanOut, Sink
+from controller.recording import Recorder, RecorderSink
 from controller.sdnotify import Notifier
 from controller.strategies.online import daemon_strategy
 from controller.supervisor import SafetyLatch, SafetyLimits, Supervisor
@@ -135,13 +137,22 @@ async def run_daemon(
                 "--bench-id"
             )
         telemetry = Telemetry(session, cfg.telemetry.bench_id, history=cfg.telemetry.history)
+    recorder: Recorder | None = None
+    if cfg.recording.path is not None:  # (its path was checked before anything ran)
+        recorder = Recorder(
+            cfg.recording.path,
+            cfg.telemetry.bench_id,
+            config=cfg.model_dump(mode="json"),
+            version=package_version(),
+        )
+    sinks: list[Sink] = [s for s in (telemetry, recorder and RecorderSink(recorder)) if s]
     loop = BenchLoop(
         clock,
         hal,
         strategy,
         supervisor,
         rate_hz=cfg.loop.rate_hz,
-        sink=telemetry,
+        sink=FanOut(sinks) if len(sinks) > 1 else (sinks[0] if sinks else None),
         plant=Plant.from_params(params, capped=True),
         make_strategy=lambda name, t_s: daemon_strategy(cfg, name, t_s),
         autostart=cfg.loop.autostart,
@@ -200,6 +211,7 @@ async def run_daemon(
         t_s0=strategy.t_s,
         telemetry=cfg.telemetry.listen if cfg.telemetry.enabled else None,
     )
+    exit_reason = "exception"
     try:
         summary = await loop.run(
             duration_s=duration_s,
@@ -207,12 +219,21 @@ async def run_daemon(
             on_status=show,
             on_ready=ready,
         )
+        doc = summary.as_json()
+        exit_reason = doc["exit_reason"]
+        record = {k: doc[k] for k in ("impacts", "v_avg_last100", "t_s_final", "exit_reason")}
+        if telemetry is not None:  # the run's end, for recorders and dashboards
+            telemetry.summary(record)
+        if recorder is not None:
+            recorder.record_doc("summary", record)
     finally:
         notifier.stopping()
         if server is not None:
             server.close()
         if telemetry is not None:
             telemetry.close()
+        if recorder is not None:
+            recorder.close(exit_reason)
         if session is not None:
             session.close()  # type: ignore[no-untyped-call]
         for sig in STOP_SIGNALS:
@@ -220,7 +241,6 @@ async def run_daemon(
         clock.close()
         notifier.close()
     status.end()
-    doc = summary.as_json()
     log.info(
         "stop",
         exit_reason=doc["exit_reason"],

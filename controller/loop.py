@@ -133,6 +133,33 @@ class Sink(Protocol):
         ...
 
 
+class FanOut:
+    """Several sinks as one (telemetry and a recording)."""
+
+    def __init__(self, sinks: list[Sink]) -> None:
+        self.sinks = sinks
+
+    def impact(self, doc: dict[str, Any]) -> None:
+        for sink in self.sinks:
+            sink.impact(doc)
+
+    def fault(self, doc: dict[str, Any]) -> None:
+        for sink in self.sinks:
+            sink.fault(doc)
+
+    def state(self, doc: dict[str, Any]) -> None:
+        for sink in self.sinks:
+            sink.state(doc)
+
+    def samples(self, doc: dict[str, Any]) -> None:
+        for sink in self.sinks:
+            sink.samples(doc)
+
+    def loop_stats(self, doc: dict[str, Any]) -> None:
+        for sink in self.sinks:
+            sink.loop_stats(doc)
+
+
 StrategyFactory = Callable[[str, "float | None"], Strategy]
 STATE_HZ = 25.0
 
@@ -280,6 +307,10 @@ class BenchLoop:
             "v_last": self.speeds[-1] if self.speeds else None,
             "i_ant_A": self._last_currents[0],
             "i_post_A": self._last_currents[1],
+            # the drive's commanded level (0 while the coils are held off)
+            "i_cmd_A": self.strategy.current_A
+            if self.driving and self.supervisor.stopped_reason is None
+            else 0.0,
         }
 
     def _last_second_lateness_us(self) -> dict[str, float]:
@@ -296,6 +327,7 @@ class BenchLoop:
                 "overruns": self.overruns,
             },
             "faults": self.supervisor.faults[-10:],
+            "link": self.hal.counters(),
             "device": None
             if self.device is None
             else {

@@ -29,7 +29,7 @@ import zenoh.ext as ze
 from controller.commands import MAX_PAYLOAD_BYTES, Command, CommandError, oversize, parse
 
 SCHEMA = 1
-RELIABLE_KINDS = ("impact", "fault")
+RELIABLE_KINDS = ("impact", "fault", "summary")
 DROPPABLE_KINDS = ("state", "samples/current", "loop")
 
 
@@ -40,6 +40,11 @@ def zenoh_config(listen: Sequence[str], connect: Sequence[str]) -> zenoh.Config:
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    # a peer not there yet (a recorder started before its daemon) is found within a second
+    conf.insert_json5(
+        "connect/retry",
+        '{"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}',
+    )
     return conf
 
 
@@ -126,6 +131,11 @@ class Telemetry:
 
     def fault(self, doc: dict[str, Any]) -> None:
         self._reliable.append(("fault", encode(doc)))
+        self._wake.set()
+
+    def summary(self, doc: dict[str, Any]) -> None:
+        """The run's end: impacts, v_avg_last100, t_s_final, exit_reason."""
+        self._reliable.append(("summary", encode(doc)))
         self._wake.set()
 
     def state(self, doc: dict[str, Any]) -> None:

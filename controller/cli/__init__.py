@@ -4,9 +4,12 @@ the command line itself is `controller/cli/app.py`."""
 
 from __future__ import annotations
 
-import argparse
 import sys
-from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import argparse
+    from collections.abc import Sequence
 
 EXIT_INTERRUPTED = 130
 

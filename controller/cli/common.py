@@ -12,9 +12,10 @@ import sys
 import tempfile
 import threading
 from collections.abc import Callable
-from importlib import metadata
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
+
+from controller import package_version
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -28,10 +29,7 @@ class UsageError(Exception):
 
 
 def version() -> str:
-    try:
-        return metadata.version("magnetic-hammer")
-    except metadata.PackageNotFoundError:  # run from a source tree that was never installed
-        return "unknown"
+    return package_version()
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -101,6 +99,14 @@ def output_file(args: argparse.Namespace, flag: str, path: Path) -> Path:
     if not existed:
         path.unlink(missing_ok=True)
     return path
+
+
+def new_file(args: argparse.Namespace, flag: str, path: Path, force: bool) -> Path:
+    """A file the command creates (a recording): as output_file, and not there already
+    unless `force`."""
+    if path.exists() and not path.is_dir() and not force:
+        fail(args, f"{flag} {path}: exists (--force to overwrite it)")
+    return output_file(args, flag, path)
 
 
 def output_dir(args: argparse.Namespace, flag: str, path: Path) -> Path:

@@ -7,7 +7,16 @@ import os
 from pathlib import Path
 from typing import Any
 
-from controller.cli.common import COUNT, EXIT_OK, OPEN_LOOP_HZ, POSITIVE, SEED, fail, output_file
+from controller.cli.common import (
+    COUNT,
+    EXIT_OK,
+    OPEN_LOOP_HZ,
+    POSITIVE,
+    SEED,
+    fail,
+    new_file,
+    output_file,
+)
 
 EXIT_SAFETY_STOP = 1  # a safety stop or a fault ended the run
 
@@ -124,6 +133,18 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--status", action="store_true", help="one live status line on stderr")
     p.add_argument(
+        "--record",
+        type=Path,
+        metavar="FILE.mcap",
+        help="record the whole run as MCAP ([recording] path)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_const",
+        const=True,
+        help="overwrite an existing recording ([recording] force)",
+    )
+    p.add_argument(
         "--bench-id", metavar="ID", help="keys hammer/ID/… ([telemetry] bench_id, default bench0)"
     )
     p.add_argument(
@@ -182,6 +203,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         output_file(args, "--summary-json", Path(args.summary_json))
     if cfg.hal.can_log is not None:
         output_file(args, "hal.can_log", cfg.hal.can_log)
+    if cfg.recording.path is not None:
+        new_file(args, "--record", cfg.recording.path, cfg.recording.force)
     latch = cfg.safety.latch_file
     if latch is not None and not latch.exists():  # (one that exists is a stop to honour)
         output_file(args, "safety.latch_file", latch)

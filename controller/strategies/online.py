@@ -23,6 +23,7 @@ NS = 1_000_000_000
 
 class Strategy(Protocol):
     name: str
+    current_A: float  # the drive's current, A
 
     async def start(self, hal: Hal) -> None: ...
 
@@ -45,6 +46,7 @@ class FixedReflex:
 
     def __init__(self, mode: str, t_s: float = 0.0, current_A: float = 15.0) -> None:
         self.name = mode
+        self.current_A = current_A
         self._policy = ReflexPolicy(mode, t_s, current_A)  # type: ignore[arg-type]
 
     @property
