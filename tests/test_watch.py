@@ -462,3 +462,51 @@ def test_with_allow_commands_a_t_s_set_on_the_page_reaches_the_daemon(hammer_dae
     finally:
         dash.stop()
     assert daemon.cmd("status")["t_s"] == pytest.approx(0.027)
+
+
+async def _dash_status(url: str, timeout: float) -> dict[str, Any]:
+    """The status the dashboard pushes for its bench (a WebSocket client, no browser)."""
+    ws_url = url.replace("http://", "ws://").rstrip("/") + "/ws"
+    async with aiohttp.ClientSession() as http, http.ws_connect(ws_url) as ws:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            msg = await ws.receive(timeout=timeout)
+            doc = json.loads(msg.data)
+            view = doc.get("view") or {}
+            if view.get("status") and view["status"].get("link"):
+                return dict(view["status"])
+    raise AssertionError("the dashboard never pushed a status with link counters")
+
+
+def test_over_the_serial_hil_link_recording_report_and_dashboard_work_alike(
+    tmp_path: Path, hammer_board: Any, hammer_daemon: Any
+) -> None:
+    board = hammer_board(link="serial")
+    inside, outside = tmp_path / "inside.mcap", tmp_path / "outside.mcap"
+    daemon = hammer_daemon(board=board, strategy="auto", duration=10.0, record=inside)
+    daemon.ready(timeout=120)
+    recorder = Process(
+        "recorder",
+        [
+            *HAMMER,
+            "record",
+            "--out",
+            str(outside),
+            "--connect",
+            daemon.endpoint,
+            "--bench-id",
+            daemon.bench_id,
+        ],
+        json_from="stdout",
+    )
+    dash, url = _server(["dash", "--connect", daemon.endpoint, "--port", "0"], "hammer dash:")
+    try:
+        status = asyncio.run(_dash_status(url, 30.0))
+    finally:
+        dash.stop()
+    assert status["device"]["name"].startswith("board on serial port")
+    assert status["link"]["frames"] > 0 and "crc_errors" in status["link"]
+    rc, summary = daemon.finish(timeout=120)
+    assert rc == 0 and recorder.wait(timeout=30) == 0, recorder.tail()
+    for path in (inside, outside):
+        _same_summary(report.summary(read(path)), summary)
