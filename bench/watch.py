@@ -150,8 +150,9 @@ def _loop_cpu(seconds: float, record: Path | None) -> dict[str, Any]:
     return loop
 
 
-def loop_1khz_record(seconds: float = 15.0, pairs: int = 2) -> dict[str, Any]:
-    """The daemon's real-time loop without and with --record, alternated, medians."""
+def loop_1khz_record(seconds: float = 15.0, pairs: int = 3) -> dict[str, Any]:
+    """The daemon's real-time loop without and with --record, alternated, medians (the
+    machine's own noise is a few points of CPU between runs: see the runs)."""
     plain, recorded = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(pairs):
@@ -169,5 +170,9 @@ def loop_1khz_record(seconds: float = 15.0, pairs: int = 2) -> dict[str, Any]:
         "p99_us_plain": statistics.median(r["lateness_us"]["p99"] for r in plain),
         "p99_us_recording": statistics.median(r["lateness_us"]["p99"] for r in recorded),
         "runs": pairs,
+        "cpu_percent_each": {
+            "plain": [r["cpu_percent"] for r in plain],
+            "recording": [r["cpu_percent"] for r in recorded],
+        },
         "goal": "value <= 1",
     }

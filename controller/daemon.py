@@ -146,6 +146,9 @@ async def run_daemon(
             version=package_version(),
         )
     sinks: list[Sink] = [s for s in (telemetry, recorder and RecorderSink(recorder)) if s]
+    if telemetry is not None and recorder is not None:  # the recording takes telemetry's bytes
+        telemetry.tap = recorder.tap
+        sinks = [telemetry]
     loop = BenchLoop(
         clock,
         hal,
@@ -222,9 +225,9 @@ async def run_daemon(
         doc = summary.as_json()
         exit_reason = doc["exit_reason"]
         record = {k: doc[k] for k in ("impacts", "v_avg_last100", "t_s_final", "exit_reason")}
-        if telemetry is not None:  # the run's end, for recorders and dashboards
+        if telemetry is not None:  # the run's end, for recorders and dashboards (and our own)
             telemetry.summary(record)
-        if recorder is not None:
+        elif recorder is not None:
             recorder.record_doc("summary", record)
     finally:
         notifier.stopping()

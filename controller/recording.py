@@ -161,8 +161,10 @@ class Recorder:
         version: str = "unknown",
         stream_queue: int = 4096,
         flush_s: float = 1.0,
+        batch_s: float = 0.25,
     ) -> None:
         self.path = path
+        self.batch_s = batch_s  # the thread writes what came, this often: no wake per record
         self.bench_id = bench_id
         self.flush_s = flush_s
         self._file: BinaryIO = path.open("wb")
@@ -205,9 +207,8 @@ class Recorder:
         """Queue one message, a JSON payload or a document this thread need not encode;
         returns at once."""
         item = (kind, payload, time.time_ns() if log_ns is None else log_ns, device_ns)
-        if kind in RECORDS:
+        if kind in RECORDS:  # (no wake-up: the thread comes by every `batch_s`)
             self._records.append(item)
-            self._wake.set()
             return
         if len(self._streams) == self._streams.maxlen:  # the oldest gives way
             if kind == "state":
@@ -217,6 +218,10 @@ class Recorder:
             else:
                 self.drops.samples += 1
         self._streams.append(item)
+
+    def tap(self, kind: str, payload: bytes, doc: dict[str, Any]) -> None:
+        """Telemetry's payload as it was encoded (controller/telemetry.py: Tap)."""
+        self.record(kind, payload, device_time_ns(kind, doc))
 
     def record_doc(self, kind: str, doc: dict[str, Any]) -> None:
         """Queue a document (encoded by the recorder's thread, not the caller's)."""
@@ -242,7 +247,7 @@ class Recorder:
     def _run(self) -> None:
         next_flush = time.monotonic() + self.flush_s
         while True:
-            self._wake.wait(min(0.1, self.flush_s))
+            self._wake.wait(min(self.batch_s, self.flush_s))
             self._wake.clear()
             while self._records:
                 self._write(self._records.popleft())

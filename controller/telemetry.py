@@ -68,6 +68,9 @@ def encode(doc: dict[str, Any]) -> bytes:
     return json.dumps({"schema": SCHEMA, **doc}, allow_nan=False, separators=(",", ":")).encode()
 
 
+Tap = Callable[[str, bytes, dict[str, Any]], None]  # (kind, payload, its document)
+
+
 @dataclass
 class Drops:
     state: int = 0
@@ -92,8 +95,10 @@ class Telemetry:
         samples_queue: int = 64,
         flush_s: float = 0.04,
         history: int = 10_000,
+        tap: Tap | None = None,
     ) -> None:
         self.session = session
+        self.tap = tap  # every payload as it is made (a recording: the bytes, encoded once)
         self.flush_s = flush_s
         self.prefix = f"hammer/{bench_id}"
         drop = zenoh.CongestionControl.DROP
@@ -126,17 +131,21 @@ class Telemetry:
     # --- from the loop: O(1), never blocks --------------------------------------------------
 
     def impact(self, doc: dict[str, Any]) -> None:
-        self._reliable.append(("impact", encode(doc)))
-        self._wake.set()
+        self._record("impact", doc)
 
     def fault(self, doc: dict[str, Any]) -> None:
-        self._reliable.append(("fault", encode(doc)))
-        self._wake.set()
+        self._record("fault", doc)
 
     def summary(self, doc: dict[str, Any]) -> None:
         """The run's end: impacts, v_avg_last100, t_s_final, exit_reason."""
-        self._reliable.append(("summary", encode(doc)))
+        self._record("summary", doc)
+
+    def _record(self, kind: str, doc: dict[str, Any]) -> None:
+        payload = encode(doc)
+        self._reliable.append((kind, payload))
         self._wake.set()
+        if self.tap is not None:
+            self.tap(kind, payload, doc)
 
     def state(self, doc: dict[str, Any]) -> None:
         self._offer("state", doc)
@@ -155,7 +164,10 @@ class Telemetry:
                 self.drops.state += 1
             elif kind == "samples/current":
                 self.drops.samples += 1
-        queue.append(encode(doc))  # the writer takes it within flush_s
+        payload = encode(doc)
+        queue.append(payload)  # the writer takes it within flush_s
+        if self.tap is not None:
+            self.tap(kind, payload, doc)
 
     # --- the writer thread ------------------------------------------------------------------
 
