@@ -27,7 +27,6 @@ EV_REST_ON_PLATE = 6
 EV_STICK = 7
 EV_UNSTICK = 8
 EV_ROLL = 9
-EV_SLIDE = 10
 
 # Why the run ended.
 STATUS_IMPACTS = 0
@@ -394,16 +393,25 @@ def run_exact(
             sgn = 0.0
             if rolling:
                 v_rel = v - rs * spin
-                if abs(v_rel) <= band * (1.0 + 1e-9) and abs(fnet0) < fmu:
+                f_dec = fnet0
+                if min(abs(abs(fnet0) - fmu), abs(abs(fnet0) - 3.5 * fmu)) <= fatol:
+                    # on a threshold (a transition just taken) rounding would pick the side:
+                    # where the force is heading does (dF_net/dt the same in every mode)
+                    dfn = -k * v if in_spring else 0.0
+                    if has_sine:
+                        dfn += fmag * lvl_a * om * math.cos(phi)
+                    if dfn != 0.0:
+                        f_dec = fnet0 + (2.0 * fatol if dfn > 0.0 else -2.0 * fatol)
+                if abs(v_rel) <= band * (1.0 + 1e-9) and abs(f_dec) < fmu:
                     roll_kind = _ROLL
-                elif abs(v_rel) <= 1e-14 and abs(fnet0) < 3.5 * fmu:
+                elif abs(v_rel) <= 1e-14 and abs(f_dec) < 3.5 * fmu:
                     roll_kind = _GRIP
                 else:
                     roll_kind = _SLIDE
                     if abs(v_rel) > 1e-14:
                         sgn = 1.0 if v_rel > 0.0 else -1.0
                     else:
-                        sgn = 1.0 if fnet0 > 0.0 else -1.0
+                        sgn = 1.0 if f_dec > 0.0 else -1.0
                 fric = -fmu * sgn if roll_kind == _SLIDE else 0.0
             else:
                 if v != 0.0:

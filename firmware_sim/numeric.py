@@ -2,12 +2,17 @@
 
 Adaptive integration (scipy `solve_ivp`, DOP853) between events, with terminal event
 location for the plate, the spring boundary, velocity zero and (when stuck) break-away.
-The state is [x, v, z…]; the force law supplies the force and dz/dt (later: coil currents).
-Same policy interface, start conditions and outputs as the exact mode; Coulomb friction.
+The state is [x, v, z…] (and the slip v − r·ω in the rolling model); the force law supplies
+the force and dz/dt (the coil currents).
+Same policy interface, start conditions and outputs as the exact mode; Coulomb friction, or
+the rolling/sliding model of thesis §5.5.1 with the exact mode's rules (docs/plant.md: roll
+while |v − r·ω| < 0.005 m/s and |F_net| < μ_k·m·g, grip while v_rel = 0 and |F_net| <
+3.5·μ_k·m·g, slide otherwise), each a segment whose ends are located as events.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,6 +25,7 @@ from scipy.optimize import brentq
 from estimator.params import HammerParams
 from firmware_sim.plant import (
     REST_SPEED_M_PER_S,
+    ROLLING_BAND_M_PER_S,
     EndReason,
     EventKind,
     FloatArray,
@@ -111,6 +117,56 @@ def _missed_crossing(
     return float(root), kind
 
 
+_COULOMB, _ROLL, _GRIP, _SLIDE = 0, 1, 2, 3
+Root = Callable[[float, FloatArray], float]
+
+
+def _force_at(net_force: Root, level: float) -> Root:
+    """An event function: the net force crosses `level`."""
+    return lambda tt, y: net_force(tt, y) - level
+
+
+def _toward_zero(
+    root: Root,
+    rhs: Callable[[float, FloatArray], FloatArray],
+    t: float,
+    y: FloatArray,
+    tol: float,
+) -> float | None:
+    """The direction in which `root` can next cross zero from the segment's start: toward
+    zero from its side, or, at zero now (a transition just taken), opposite to where it is
+    heading (a short step tells); None when it stays at zero (nothing to locate)."""
+    g0 = root(t, y)
+    if abs(g0) > tol:
+        return -1.0 if g0 > 0.0 else 1.0
+    # a Heun step of 0.1 µs: second order, for a root whose rate is itself zero at the start
+    # (the slip at F_net = 3.5·μ_k·m·g); an Euler step would see only the rounding
+    h = 1e-7
+    k1 = rhs(t, y)
+    k2 = rhs(t + h, y + h * k1)
+    step = root(t + h, y + 0.5 * h * (k1 + k2)) - g0
+    if abs(step) <= 1e-6 * tol:
+        return None
+    return -1.0 if step > 0.0 else 1.0
+
+
+def _slip_at(slip_index: int, offset: float) -> Root:
+    """An event function: the slip v − r·ω crosses `offset`."""
+    return lambda tt, y: float(y[slip_index] - offset)
+
+
+def _rolling_mode(v_rel: float, f_net: float, fmu: float, band: float) -> tuple[int, float]:
+    """The rolling model's dynamics from a state (docs/plant.md), and the sliding friction's
+    sign (the sign of v_rel, or of the force that sets it sliding)."""
+    if abs(v_rel) <= band * (1.0 + 1e-9) and abs(f_net) < fmu:
+        return _ROLL, 0.0
+    if abs(v_rel) <= 1e-14 and abs(f_net) < 3.5 * fmu:
+        return _GRIP, 0.0
+    if abs(v_rel) > 1e-14:
+        return _SLIDE, 1.0 if v_rel > 0.0 else -1.0
+    return _SLIDE, 1.0 if f_net > 0.0 else -1.0
+
+
 def simulate_numeric(
     params: HammerParams,
     policy: SwitchingPolicy,
@@ -124,14 +180,18 @@ def simulate_numeric(
     max_segments: int | None = None,
 ) -> Trajectory:
     """Integrate the plant numerically until n_impacts impacts, t_max, or a stall."""
-    if params.friction_model != "coulomb":
-        raise ValueError(
-            f"friction_model = {params.friction_model!r}: the numeric plant has Coulomb "
-            "friction only (the exact plant has the rolling model)"
-        )
     law: ForceLaw = force_law or ConstantForceLaw(params.force)
     start = start or Start.rest_on_plate(params)
-    m, k, length, fc = params.mass, params.k, params.length, params.friction
+    m, k, length = params.mass, params.k, params.length
+    rolling = params.friction_model == "rolling"
+    # the rolling model replaces the Coulomb friction (and holds nothing at rest: it rolls)
+    fc = 0.0 if rolling else params.friction
+    fmu, band = params.rolling_friction, ROLLING_BAND_M_PER_S
+    # the slip v − r·ω, m/s, integrated itself (as a difference of two speeds it would carry
+    # their rounding, far above the zero the transitions are located at); 0 at a start, where
+    # ω = v/r (docs/plant.md, assumption 3)
+    slip = 0.0
+    n_slip = 1 if rolling else 0  # the slip is a state of the rolling model only
     t = 0.0
     x, v = float(start.x), float(start.v)
     z = np.asarray(law.initial_states(), dtype=np.float64)
@@ -216,7 +276,7 @@ def simulate_numeric(
             log.append((t, int(EventKind.REVERSAL), x, 0.0))
             policy.on_reversal(t, x)
             drive = _Drive(*policy.drive(t), t0=t)
-            if abs(law.evaluate(t, x, 0.0, z, drive.level(t))[0] - k_now * x) <= fc:
+            if not rolling and abs(law.evaluate(t, x, 0.0, z, drive.level(t))[0] - k_now * x) <= fc:
                 stuck = True
                 log.append((t, int(EventKind.STICK), x, 0.0))
                 continue
@@ -226,14 +286,45 @@ def simulate_numeric(
             sgn = 1.0 if law.evaluate(t, x, 0.0, z, drive.level(t))[0] - k_now * x > 0.0 else -1.0
 
         def rhs(
-            tt: float, y: FloatArray, sgn: float = sgn, d: _Drive = drive, ks: float = k_now
+            tt: float,
+            y: FloatArray,
+            sgn: float = sgn,
+            d: _Drive = drive,
+            ks: float = k_now,
+            mode: int = _COULOMB,
+            slide: float = 0.0,
         ) -> FloatArray:
-            force, dz = law.evaluate(tt, y[0], y[1], y[2:], d.level(tt))
-            out = np.empty(2 + nz)
+            force, dz = law.evaluate(tt, y[0], y[1], y[2 : 2 + nz], d.level(tt))
+            net = force - ks * y[0]
+            out = np.empty(2 + nz + n_slip)
             out[0] = y[1]
-            out[1] = (force - ks * y[0] - fc * sgn) / m
-            out[2:] = dz
+            if mode == _COULOMB:
+                out[1] = (net - fc * sgn) / m
+            elif mode == _SLIDE:
+                out[1] = (net - fmu * slide) / m
+            else:  # rolling: no drag; gripping: (2/7)·F_net holds it, x'' = (5/7)·F_net/m
+                out[1] = (net if mode == _ROLL else net * 5.0 / 7.0) / m
+            out[2 : 2 + nz] = dz
+            if n_slip:
+                # v' − r·ω': sliding, the friction's torque spins the sphere (I = 2/5·m·r²);
+                # rolling and gripping, ω follows v and the slip stays as it is
+                out[2 + nz] = out[1] - 2.5 * fmu * slide / m if mode == _SLIDE else 0.0
             return out
+
+        def net_force(tt: float, y: FloatArray, d: _Drive = drive, ks: float = k_now) -> float:
+            return float(law.evaluate(tt, y[0], y[1], y[2 : 2 + nz], d.level(tt))[0] - ks * y[0])
+
+        mode, slide = _COULOMB, 0.0  # the rolling model's dynamics for this segment
+        y0 = np.concatenate(([x, v], z, [slip] if rolling else []))
+        if rolling:
+            f_now = f0
+            if min(abs(abs(f0) - fmu), abs(abs(f0) - 3.5 * fmu)) <= 1e-9 * fmu:
+                # on a threshold (a transition just taken): where the force is heading decides
+                # (to first order the same whatever the dynamics: x' = v, z' the law's)
+                h = 1e-9
+                f_now = net_force(t + h, y0 + h * rhs(t, y0, mode=_ROLL))
+            mode, slide = _rolling_mode(slip, f_now, fmu, band)
+        seg_rhs = functools.partial(rhs, mode=mode, slide=slide)
 
         kinds: list[EventKind] = []
         events = []
@@ -251,9 +342,23 @@ def simulate_numeric(
             kinds.append(EventKind.SPRING_CONTACT)
         events.append(_event(lambda tt, y: y[1], -sgn))
         kinds.append(EventKind.REVERSAL)
-        y0 = np.concatenate(([x, v], z))
+        if rolling:  # the ends of this rolling-model segment: re-decide the dynamics there
+            limits = (fmu, 3.5 * fmu) if mode == _GRIP else (fmu, fmu)
+            # (root, what counts as zero: a transition just taken leaves it within rounding)
+            roots = [
+                (_force_at(net_force, side * lim), 1e-9 * fmu)
+                for lim in limits
+                for side in (-1.0, 1.0)
+            ]
+            if mode == _SLIDE:
+                roots += [(_slip_at(2 + nz, off), 1e-9 * band) for off in (0.0, slide * band)]
+            for root, tol in roots:
+                direction = _toward_zero(root, seg_rhs, t, y0, tol)
+                if direction is not None:
+                    events.append(_event(root, direction))
+                    kinds.append(EventKind.ROLL_MODE)
         sol = solve_ivp(
-            rhs,
+            seg_rhs,
             (t, t_end),
             y0,
             method="DOP853",
@@ -266,7 +371,8 @@ def simulate_numeric(
         if not hit:
             t = t_end
             y = sol.y[:, -1]
-            x, v, z = float(y[0]), float(y[1]), np.asarray(y[2:], dtype=np.float64)
+            x, v, z = float(y[0]), float(y[1]), np.asarray(y[2 : 2 + nz], dtype=np.float64)
+            slip = float(y[2 + nz]) if rolling else 0.0
             if t_end == t_sched:
                 policy.on_scheduled(t)
             continue
@@ -278,17 +384,25 @@ def simulate_numeric(
                 t_hit, kind = missed
         y = sol.sol(t_hit) if kind is not kinds[i_ev] else sol.y_events[i_ev][0]
         t = t_hit
-        x, v, z = float(y[0]), float(y[1]), np.asarray(y[2:], dtype=np.float64)
+        x, v, z = float(y[0]), float(y[1]), np.asarray(y[2 : 2 + nz], dtype=np.float64)
+        slip = float(y[2 + nz]) if rolling else 0.0
+        if kind is EventKind.ROLL_MODE:  # rolling ↔ gripping ↔ sliding: a new segment decides
+            if abs(slip) <= 1e-9 * band:  # the slip ended: exactly, not to rounding
+                slip = 0.0
+            elif abs(abs(slip) - band) <= 1e-9 * band:  # at the band's edge, exactly
+                slip = band if slip > 0.0 else -band
+            continue
         if kind is EventKind.IMPACT:
             x = length
             if v <= REST_SPEED_M_PER_S:
-                v = 0.0
+                v = slip = 0.0  # at rest: ω = 0 (assumption 3)
                 stuck = at_plate = True
                 log.append((t, int(EventKind.REST_ON_PLATE), x, 0.0))
             else:
                 impacts.append((t, v))
                 log.append((t, int(kind), x, v))
                 policy.on_impact(t, v, params.e * v)
+                slip -= (1.0 + params.e) * v  # v reverses, ω does not (assumption 2)
                 v = -params.e * v
         elif kind is EventKind.SPRING_CONTACT or kind is EventKind.SPRING_RELEASE:
             x = 0.0
@@ -300,7 +414,8 @@ def simulate_numeric(
             policy.on_reversal(t, x)
             c2, a2, _om2, phi2 = policy.drive(t)
             lvl = c2 + a2 * math.sin(phi2)
-            if abs(law.evaluate(t, x, 0.0, z, lvl)[0] - (k * x if in_spring else 0.0)) <= fc:
+            f_rev = law.evaluate(t, x, 0.0, z, lvl)[0] - (k * x if in_spring else 0.0)
+            if not rolling and abs(f_rev) <= fc:  # rolling, nothing holds it (docs/plant.md)
                 stuck = True
                 log.append((t, int(EventKind.STICK), x, 0.0))
     times = np.array([i[0] for i in impacts])

@@ -347,3 +347,14 @@ def test_cli_constant_force_scales_with_current(capsys: pytest.CaptureFixture[st
     assert main(args) == 0
     quarter = json.loads(capsys.readouterr().out)["impact_velocities"]  # 4.8 mN · (1/2)²
     np.testing.assert_allclose(quarter, full, rtol=1e-12)
+
+
+def test_cli_sim_bench_with_the_rolling_friction_model(capsys: pytest.CaptureFixture[str]) -> None:
+    """§5.5.1 on the bench force law: the rolling/sliding model costs impact speed."""
+    base = ["sim", "--force-law", "bench", "--impacts", "6", "--current", "12", "--json"]
+    assert main(base) == 0
+    free = json.loads(capsys.readouterr().out)["impact_velocities"]
+    assert main([*base, "--friction-model", "rolling", "--mu-k", "0.2"]) == 0
+    rolled = json.loads(capsys.readouterr().out)["impact_velocities"]
+    assert len(free) == len(rolled) == 6
+    assert all(r < f for r, f in zip(rolled, free, strict=True))

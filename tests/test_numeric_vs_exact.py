@@ -169,3 +169,22 @@ def test_state_dependent_force_law_runs_and_tends_to_the_exact_plant() -> None:
     assert losses[1] < losses[0] / 5
     assert 0 < losses[1] < 2e-2
     assert math.isfinite(losses[0])
+
+
+@pytest.mark.parametrize(
+    ("strategy", "mu_k"), [("partial", 0.2), ("ideal", 0.2), ("partial", 0.05)]
+)
+def test_the_rolling_model_agrees_with_the_exact_plant(strategy: str, mu_k: float) -> None:
+    """The rolling/sliding model of §5.5.1 in the numeric plant (an ODE per segment, the
+    transitions located as events) against the exact plant's closed-form segments."""
+    p = dataclasses.replace(P, friction_model="rolling", mu_k=mu_k)
+    policy = (lambda: PartiallyClosedLoop(0.05)) if strategy == "partial" else IdealClosedLoop
+    exact = simulate_exact(p, policy(), 40)
+    numeric = simulate_numeric(p, policy(), 40, rtol=1e-11, atol=1e-14)
+    assert exact.impact_speeds.size == numeric.impact_speeds.size == 40
+    assert _max_rel(numeric.impact_times, exact.impact_times) < 1e-7
+    assert _max_rel(numeric.impact_speeds, exact.impact_speeds) < 1e-6
+    # the same events in the same order: every rolling-model transition taken alike
+    np.testing.assert_array_equal(numeric.event_kinds, exact.event_kinds)
+    frictionless = simulate_exact(P, policy(), 40).impact_speeds
+    assert np.all(numeric.impact_speeds[5:] < frictionless[5:])

@@ -198,12 +198,6 @@ def _sim_bench(args: argparse.Namespace, params: HammerParams) -> tuple[Any, flo
 
     if args.beam:
         fail(args, "--beam: not available with --force-law bench")
-    if params.friction_model != "coulomb":
-        fail(
-            args,
-            "--friction-model rolling: --force-law bench runs the numeric plant, which has "
-            "Coulomb friction only",
-        )
     if args.current is not None and not 0.0 < args.current <= I_MAX_A:
         fail(args, f"--current {args.current}: must be in (0, {I_MAX_A:g}] A")
     drive = BenchDrive(
