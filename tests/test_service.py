@@ -215,13 +215,13 @@ def test_7_a_fault_is_logged_when_it_happens(hammer_daemon: Any) -> None:
     daemon = hammer_daemon(clock="real", strategy="partial", duration=60)
     daemon.ready(timeout=120)
     time.sleep(0.5)
-    sent = time.monotonic_ns()
     assert daemon.cmd("estop")["ok"]
+    replied = time.monotonic_ns()  # after the reply: opening the client's session is not the log's delay
     record = daemon.wait_for(
         lambda d: d.get("event") == "fault" and d.get("code") == "estop", 2.0, "the estop record"
     )
     assert record["level"] == "error" and record["stops"] is True
-    assert (record["_host_ns"] - sent) / 1e9 < 0.5  # not at exit, 12 s later
+    assert (record["_host_ns"] - replied) / 1e9 < 0.5  # not at exit, 12 s later
     assert daemon.running
 
 
