@@ -216,7 +216,7 @@ def test_7_a_fault_is_logged_when_it_happens(hammer_daemon: Any) -> None:
     daemon.ready(timeout=120)
     time.sleep(0.5)
     assert daemon.cmd("estop")["ok"]
-    replied = time.monotonic_ns()  # after the reply: opening the client's session is not the log's delay
+    replied = time.monotonic_ns()  # from the reply: opening a session is not the log's delay
     record = daemon.wait_for(
         lambda d: d.get("event") == "fault" and d.get("code") == "estop", 2.0, "the estop record"
     )
