@@ -107,7 +107,7 @@ def run_tune_sim(
         speeds.append(v_imp)
         used.append(t_s_device)
         v_out, v_in = beam_speeds(traj, plant.sphere_radius)
-        after = Start.after_impact(plant, plant.e * v_imp)
+        after = Start.after_impact(plant, plant.e * v_imp, traj.final_slip)  # just after it
         if rng.random() < cfg.miss_rate:
             missed.append(n)
             # no reflex: anterior until the host's deadline, then a restart from there

@@ -58,6 +58,12 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--timing-noise-s", type=_nonneg, default=0.0)
     ap.add_argument("--lost-rate", type=_rate, default=0.0)
     ap.add_argument("--watchdog-ms", type=_nonneg, default=50.0)
+    ap.add_argument(
+        "--force-scaling",
+        choices=("induced", "saturated"),
+        default="induced",
+        help="F_mag against the reflex current: (I/15 A)² induced (the bench), I/15 A saturated",
+    )
     g = ap.add_argument_group("fault injection (also over the link, or on stdin)")
     g.add_argument("--corrupt-rate", type=_rate, default=0.0, help="per byte, both directions")
     g.add_argument("--drop-rate", type=_rate, default=0.0, help="per byte (CAN: frame)")
@@ -93,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         miss_rate=args.miss_rate,
         watchdog_ns=round(args.watchdog_ms * 1e6),
         seed=args.seed,
+        force_scaling=args.force_scaling,
     )
     injection = Injection(
         corrupt_rate=args.corrupt_rate,

@@ -267,6 +267,7 @@ def run_exact(
     x0: float,
     v0: float,
     resting0: bool,
+    slip0: float,
     t0: float,
     n_impacts: int,
     t_max: float,
@@ -279,7 +280,8 @@ def run_exact(
     log_v: np.ndarray,
     final: np.ndarray,
 ) -> tuple[int, int, int, int]:
-    """Advance the plant from (x0, v0) at t0; returns (status, impacts, events, segments).
+    """Advance the plant from (x0, v0) at t0, slip v0 − r·ω0 = slip0 (the rolling model's);
+    returns (status, impacts, events, segments).
 
     prm = [m, k, F, L, e, coulomb_friction, rolling(0/1), mu_k·m·g, r_s, band, rest_speed].
     """
@@ -308,7 +310,7 @@ def run_exact(
     t_lo = 0.0
     x = x0
     v = v0
-    spin = v0 / rs if rolling else 0.0
+    spin = (v0 - slip0) / rs if rolling else 0.0
     in_spring = x0 < 0.0
     stuck = resting0
     at_plate = resting0

@@ -23,11 +23,13 @@ import bisect
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from estimator.bench_coils import DRIVER_V, I_MAX_A, Bench
+from estimator.force_law import scaled_constant_force
 from estimator.params import HammerParams
 from firmware_sim.coils import saturated_samples
 from firmware_sim.plant import (
@@ -73,13 +75,29 @@ class DeviceFault:
     detail: str
 
 
+FORCE_SCALINGS = ("induced", "saturated")  # what the device simulates of the coil law
+
+
 @dataclass(frozen=True)
 class DeviceSettings:
+    """force_scaling: F_mag against the coil current, (I/I_max)² for the bench's induced
+    moment, I/I_max for a saturated one (the force stays constant along the tube: the exact
+    plant; the Table 5.1 force along it is the numeric plant's, `hammer sim --force-law
+    bench`)."""
+
     timing_noise_s: float = 0.0
     lost_rate: float = 0.0
     miss_rate: float = 0.0
     watchdog_ns: int = WATCHDOG_NS
     seed: int = 0
+    force_scaling: Literal["induced", "saturated"] = "induced"
+
+    def __post_init__(self) -> None:
+        if self.force_scaling not in FORCE_SCALINGS:
+            raise ValueError(
+                f"force_scaling = {self.force_scaling!r}: the simulated board has "
+                f"{' or '.join(FORCE_SCALINGS)}"
+            )
 
 
 class SimDevice:
@@ -325,6 +343,8 @@ class SimDevice:
     def _policy(self) -> object:
         if self.mode == "direct":
             i_ant, i_post = self._direct
+            if self.settings.force_scaling == "saturated":
+                return ConstantLevel((i_ant - i_post) / I_MAX_A)
             return ConstantLevel((i_ant * i_ant - i_post * i_post) / (I_MAX_A * I_MAX_A))
         if self._hold:
             return ConstantLevel(1.0)
@@ -335,14 +355,17 @@ class SimDevice:
         return ConstantLevel(0.0)
 
     def _params(self) -> HammerParams:
-        """F_mag at the reflex current: (I/I_max)² for the induced moment (the off policy
-        drives level 0, so the force then does not matter; the direct drive carries its own
-        scale in its level)."""
+        """F_mag at the reflex current, by the force scaling (the off policy drives level 0,
+        so the force then does not matter; the direct drive carries its own scale in its
+        level). A new current takes effect with the next cycle: the one under way keeps its
+        plan."""
         if self.mode == "direct":
             return self.params
         if self._scaled[0] != self.current_A:  # once per reflex current, not per cycle
-            scale = max((self.current_A / I_MAX_A) ** 2, 1e-12)
-            scaled = dataclasses.replace(self.params, force=self.params.force * scale)
+            force = scaled_constant_force(
+                self.params.force, self.current_A, I_MAX_A, self.settings.force_scaling
+            )
+            scaled = dataclasses.replace(self.params, force=max(force, 1e-12 * self.params.force))
             self._scaled = (self.current_A, scaled)
         return self._scaled[1]
 
@@ -437,7 +460,8 @@ class SimDevice:
         v = float(plan.impact_speeds[0])
         self.true_speeds.append(v)
         self.true_impact_ns.append(t_imp_ns)
-        after = Start.after_impact(self.params, self.params.e * v)
+        # the plan ends just after its one impact: the slip (the rolling model's) carries on
+        after = Start.after_impact(self.params, self.params.e * v, plan.final_slip)
         if self.rng.random() < self.settings.miss_rate:
             self._beam_log.clear()
             # undetected: no reflex, the force stays anterior until the host restarts (the

@@ -188,9 +188,9 @@ def simulate_numeric(
     fc = 0.0 if rolling else params.friction
     fmu, band = params.rolling_friction, ROLLING_BAND_M_PER_S
     # the slip v − r·ω, m/s, integrated itself (as a difference of two speeds it would carry
-    # their rounding, far above the zero the transitions are located at); 0 at a start, where
-    # ω = v/r (docs/plant.md, assumption 3)
-    slip = 0.0
+    # their rounding, far above the zero the transitions are located at); the start's (0 from
+    # rest, where ω = v/r: docs/plant.md, assumption 3)
+    slip = float(start.slip) if rolling else 0.0
     n_slip = 1 if rolling else 0  # the slip is a state of the rolling model only
     t = 0.0
     x, v = float(start.x), float(start.v)
@@ -433,4 +433,5 @@ def simulate_numeric(
         final_x=x,
         final_v=v,
         segments=segments,
+        final_slip=slip,
     )

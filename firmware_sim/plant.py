@@ -50,11 +50,13 @@ class EndReason(IntEnum):
 
 @dataclass(frozen=True)
 class Start:
-    """Initial state: position x (m), velocity v (m/s), resting on the plate or not."""
+    """Initial state: position x (m), velocity v (m/s), resting on the plate or not, and
+    the rolling model's slip v − r_s·ω (m/s; 0: rolling, as from rest)."""
 
     x: float
     v: float
     resting_on_plate: bool
+    slip: float = 0.0
 
     @staticmethod
     def rest_on_plate(params: HammerParams) -> Start:
@@ -62,15 +64,16 @@ class Start:
         return Start(params.length, 0.0, True)
 
     @staticmethod
-    def after_impact(params: HammerParams, v0_post: float) -> Start:
-        """Leaving the plate at speed v0_post (m/s) just after an impact."""
-        return Start(params.length, -abs(v0_post), False)
+    def after_impact(params: HammerParams, v0_post: float, slip: float = 0.0) -> Start:
+        """Leaving the plate at speed v0_post (m/s) just after an impact; the impact reverses
+        v but not ω, so a run that carries on gives the slip its last impact left."""
+        return Start(params.length, -abs(v0_post), False, slip)
 
     @staticmethod
     def where_ended(traj: Trajectory, params: HammerParams) -> Start:
         """The state a run ended in, to go on from there."""
         resting = traj.final_v == 0.0 and traj.final_x >= params.length
-        return Start(traj.final_x, traj.final_v, resting)
+        return Start(traj.final_x, traj.final_v, resting, traj.final_slip)
 
 
 def laser_beam_x(params: HammerParams) -> float:
@@ -110,6 +113,7 @@ class Trajectory:
     final_v: float
     segments: int
     events_dropped: int = field(default=0)
+    final_slip: float = 0.0  # v − r_s·ω at the end, m/s (the rolling model's; else 0)
 
     @property
     def impact_intervals(self) -> FloatArray:
@@ -182,6 +186,7 @@ def simulate_exact(
         float(start.x),
         float(start.v),
         bool(start.resting_on_plate),
+        float(start.slip),
         0.0,
         int(n_impacts),
         float(t_max),
@@ -216,4 +221,7 @@ def simulate_exact(
         final_v=float(final[2]),
         segments=int(n_seg),
         events_dropped=max(0, n_ev - cap) if log_events else 0,
+        final_slip=float(final[2] - params.sphere_radius * final[3])
+        if params.friction_model == "rolling"
+        else 0.0,
     )

@@ -29,7 +29,7 @@ from controller.tuner import Tuner, TunerSettings
 from estimator.params import HammerParams
 from firmware_sim.device import DeviceSettings, SimDevice
 from firmware_sim.plant import Start, simulate_exact
-from firmware_sim.policies import OpenLoopSine, OpenLoopSquare
+from firmware_sim.policies import OpenLoopSine, OpenLoopSquare, PartiallyClosedLoop
 from hal.base import open_backend
 from hal.clock import RealClock, VirtualClock, Wake
 from hal.types import (
@@ -150,6 +150,23 @@ def test_open_sine_online_is_the_sampled_sine() -> None:
     ref = simulate_exact(PARAMS, OpenLoopSine(6.8), 2, start=Start.rest_on_plate(PARAMS))
     assert online.size >= 5
     assert np.abs(online[:2] / ref.impact_speeds - 1.0).max() < 2e-3
+
+
+def test_the_device_carries_the_spin_through_impacts_in_the_rolling_model() -> None:
+    """The board plans one cycle at a time; an impact reverses v but not ω, so each cycle
+    must start with the slip the last one left (started rolling each cycle, its speeds were
+    2.5× the continuous run's by the 26th impact)."""
+    params = HammerParams(friction_model="rolling", mu_k=0.2)
+    device = SimDevice(params, DeviceSettings())
+    device.power_on(0)
+    device.set_reflex("partial", 0.05, 15.0)
+    for ms in range(1, 3001):
+        device.advance_to(ms * 1_000_000)
+        device.heartbeat()
+    online = np.array(device.true_speeds)
+    ref = simulate_exact(params, PartiallyClosedLoop(0.05), online.size)
+    assert online.size >= 8
+    assert np.abs(online / ref.impact_speeds - 1.0).max() < 1e-12
 
 
 def test_a_time_tagged_coil_command_applies_at_its_device_time() -> None:
