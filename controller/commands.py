@@ -15,7 +15,7 @@ from typing import Any
 
 MAX_PAYLOAD_BYTES = 4096
 MAX_NAME_CHARS = 32  # a strategy name; a command name
-# each command's value: none, a number (seconds), or a short name
+# each command's value: none, a number (in its unit), or a short name
 VALUE_KINDS: dict[str, str | None] = {
     "start": None,
     "stop": None,
@@ -25,7 +25,10 @@ VALUE_KINDS: dict[str, str | None] = {
     "config": None,
     "mode": "name",
     "t_s": "number",
+    "current": "number",
+    "freq": "number",
 }
+UNITS = {"t_s": "s", "current": "A", "freq": "Hz"}  # of the numbers
 COMMANDS = tuple(VALUE_KINDS)
 
 
@@ -99,14 +102,15 @@ def parse(name: str, raw: bytes) -> Command:
     if value is None:
         raise CommandError(f"{name}: needs a value ({kind})")
     if kind == "number":
+        unit = UNITS[name]
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise CommandError(f"{name}: value must be a number of s, not {_kind(value)}")
+            raise CommandError(f"{name}: value must be a number of {unit}, not {_kind(value)}")
         try:
             number = float(value)
         except OverflowError:  # a JSON integer of some hundreds of digits
-            raise CommandError(f"{name}: value must be a finite number of s") from None
+            raise CommandError(f"{name}: value must be a finite number of {unit}") from None
         if not math.isfinite(number):
-            raise CommandError(f"{name}: value must be a finite number of s")
+            raise CommandError(f"{name}: value must be a finite number of {unit}")
         return Command(name, number)
     if not isinstance(value, str) or not 0 < len(value) <= MAX_NAME_CHARS:
         raise CommandError(f"{name}: value must be a name of 1 to {MAX_NAME_CHARS} characters")

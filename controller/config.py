@@ -50,8 +50,14 @@ _Strict = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class CoilsConfig(BaseModel):
+    """The drive current and the coil law: F_mag against the current (`induced` (I/15 A)²,
+    the bench's; `saturated` I/15 A) and along the tube (`constant`, or `bench`, the Table 5.1
+    force, which the sim device cannot simulate)."""
+
     model_config = _Strict
     current_A: Annotated[float, Field(gt=0, le=15.0, description="drive current, A")] = 15.0
+    force_scaling: Literal["induced", "saturated"] = "induced"
+    force_law: Literal["constant", "bench"] = "constant"
 
 
 class SensorsConfig(BaseModel):
@@ -157,6 +163,17 @@ class DaemonConfig(BaseModel):
         if self.hal.backend != "sim" and self.loop.clock == "virtual":
             raise ValueError(
                 f"loop.clock = 'virtual': the {self.hal.backend} board runs in real time (use real)"
+            )
+        if self.hal.backend == "sim" and self.coils.force_law == "bench":
+            raise ValueError(
+                "coils.force_law = 'bench': the sim device cannot simulate it (its exact plant "
+                "holds F_mag constant along the tube; `hammer sim --force-law bench` runs the "
+                "Table 5.1 force offline): use 'constant'"
+            )
+        if self.coils.current_A > self.safety.i_max_A:
+            raise ValueError(
+                f"coils.current_A = {self.coils.current_A!r}: above safety.i_max_A = "
+                f"{self.safety.i_max_A!r} A"
             )
         if not self.loop.autostart and not self.telemetry.enabled:
             raise ValueError(

@@ -12,6 +12,7 @@ import json
 import math
 import signal
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -23,10 +24,9 @@ from controller.config import DaemonConfig
 from controller.loop import BenchLoop, FanOut, Sink
 from controller.recording import Recorder, RecorderSink
 from controller.sdnotify import Notifier
-from controller.strategies.online import daemon_strategy
+from controller.strategies.online import DaemonStrategies
 from controller.supervisor import SafetyLatch, SafetyLimits, Supervisor
 from controller.telemetry import CommandServer, Telemetry, bench_id_taken, open_session
-from estimator.partial_loop import Plant
 from firmware_sim.device import DeviceSettings
 from hal.base import open_backend
 from hal.clock import RealClock, VirtualClock
@@ -104,24 +104,10 @@ async def run_daemon(
 ) -> dict[str, Any]:
     status = StatusLine(sys.stderr)
     log = configure_logging(status)
-    params = cfg.robot
     clock: VirtualClock | RealClock = (
         VirtualClock()
         if cfg.loop.clock == "virtual"
         else RealClock(wake=cfg.loop.wake, spin_ns=round(cfg.loop.spin_us * 1e3))
-    )
-    hal = open_backend(cfg.hal.backend, **_backend_args(cfg, clock))
-    strategy = daemon_strategy(cfg, cfg.loop.strategy, cfg.loop.t_s)
-    supervisor = Supervisor(
-        SafetyLimits(
-            i_max_A=cfg.safety.i_max_A,
-            i2t_limit_A=cfg.safety.i2t_limit_A,
-            thermal_tau_s=cfg.safety.thermal_tau_s,
-            stall_s=cfg.safety.stall_s,
-            max_overrun_share=cfg.safety.max_overrun_share,
-            stop_on_link_loss=cfg.hal.on_link_loss == "stop",
-        ),
-        latch=None if cfg.safety.latch_file is None else SafetyLatch(cfg.safety.latch_file),
     )
     telemetry: Telemetry | None = None
     server: CommandServer | None = None
@@ -149,18 +135,9 @@ async def run_daemon(
     if telemetry is not None and recorder is not None:  # the recording takes telemetry's bytes
         telemetry.tap = recorder.tap
         sinks = [telemetry]
-    loop = BenchLoop(
-        clock,
-        hal,
-        strategy,
-        supervisor,
-        rate_hz=cfg.loop.rate_hz,
-        sink=FanOut(sinks) if len(sinks) > 1 else (sinks[0] if sinks else None),
-        plant=Plant.from_params(params, capped=True),
-        make_strategy=lambda name, t_s: daemon_strategy(cfg, name, t_s),
-        autostart=cfg.loop.autostart,
-        on_fault=lambda fault: log_fault(log, supervisor, fault),
-    )
+    sink = FanOut(sinks) if len(sinks) > 1 else (sinks[0] if sinks else None)
+    loop = compose_loop(cfg, clock, sink, on_fault=lambda fault: log_fault(log, loop, fault))
+    strategy = loop.strategy
     if session is not None:
 
         def handle(command: Command) -> dict[str, Any]:
@@ -253,11 +230,47 @@ async def run_daemon(
     return doc
 
 
-def log_fault(
-    log: structlog.stdlib.BoundLogger, supervisor: Supervisor, fault: dict[str, Any]
-) -> None:
+def compose_loop(
+    cfg: DaemonConfig,
+    clock: VirtualClock | RealClock,
+    sink: Sink | None,
+    on_fault: Callable[[dict[str, Any]], None] | None = None,
+) -> BenchLoop:
+    """The daemon's loop from its validated config: the backend, the strategies at the drive
+    of `[coils]`, the supervisor with `[safety]`'s limits (and its latch). The experiments'
+    in-process bench is composed here too, so that it is this daemon."""
+    hal = open_backend(cfg.hal.backend, **_backend_args(cfg, clock))
+    strategies = DaemonStrategies(cfg)
+    drive = strategies.drive()
+    supervisor = Supervisor(
+        SafetyLimits(
+            i_max_A=cfg.safety.i_max_A,
+            i2t_limit_A=cfg.safety.i2t_limit_A,
+            thermal_tau_s=cfg.safety.thermal_tau_s,
+            stall_s=cfg.safety.stall_s,
+            max_overrun_share=cfg.safety.max_overrun_share,
+            stop_on_link_loss=cfg.hal.on_link_loss == "stop",
+        ),
+        latch=None if cfg.safety.latch_file is None else SafetyLatch(cfg.safety.latch_file),
+    )
+    return BenchLoop(
+        clock,
+        hal,
+        strategies.strategy(cfg.loop.strategy, cfg.loop.t_s, drive),
+        supervisor,
+        rate_hz=cfg.loop.rate_hz,
+        sink=sink,
+        plant=strategies.plant(drive.current_A),
+        strategies=strategies,
+        drive=drive,
+        autostart=cfg.loop.autostart,
+        on_fault=on_fault,
+    )
+
+
+def log_fault(log: structlog.stdlib.BoundLogger, loop: BenchLoop, fault: dict[str, Any]) -> None:
     """A fault as it happens: an error when it stopped the drive, a warning otherwise."""
-    stopped = supervisor.stopped_reason == fault["code"]
+    stopped = loop.supervisor.stopped_reason == fault["code"]
     (log.error if stopped else log.warning)("fault", **fault, stops=stopped)
 
 
@@ -285,6 +298,7 @@ def _backend_args(cfg: DaemonConfig, clock: VirtualClock | RealClock) -> dict[st
         miss_rate=cfg.sensors.miss_rate,
         watchdog_ns=int(cfg.safety.watchdog_ms * 1e6),
         seed=cfg.loop.seed,
+        force_scaling=cfg.coils.force_scaling,
     )
     return {"params": cfg.robot, "clock": clock, "settings": device}
 

@@ -21,7 +21,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from controller.commands import COMMANDS
-from controller.strategies.online import Strategy
+from controller.config import OPEN_LOOP_FREQ_HZ
+from controller.strategies.online import Drive, Strategy
 from controller.supervisor import HOLDING, GuardedHal, Supervisor
 from estimator.partial_loop import Plant
 from estimator.velocity import estimate_v0
@@ -160,8 +161,18 @@ class FanOut:
             sink.loop_stats(doc)
 
 
-StrategyFactory = Callable[[str, "float | None"], Strategy]
+class StrategyFactory(Protocol):
+    """The strategies a loop can switch to (controller.strategies.online.DaemonStrategies)."""
+
+    def strategy(self, name: str, t_s: float | None, drive: Drive) -> Strategy: ...
+
+    def plant(self, current_A: float) -> Plant:
+        """The estimator's plant at this coil current."""
+        ...
+
+
 STATE_HZ = 25.0
+FREQ_MAX_HZ = 100.0  # cmd/freq: the open loops' frequencies
 
 
 class BenchLoop:
@@ -180,7 +191,8 @@ class BenchLoop:
         *,
         sink: Sink | None = None,
         plant: Plant | None = None,
-        make_strategy: StrategyFactory | None = None,
+        strategies: StrategyFactory | None = None,
+        drive: Drive | None = None,
         autostart: bool = True,
         on_fault: Callable[[dict[str, Any]], None] | None = None,
     ) -> None:
@@ -190,7 +202,9 @@ class BenchLoop:
         self.hal = GuardedHal(hal, supervisor)
         self.period_ns = round(NS / rate_hz)
         self.rate_hz = rate_hz
-        self.sink, self.plant, self.make_strategy = sink, plant, make_strategy
+        self.sink, self.plant, self.strategies = sink, plant, strategies
+        # the drive the operator set (cmd/current, cmd/freq); the strategy runs it
+        self.drive = drive or Drive(strategy.current_A, OPEN_LOOP_FREQ_HZ)
         self.on_fault = on_fault  # each fault as it is recorded (the daemon logs it)
         self.driving = autostart
         self.running = False  # between the first tick and the last
@@ -251,6 +265,10 @@ class BenchLoop:
             return await self._set_mode(value)
         if name == "t_s":
             return await self._set_t_s(value)
+        if name == "current":
+            return await self._set_current(value)
+        if name == "freq":
+            return await self._set_freq(value)
         return {
             "ok": False,
             "error": f"unknown command {name!r}: choose one of {', '.join(COMMANDS)}",
@@ -266,14 +284,53 @@ class BenchLoop:
         await self.strategy.start(self.hal)
 
     async def _set_mode(self, value: Any) -> dict[str, Any]:
-        if self.make_strategy is None:
+        if self.strategies is None:
             return {"ok": False, "error": "mode: this loop has no strategy factory"}
         if not isinstance(value, str):
             return {"ok": False, "error": f"mode: value = {value!r}: must be a strategy name"}
         try:
-            strategy = self.make_strategy(value, None)
+            strategy = self.strategies.strategy(value, None, self.drive)
         except ValueError as exc:
             return {"ok": False, "error": f"mode: {exc}"}
+        return await self._switch(strategy)
+
+    @staticmethod
+    def _number(name: str, value: Any, low: float, high: float, unit: str) -> str | None:
+        """Why `value` is not a number in (low, high] `unit`, or None."""
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return f"{name}: value = {value!r}: must be a number of {unit}"
+        if not (math.isfinite(value) and low < value <= high):
+            return f"{name}: value = {value!r}: must be in ({low:g}, {high:g}] {unit}"
+        return None
+
+    async def _set_current(self, value: Any) -> dict[str, Any]:
+        """The drive current from now on (the reflex's from the next cycle): the strategy in
+        force, made again for it (the tuner starts from its t_s, its model at this force)."""
+        i_max = self.supervisor.limits.i_max_A
+        error = self._number("current", value, 0.0, i_max, "A")
+        if error is not None:
+            return {"ok": False, "error": error}
+        if self.strategies is None:
+            return {"ok": False, "error": "current: this loop has no strategy factory"}
+        drive = Drive(float(value), self.drive.freq_hz)
+        strategy = self.strategies.strategy(self.strategy.name, self.strategy.t_s, drive)
+        self.drive = drive
+        self.plant = self.strategies.plant(drive.current_A)
+        return await self._switch(strategy)
+
+    async def _set_freq(self, value: Any) -> dict[str, Any]:
+        error = self._number("freq", value, 0.0, FREQ_MAX_HZ, "Hz")
+        if error is not None:
+            return {"ok": False, "error": error}
+        if not self.strategy.name.startswith("open-") or self.strategies is None:
+            return {
+                "ok": False,
+                "error": f"freq: only the open loops take a frequency (mode is "
+                f"{self.strategy.name}: send mode open-square or open-sine first)",
+            }
+        drive = Drive(self.drive.current_A, float(value))
+        strategy = self.strategies.strategy(self.strategy.name, None, drive)
+        self.drive = drive
         return await self._switch(strategy)
 
     async def _set_t_s(self, value: Any) -> dict[str, Any]:
@@ -281,20 +338,26 @@ class BenchLoop:
             return {"ok": False, "error": f"t_s: value = {value!r}: must be a number of s"}
         if not (math.isfinite(value) and 0.0 < value <= 1.0):
             return {"ok": False, "error": f"t_s: value = {value!r}: must be in (0, 1] s"}
-        if self.strategy.name != "partial" or self.make_strategy is None:
+        if self.strategy.name != "partial" or self.strategies is None:
             return {
                 "ok": False,
                 "error": f"t_s: only the partial strategy takes a t_s (mode is "
                 f"{self.strategy.name}: send mode partial first)",
             }
-        return await self._switch(self.make_strategy("partial", float(value)))
+        return await self._switch(self.strategies.strategy("partial", float(value), self.drive))
 
     async def _switch(self, strategy: Strategy) -> dict[str, Any]:
         strategy.warm_up()
         self.strategy = strategy
         if self.driving and self.supervisor.stopped_reason is None:
             await strategy.start(self.hal)
-        return {"ok": True, "mode": strategy.name, "t_s": strategy.t_s}
+        return {"ok": True, "mode": strategy.name, "t_s": strategy.t_s, **self._drive_state()}
+
+    def _drive_state(self) -> dict[str, Any]:
+        return {
+            "current_A": self.drive.current_A,
+            "freq_hz": self.drive.freq_hz if self.strategy.name.startswith("open-") else None,
+        }
 
     def _state(self) -> dict[str, Any]:
         """What `state` records and the status reply share."""
@@ -311,6 +374,7 @@ class BenchLoop:
             "i_cmd_A": self.strategy.current_A
             if self.driving and self.supervisor.stopped_reason is None
             else 0.0,
+            **self._drive_state(),
         }
 
     def _last_second_lateness_us(self) -> dict[str, float]:

@@ -67,13 +67,39 @@ def test_commands_t_s_estop_start_rearm(hammer_daemon: Any) -> None:
     tel = daemon.telemetry
     _wait_answering(daemon)
     reply = daemon.cmd("t_s", 0.027)
-    assert reply == {"schema": 1, "ok": True, "mode": "partial", "t_s": 0.027}
+    assert reply == {
+        "schema": 1,
+        "ok": True,
+        "mode": "partial",
+        "t_s": 0.027,
+        "current_A": 15.0,
+        "freq_hz": None,
+    }
     n_then = len(tel.impacts())
     tel.wait_for(lambda t: len(t.impacts()) >= n_then + 4, 10.0, "four more impacts")
     assert [r["t_s"] for r in tel.impacts()[n_then + 2 : n_then + 4]] == [0.027, 0.027]
     for bad, needle in ((-1, "t_s"), ("fast", "t_s"), (5.0, "(0, 1]")):
         reply = daemon.cmd("t_s", bad)
         assert reply["ok"] is False and needle in reply["error"]
+    for name, bad, needle in (
+        ("current", 15.5, "(0, 15] A"),
+        ("current", 0, "(0, 15] A"),
+        ("current", "max", "current"),
+        ("freq", 10.0, "mode is partial"),
+    ):
+        reply = daemon.cmd(name, bad)
+        assert reply["ok"] is False and needle in reply["error"], reply
+    assert daemon.cmd("status")["current_A"] == 15.0  # nothing changed
+    reply = daemon.cmd("current", 7.5)
+    assert reply["ok"] and reply["current_A"] == 7.5 and reply["t_s"] == 0.027
+    n_then = len(tel.samples())
+    tel.wait_for(lambda t: len(t.samples()) >= n_then + 10, 10.0, "current samples at 7.5 A")
+    status = daemon.cmd("status")
+    assert status["current_A"] == 7.5 and status["i_cmd_A"] == 7.5
+    # the board's coil currents: up to the new level, never above it (from the next cycle)
+    later = tel.samples()[n_then + 5 :]
+    peaks = [max(max(s["i_ant_A"]), max(s["i_post_A"])) for s in later]
+    assert abs(max(peaks) - 7.5) < 1e-9, peaks
     reply = daemon.cmd("frobnicate")
     assert not reply["ok"] and "unknown command" in reply["error"]
     assert daemon.cmd("estop") == {"schema": 1, "ok": True, "coils_off": True}

@@ -2,7 +2,7 @@
 
 - offline (`offline.py`): policies the plant runs (`plant_policy`), for `hammer sim`, the
   sweeps and the figures;
-- online (`online.py`): the daemon's strategies (`daemon_strategy`), which drive a device
+- online (`online.py`): the daemon's strategies (`DaemonStrategies`), which drive a device
   through the HAL, tick by tick.
 """
 

@@ -8,12 +8,18 @@ tuner's t_s after every impact; the open loops drive the coils from the host, ti
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
-from typing import Protocol
+from dataclasses import dataclass
+from typing import Literal, Protocol
 
 from controller.config import DaemonConfig
 from controller.simulation import default_t_s
 from controller.tuner import ImpactRecord, Tuner, TunerSettings
+from estimator.bench_coils import I_MAX_A
+from estimator.force_law import scaled_constant_force
+from estimator.params import HammerParams
+from estimator.partial_loop import Plant
 from firmware_sim.plant import laser_beam_x
 from hal.base import Hal
 from hal.types import CoilCommand, ImpactEvent, ReflexPolicy
@@ -71,7 +77,8 @@ class OpenLoop:
     time-tagged up to `lookahead_ns` ahead so that the waveform carries none of the loop's
     jitter. Square: posterior for the first half period, then anterior. Sine: F = −F_mag·
     sin(2πft), held over each loop period at its value in the middle of the period (a
-    zero-order hold without the half-period delay); each coil's current is I·√|F/F_mag|."""
+    zero-order hold without the half-period delay); each coil's current is I·√|F/F_mag| (I·|F/F_mag|
+    for a saturated moment, whose force is linear in the current)."""
 
     def __init__(
         self,
@@ -80,6 +87,7 @@ class OpenLoop:
         current_A: float = 15.0,
         period_ns: int = 1_000_000,
         lookahead_ns: int = 10_000_000,
+        force_scaling: Literal["induced", "saturated"] = "induced",
     ) -> None:
         if kind not in ("square", "sine"):
             raise ValueError(f"open loop kind = {kind!r}: choose square or sine")
@@ -88,6 +96,7 @@ class OpenLoop:
         self.name = f"open-{kind}"
         self.kind, self.freq_hz, self.current_A = kind, freq_hz, current_A
         self.period_ns, self.lookahead_ns = period_ns, lookahead_ns
+        self.force_scaling = force_scaling
         self._t0 = 0
         self._k = 0  # the next edge (square) or hold (sine) to send
 
@@ -102,7 +111,10 @@ class OpenLoop:
             return CoilCommand(i, 0.0, at) if k % 2 else CoilCommand(0.0, i, at)
         at = self._t0 + k * self.period_ns
         level = -math.sin(2.0 * math.pi * self.freq_hz * (k + 0.5) * self.period_ns / NS)
-        return CoilCommand(i * math.sqrt(max(level, 0.0)), i * math.sqrt(max(-level, 0.0)), at)
+        ant, post = max(level, 0.0), max(-level, 0.0)
+        if self.force_scaling == "induced":  # F ∝ I²: the current for the share of F_mag
+            ant, post = math.sqrt(ant), math.sqrt(post)
+        return CoilCommand(i * ant, i * post, at)
 
     async def _send_ahead(self, hal: Hal, now_ns: int) -> None:
         while True:
@@ -203,24 +215,65 @@ class AutoStrategy:
             self._last_ns = now_ns
 
 
-def daemon_strategy(cfg: DaemonConfig, name: str, t_s: float | None) -> Strategy:
-    """The daemon's strategy by its config name, with t_s (None: the config's, else the ideal
-    loop's)."""
+@dataclass(frozen=True)
+class Drive:
+    """What the operator set of the drive (`cmd/current`, `cmd/freq`): the coil current of
+    the reflex and the open loops, A, and the open loops' frequency, Hz."""
+
+    current_A: float
+    freq_hz: float
+
+
+def nominal_params(cfg: DaemonConfig, current_A: float) -> HammerParams:
+    """The robot as the model sees it at `current_A`: F_mag by the coil law of `[coils]`
+    (scaled from 15 A, `induced` or `saturated`; for the `bench` law, the constant force
+    that stands for the Table 5.1 force at the middle of the tube)."""
     params = cfg.robot
-    if t_s is None:
-        t_s = cfg.loop.t_s if cfg.loop.t_s is not None else default_t_s(params)
-    if name == "auto":
-        beam = laser_beam_x(params) if cfg.sensors.laser else None
-        tuner = Tuner(params, t_s, TunerSettings(laser_x=beam))
-        # in real time a fit runs in a worker thread; in virtual time the run is deterministic
-        return AutoStrategy(tuner, cfg.coils.current_A, offload=cfg.loop.clock == "real")
-    if name in ("open-square", "open-sine"):
-        return OpenLoop(
-            name.removeprefix("open-"),
-            cfg.loop.freq_hz,
-            cfg.coils.current_A,
-            period_ns=round(1e9 / cfg.loop.rate_hz),
+    if cfg.coils.force_law == "bench":
+        from controller.simulation import BenchDrive
+
+        return BenchDrive(current_A=current_A).equivalent_params(params)
+    force = scaled_constant_force(params.force, current_A, I_MAX_A, cfg.coils.force_scaling)
+    return dataclasses.replace(params, force=force)
+
+
+class DaemonStrategies:
+    """The daemon's strategies by their config names, made for the drive in force."""
+
+    def __init__(self, cfg: DaemonConfig) -> None:
+        self.cfg = cfg
+
+    def drive(self) -> Drive:
+        """The drive of the config."""
+        return Drive(self.cfg.coils.current_A, self.cfg.loop.freq_hz)
+
+    def plant(self, current_A: float) -> Plant:
+        """The estimator's plant at `current_A`."""
+        return Plant.from_params(nominal_params(self.cfg, current_A), capped=True)
+
+    def strategy(self, name: str, t_s: float | None, drive: Drive) -> Strategy:
+        """The strategy `name` with t_s (None: the config's, else the ideal loop's at this
+        current)."""
+        cfg = self.cfg
+        params = nominal_params(cfg, drive.current_A)
+        if t_s is None:
+            t_s = cfg.loop.t_s if cfg.loop.t_s is not None else default_t_s(params)
+        if name == "auto":
+            beam = laser_beam_x(params) if cfg.sensors.laser else None
+            tuner = Tuner(params, t_s, TunerSettings(laser_x=beam))
+            # in real time a fit runs in a worker thread; in virtual time the run is
+            # deterministic
+            return AutoStrategy(tuner, drive.current_A, offload=cfg.loop.clock == "real")
+        if name in ("open-square", "open-sine"):
+            return OpenLoop(
+                name.removeprefix("open-"),
+                drive.freq_hz,
+                drive.current_A,
+                period_ns=round(1e9 / cfg.loop.rate_hz),
+                force_scaling=cfg.coils.force_scaling,
+            )
+        if name in ("ideal", "partial"):
+            return FixedReflex(name, t_s, drive.current_A)
+        raise ValueError(
+            f"strategy = {name!r}: choose ideal, partial, auto, open-square or open-sine"
         )
-    if name in ("ideal", "partial"):
-        return FixedReflex(name, t_s, cfg.coils.current_A)
-    raise ValueError(f"strategy = {name!r}: choose ideal, partial, auto, open-square or open-sine")

@@ -256,6 +256,7 @@ for (const b of document.querySelectorAll("#controls button[data-cmd]")) {
     const name = b.dataset.cmd;
     if (name === "t_s") command("t_s", Number($("t_s").value) / 1e3);
     else if (name === "mode") command("mode", $("mode").value);
+    else if (name === "current" || name === "freq") command(name, Number($(name).value));
     else command(name, null);
   };
 }
