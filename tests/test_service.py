@@ -4,6 +4,7 @@ numbered as there, tested on the sim backend and over the HIL links."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import shutil
@@ -116,16 +117,33 @@ def test_4_sigterm_during_the_warm_up_and_sighup_mid_run(hammer_daemon: Any) -> 
     assert rc == 0 and doc["exit_reason"] == "signal SIGHUP" and doc["coils_off_at_exit"]
 
 
-@pytest.mark.parametrize("delay_s", [0.05, 0.3])
-def test_4_sigint_while_loading_is_no_traceback(delay_s: float) -> None:
+def _mapped(pid: int, name: str, timeout_s: float = 60.0) -> None:
+    """Until the process has `name` (a shared library's path part) mapped: its imports are
+    that far along."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError):
+            if name in Path(f"/proc/{pid}/maps").read_text():
+                return
+        time.sleep(0.005)
+    raise AssertionError(f"pid {pid}: {name} not loaded within {timeout_s} s")
+
+
+# the signal lands inside our imports (numpy's, then numba's extension loading), not inside
+# the interpreter's own start-up (site), where no program can catch it: a fixed delay of
+# 50 ms landed there once on a loaded machine
+@pytest.mark.parametrize("loading", ["_multiarray_umath", "numba/_helperlib"])
+def test_4_sigint_while_loading_is_no_traceback(loading: str) -> None:
     proc = subprocess.Popen(
         [*HAMMER, "run", "--clock", "virtual", "--duration", "600", "--no-telemetry"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
-    time.sleep(delay_s)
-    proc.send_signal(signal.SIGINT)
+    try:
+        _mapped(proc.pid, loading)
+    finally:
+        proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
     assert "Traceback" not in err, err
     # interrupted while loading (130, or -2 when the interpreter itself ends by the signal),
