@@ -5,6 +5,7 @@ next to its handlers (as python-can's `can/cli.py` plus one module per tool):
 - `tune`: tune-sim · `magnets`: coil, mri, buoyancy · `figures`: figures, demo
 - `run`: run (the daemon, also `hammerd`), install-unit · `client`: status, cmd (a daemon
   over Zenoh) · `watch`: dash, record, replay, report, foxglove (watching and keeping a run)
+- `experiment`: current-sweep, freq-sweep, ts-scan, fit-friction (plans a daemon runs)
 - `common`: the shared number types, robot flags, JSON output and the one error path.
 
 JSON on stdout with --json; logs, warnings and progress on stderr. Bad input: one line
@@ -16,11 +17,21 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from controller.cli import client, figures, magnets, model, run, simulate, tune, watch
+from controller.cli import (
+    client,
+    experiment,
+    figures,
+    magnets,
+    model,
+    run,
+    simulate,
+    tune,
+    watch,
+)
 from controller.cli.common import EXIT_OK, EXIT_USAGE, Parser, UsageError, version
 from firmware_sim.numba_cache import ensure_writable_cache
 
-FAMILIES = (simulate, model, tune, magnets, figures, run, client, watch)
+FAMILIES = (simulate, model, tune, magnets, figures, run, client, watch, experiment)
 
 
 def build_parser() -> Parser:

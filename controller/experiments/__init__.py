@@ -1,0 +1,1 @@
+"""The thesis' experiments as plans a daemon runs (`hammer experiment`)."""
