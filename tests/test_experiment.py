@@ -473,7 +473,10 @@ def test_the_plans_over_the_serial_hil_link(
     hammer_board: Any, hammer_daemon: Any, tmp_path: Path
 ) -> None:
     board = hammer_board(link="serial")
-    daemon = hammer_daemon(board=board, strategy="auto", duration=300)
+    # the plans, not the link's timing (tests/test_link_hil.py): a board starved 101 ms by a
+    # loaded 2-core machine is not what this test is about
+    config = {"hal": {"link_timeout_s": 1.0}}
+    daemon = hammer_daemon(board=board, strategy="auto", duration=300, config=config)
     daemon.ready(timeout=120)
     link = ["--connect", daemon.endpoint, "--bench-id", daemon.bench_id]
     short = ["--settle-impacts", "8", "--measure-impacts", "10", "--settle-timeout", "15"]
