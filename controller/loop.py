@@ -383,6 +383,7 @@ class BenchLoop:
     def status(self) -> dict[str, Any]:
         return {
             **self._state(),
+            "t": self.hal.now() / NS,  # device time, s: what impact records' `t` count in
             "coils_off": self.hal.coils_off,
             "uptime_s": (self.clock.now_ns() - self._t0) / NS,
             "loop": {

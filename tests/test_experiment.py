@@ -381,6 +381,15 @@ def test_current_sweep_over_zenoh_in_real_time_then_abort(
     assert (out / "current-sweep.mcap").stat().st_size > 1000
     status = daemon.cmd("status")
     assert status["driving"] is False  # the plan's last step: the drive off
+    # the frequency sweep over the same link: the partial loop at t_s = 1/(2f)
+    sweep = tmp_path / "freq"
+    argv = ["--strategy", "partial", "--freq-min", "16", "--freq-max", "17", "--points", "2"]
+    proc = _experiment("freq-sweep", *argv, *short, *link, "--out", str(sweep), "--no-model")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads((sweep / "freq-sweep.json").read_text())
+    assert [s["freq_hz_set"] for s in doc["steps"]] == [16.0, 17.0]
+    for s in doc["steps"]:
+        assert s["impacts"] == 10 and s["t_s"] == pytest.approx(1 / (2 * s["freq_hz_set"]))
     # a plan stopped by SIGTERM mid-way: the drive off, the steps so far written, exit 143
     out = tmp_path / "aborted"
     plan = subprocess.Popen(

@@ -382,9 +382,14 @@ def cmd_plan(args: argparse.Namespace) -> int:
             run.close()
             bench.close()
             _close_recording(bench, recording, run.aborted or "plan done")
-        if args.plan == "current-sweep" and not args.no_model and run.steps and code == EXIT_OK:
+        run.write()
+        _figure(run)  # what was measured, before the models (seconds: a Ctrl-C ends them)
+    if not args.no_model and run.steps and code == EXIT_OK:
+        if sys.stderr.isatty():
+            print(f"hammer {args.command}: the model curves …", file=sys.stderr)
+        if args.plan == "current-sweep":
             _current_models(args, run, cfg)
-        elif not args.no_model and run.steps and code == EXIT_OK:
+        else:
             _exact_models(args, run, cfg)
         run.write()
         _figure(run)

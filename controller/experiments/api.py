@@ -112,6 +112,7 @@ class Run:
             (out / f"{plan}.impacts.jsonl").open("w") if keep_impacts else None
         )
         self.impacts_seen = 0
+        self._since_t = -math.inf  # device time (s) of the last `set`
 
     # --- the drive ------------------------------------------------------------------------
 
@@ -132,6 +133,11 @@ class Run:
         for key, name in SETPOINTS.items():
             if key in setpoints:
                 reply = self.command(name, setpoints[key])
+        # records of impacts before now may still come (in flight, or a new subscriber's
+        # recovery of the daemon's history): the device's time now is where this drive begins
+        t_now = self.command("status").get("t")
+        if isinstance(t_now, int | float):
+            self._since_t = float(t_now)
         self._drop_queued()
         return reply
 
@@ -173,6 +179,9 @@ class Run:
             doc = self.bench.next_impact(min(left, 0.25))
             if doc is not None:
                 self._keep(doc)
+                t = doc.get("t")
+                if isinstance(t, int | float) and t < self._since_t:
+                    continue  # an impact of the drive before the last `set`
                 return doc
 
     def wait_steady(
