@@ -286,6 +286,15 @@ def query(
     return None
 
 
+def record_of(sample: zenoh.Sample) -> dict[str, Any] | None:
+    """A sample's JSON object (a record), or None if it is not one."""
+    try:
+        doc = json.loads(sample.payload.to_bytes())
+    except ValueError:
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
 def recent_records(
     session: zenoh.Session, bench_id: str, kind: str, n: int, timeout_s: float = 0.5
 ) -> list[dict[str, Any]]:
@@ -295,11 +304,8 @@ def recent_records(
     done = threading.Event()
 
     def take(sample: zenoh.Sample) -> None:
-        try:
-            doc = json.loads(sample.payload.to_bytes())
-        except ValueError:
-            return
-        if isinstance(doc, dict):
+        doc = record_of(sample)
+        if doc is not None:
             got.append(doc)
             if len(got) >= n:
                 done.set()

@@ -234,15 +234,9 @@ def test_manual_tuning_finds_the_tuners_t_s(tmp_path: Path) -> None:
 
 
 def test_sigint_stops_a_simulated_plan_with_the_steps_so_far(tmp_path: Path) -> None:
-    argv = ["current-sweep", "--sim", "--measure-impacts", "400", "--out", str(tmp_path), "--json"]
-    plan = subprocess.Popen(
-        [*HAMMER, "experiment", *argv],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    argv = ["--sim", "--measure-impacts", "400", "--out", str(tmp_path), "--json"]
+    plan = _plan_after_one_step(argv, tmp_path, timeout=120)
     try:
-        _steps_written(tmp_path / "current-sweep.json", 1, 120)
         plan.send_signal(signal.SIGINT)
         out, err = plan.communicate(timeout=60)
     finally:
@@ -325,6 +319,24 @@ def test_fit_friction_refuses_what_is_not_a_current_sweep(
 # --- over Zenoh, real time ----------------------------------------------------------------
 
 
+def _plan_after_one_step(argv: list[str], out: Path, timeout: float = 60) -> subprocess.Popen[str]:
+    """`hammer experiment current-sweep ARGV --no-model` as a process, once it has written
+    its first step to OUT (killed if it never does)."""
+    plan = subprocess.Popen(
+        [*HAMMER, "experiment", "current-sweep", *argv, "--no-model"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        _steps_written(out / "current-sweep.json", 1, timeout)
+    except BaseException:
+        plan.kill()
+        plan.communicate()
+        raise
+    return plan
+
+
 def _steps_written(path: Path, n: int, timeout: float) -> dict[str, Any]:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -392,25 +404,8 @@ def test_current_sweep_over_zenoh_in_real_time_then_abort(
         assert s["impacts"] == 10 and s["t_s"] == pytest.approx(1 / (2 * s["freq_hz_set"]))
     # a plan stopped by SIGTERM mid-way: the drive off, the steps so far written, exit 143
     out = tmp_path / "aborted"
-    plan = subprocess.Popen(
-        [
-            *HAMMER,
-            "experiment",
-            "current-sweep",
-            "--currents",
-            "8:14:4",
-            *short,
-            *link,
-            "--out",
-            str(out),
-            "--no-model",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    plan = _plan_after_one_step(["--currents", "8:14:4", *short, *link, "--out", str(out)], out)
     try:
-        _steps_written(out / "current-sweep.json", 1, 60)
         plan.send_signal(signal.SIGTERM)
         _, err = plan.communicate(timeout=30)
     finally:
@@ -424,25 +419,8 @@ def test_current_sweep_over_zenoh_in_real_time_then_abort(
     assert max(daemon.cmd("status")["i_ant_A"], daemon.cmd("status")["i_post_A"]) < 0.1
     # a daemon that goes away mid-plan: exit 1, the partial result written
     out = tmp_path / "gone"
-    plan = subprocess.Popen(
-        [
-            *HAMMER,
-            "experiment",
-            "current-sweep",
-            "--currents",
-            "8:14:4",
-            *short,
-            *link,
-            "--out",
-            str(out),
-            "--no-model",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    plan = _plan_after_one_step(["--currents", "8:14:4", *short, *link, "--out", str(out)], out)
     try:
-        _steps_written(out / "current-sweep.json", 1, 60)
         daemon.kill()
         _, err = plan.communicate(timeout=60)
     finally:

@@ -186,7 +186,7 @@ class ZenohBench:
         import zenoh
         import zenoh.ext as ze
 
-        from controller.telemetry import open_session, query
+        from controller.telemetry import open_session, query, record_of
 
         self.bench_id, self.timeout_s = bench_id, timeout_s
         self._query = query
@@ -197,11 +197,8 @@ class ZenohBench:
         prefix = f"hammer/{bench_id}/"
 
         def take(sample: zenoh.Sample) -> None:
-            try:
-                doc = json.loads(sample.payload.to_bytes())
-            except ValueError:
-                return
-            if isinstance(doc, dict):
+            doc = record_of(sample)
+            if doc is not None:
                 self._impacts.put(doc)
 
         def alive(sample: zenoh.Sample) -> None:
