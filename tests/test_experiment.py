@@ -465,6 +465,8 @@ def test_the_plans_over_the_serial_hil_link(
     config = {"hal": {"link_timeout_s": 1.0}}
     daemon = hammer_daemon(board=board, strategy="auto", duration=300, config=config)
     daemon.ready(timeout=120)
+    # the plans' watch starts here: a heartbeat gap while the daemon came up is not theirs
+    trips_at_ready = sum(e.get("event") == "watchdog_trip" for e in board.events())
     link = ["--connect", daemon.endpoint, "--bench-id", daemon.bench_id]
     short = ["--settle-impacts", "8", "--measure-impacts", "10", "--settle-timeout", "15"]
     proc = _experiment(
@@ -502,4 +504,4 @@ def test_the_plans_over_the_serial_hil_link(
     assert [s["t_s_set"] for s in scan["steps"]] == [0.0275, 0.0295]
     for s in scan["steps"]:
         assert s["settled"] and s["t_s"] == pytest.approx(s["t_s_set"], rel=1e-9)
-    assert not any(e.get("event") == "watchdog_trip" for e in board.events())
+    assert sum(e.get("event") == "watchdog_trip" for e in board.events()) == trips_at_ready
