@@ -36,6 +36,9 @@ SPEEDS_KEPT = 1000  # impact speeds kept for the summary's last 100 and for test
 # the device's watchdog trips after 50 ms without one: ten in that time, so that a link that
 # loses one frame in ten (1 % of its bytes corrupted) still never starves it
 HEARTBEAT_NS = 5_000_000
+# faults after which the board has the coils off on its own while the run goes on: the
+# strategy in force starts again
+REARMING = frozenset({"link_restored", "watchdog_trip"})
 
 
 _HISTOGRAM_US = 100_000  # the whole run's lateness to 1 µs, up to 100 ms (later: the last bin)
@@ -273,6 +276,15 @@ class BenchLoop:
             "ok": False,
             "error": f"unknown command {name!r}: choose one of {', '.join(COMMANDS)}",
         }
+
+    async def _rearm_after(self, fault: FaultEvent) -> None:
+        """The board left the coils off on its own (a hello after the link came back, a
+        watchdog trip): the strategy in force starts again, unless a stop holds."""
+        if self.supervisor.stopped_reason is not None:
+            return
+        if fault.code == "watchdog_trip":  # fed first: a tripped board refuses the reflex
+            await self.hal.heartbeat()
+        await self.strategy.start(self.hal)
 
     async def _hold_off(self) -> None:
         self.driving = False
@@ -516,8 +528,8 @@ class BenchLoop:
                 for event in events:
                     supervisor.on_event(event)
                     if isinstance(event, FaultEvent):
-                        if event.code == "link_restored" and self.driving:
-                            await self.strategy.start(hal)  # the board's hello left coils off
+                        if event.code in REARMING and self.driving:
+                            await self._rearm_after(event)
                     elif isinstance(event, ImpactEvent):
                         self.impacts += 1
                         if event.v_pre is not None:

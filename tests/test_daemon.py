@@ -83,6 +83,56 @@ def test_device_watchdog_zeroes_the_coils_within_55_ms() -> None:
     assert device.mode == "off"
 
 
+class _StalledFor:
+    """The sim backend under a host that stalls over a span of device time: no heartbeats go
+    out, and what the board reports meanwhile is read after it."""
+
+    def __init__(self, hal: Any, from_ns: int, to_ns: int) -> None:
+        self._hal, self._span, self._backlog = hal, (from_ns, to_ns), []
+        self.impacts_ns: list[int] = []
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._hal, name)
+
+    def _stalled(self) -> bool:
+        return bool(self._span[0] <= self._hal.now() < self._span[1])
+
+    async def heartbeat(self) -> None:
+        if not self._stalled():
+            await self._hal.heartbeat()
+
+    def drain(self) -> list[Any]:
+        self._backlog += self._hal.drain()
+        if self._stalled():
+            return []
+        events, self._backlog = self._backlog, []
+        self.impacts_ns += [e.t_ns for e in events if isinstance(e, ImpactEvent)]
+        return events
+
+
+@pytest.mark.parametrize("strategy", ["partial", "ideal"])
+def test_a_watchdog_trip_costs_the_run_a_pause_not_its_drive(strategy: str) -> None:
+    """The board cuts the coils after 50 ms without a heartbeat and the run goes on: the
+    reflex is armed again once the trip is reported (it stayed off, and the run stalled)."""
+
+    async def go() -> tuple[dict[str, Any], list[int]]:
+        clock = VirtualClock()
+        hal = _StalledFor(_hal("sim", clock, seed=3), 2_000_000_000, 2_080_000_000)
+        reflex = FixedReflex(strategy, default_t_s(PARAMS))
+        loop = BenchLoop(clock, hal, reflex, Supervisor(SafetyLimits()))  # type: ignore[arg-type]
+        summary = await loop.run(duration_s=5.0)
+        return summary.as_json(), hal.impacts_ns
+
+    doc, impacts_ns = asyncio.run(go())
+    trips = [f for f in doc["faults"] if f["code"] == "watchdog_trip"]
+    # the last heartbeat came within 5 ms before the stall
+    assert len(trips) == 1 and 2.045 <= trips[0]["t"] <= 2.05, doc["faults"]
+    assert doc["exit_reason"] == "duration"
+    last_second = sum(t >= 4_000_000_000 for t in impacts_ns)
+    # ~20 impacts a second at 15 A (fig. 4.3): driven again after the trip, not coasting
+    assert last_second >= 15, impacts_ns
+
+
 # --- auto against ideal on the same simulated bench (virtual time) -----------------------------
 
 

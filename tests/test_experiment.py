@@ -504,4 +504,10 @@ def test_the_plans_over_the_serial_hil_link(
     assert [s["t_s_set"] for s in scan["steps"]] == [0.0275, 0.0295]
     for s in scan["steps"]:
         assert s["settled"] and s["t_s"] == pytest.approx(s["t_s_set"], rel=1e-9)
-    assert sum(e.get("event") == "watchdog_trip" for e in board.events()) == trips_at_ready
+    # a heartbeat gap on a loaded machine (tests/test_link_hil.py holds the link to its
+    # timing) costs a plan a pause: the daemon arms the board again after every trip
+    events = board.events()
+    trips = [k for k, e in enumerate(events) if e.get("event") == "watchdog_trip"]
+    for k in trips[trips_at_ready:]:
+        modes = [e["mode"] for e in events[k + 1 :] if e.get("event") == "mode"]
+        assert modes[:2] == ["off", "partial"], events[k:]
