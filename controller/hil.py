@@ -87,6 +87,20 @@ def write_toml(path: Path, doc: Mapping[str, Mapping[str, Any]]) -> Path:
     return path
 
 
+NICE_ENV = "HAMMER_HIL_NICE"
+
+
+def _realtime_priority() -> None:
+    """In the child, before exec: the niceness $HAMMER_HIL_NICE names (a test session that
+    lowers its own priority gives it, so that its CPU-heavy tests never starve the board and
+    the daemon it tests). Without the privilege to lower a niceness, the inherited one."""
+    nice = os.environ.get(NICE_ENV)
+    if nice is None:
+        return
+    with contextlib.suppress(OSError, ValueError):
+        os.setpriority(os.PRIO_PROCESS, 0, int(nice))
+
+
 class Process:
     """A subprocess whose stdout and stderr are read as they come (lines kept, JSON lines
     of `json_from` parsed), with bounded waits that fail showing its last lines."""
@@ -100,11 +114,13 @@ class Process:
         stdin: bool = False,
         env: Mapping[str, str] | None = None,
         cwd: Path | None = None,
+        realtime: bool = False,
     ) -> None:
         self.name = name
         self.argv = argv
         self.proc = subprocess.Popen(
             argv,
+            preexec_fn=_realtime_priority if realtime else None,
             cwd=cwd,
             text=True,
             stdout=subprocess.PIPE,
@@ -281,7 +297,7 @@ class Board(Process):
                 argv += [flag] if value else []
             else:
                 argv += [flag, str(float(value))]
-        super().__init__(f"board ({link})", argv, json_from="stdout", stdin=True)
+        super().__init__(f"board ({link})", argv, json_from="stdout", stdin=True, realtime=True)
         self.first: dict[str, Any] | None = None
 
     @classmethod
@@ -556,7 +572,10 @@ class Daemon(Process):
             argv += ["--no-telemetry"]
         self.board = board
         try:
-            super().__init__(f"daemon {self.bench_id}", argv, json_from="stderr", env=env)
+            realtime = board is not None or clock == "real"
+            super().__init__(
+                f"daemon {self.bench_id}", argv, json_from="stderr", env=env, realtime=realtime
+            )
         except BaseException:
             if self.telemetry is not None:
                 self.telemetry.close()
