@@ -131,6 +131,40 @@ class HalConfig(BaseModel):
 Endpoint = Annotated[str, Field(pattern=ENDPOINT_PATTERN)]
 
 
+UserName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.@-]{1,64}$")]
+FilePath = Annotated[Path, Field(strict=False)]
+
+
+class AuthConfig(BaseModel):
+    """Who may reach the daemon (controller/network.py): the users of a Zenoh `user:password`
+    dictionary, all viewers, and the operators among them (with mutual TLS: certificates'
+    common names)."""
+
+    model_config = _Strict
+    users_file: FilePath | None = None
+    operators: list[UserName] = []
+    # the daemon's own name and password, where it joins a router that asks for them
+    user: UserName | None = None
+    password_file: FilePath | None = None
+
+    @model_validator(mode="after")
+    def _pair(self) -> AuthConfig:
+        if (self.user is None) != (self.password_file is None):
+            raise ValueError("telemetry.auth.user and password_file: both or neither")
+        return self
+
+
+class TlsConfig(BaseModel):
+    """The CA, the daemon's certificate and key (PEM); `mutual`: clients show a certificate
+    of that CA too, and its common name is their name for the roles."""
+
+    model_config = _Strict
+    ca: FilePath
+    cert: FilePath
+    key: FilePath
+    mutual: bool = False
+
+
 class TelemetryConfig(BaseModel):
     model_config = _Strict
     enabled: bool = True
@@ -139,6 +173,11 @@ class TelemetryConfig(BaseModel):
     connect: list[Endpoint] = []
     # impact and fault records kept for late joiners (zenoh-ext's advanced publisher)
     history: Annotated[int, Field(ge=0, le=1_000_000)] = 10_000
+    auth: AuthConfig | None = None
+    tls: TlsConfig | None = None
+    # endpoints off this machine without auth and TLS: refused unless this is set (and then
+    # a warning at every start)
+    insecure_network: bool = False
 
 
 class RecordingConfig(BaseModel):

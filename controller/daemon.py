@@ -20,8 +20,16 @@ import structlog
 
 from controller import package_version
 from controller.commands import Command, preview
-from controller.config import DaemonConfig
+from controller.config import DaemonConfig, TelemetryConfig
 from controller.loop import BenchLoop, FanOut, Sink
+from controller.network import (
+    Credentials,
+    NetworkConfigError,
+    Tls,
+    daemon_settings,
+    open_doors,
+    read_password,
+)
 from controller.recording import Recorder, RecorderSink
 from controller.sdnotify import Notifier
 from controller.strategies.online import DaemonStrategies
@@ -95,6 +103,32 @@ def configure_logging(status: StatusLine) -> structlog.stdlib.BoundLogger:
     return log
 
 
+def network_settings(tcfg: TelemetryConfig) -> tuple[dict[str, Any], list[str]]:
+    """The Zenoh settings of `[telemetry.auth]` and `[telemetry.tls]`, and the endpoints off
+    this machine that lack them (allowed only with `insecure_network`: a NetworkConfigError
+    names them otherwise)."""
+    auth, tls = tcfg.auth, tcfg.tls
+    doors = open_doors(tcfg.listen, tcfg.connect, auth=auth is not None, tls=tls is not None)
+    if doors and not tcfg.insecure_network:
+        raise NetworkConfigError(
+            "refused: an endpoint off this machine needs auth and TLS (or [telemetry] "
+            "insecure_network = true): " + "; ".join(doors)
+        )
+    if tls is not None and auth is None:
+        raise NetworkConfigError(
+            "telemetry.tls without telemetry.auth: who may command? (add [telemetry.auth])"
+        )
+    if auth is None:
+        return {}, doors
+    own = None
+    if auth.user is not None and auth.password_file is not None:
+        password = read_password("telemetry.auth.password_file", auth.password_file)
+        own = Credentials(auth.user, password)
+    files = Tls(tls.ca, tls.cert, tls.key, tls.mutual) if tls is not None else None
+    settings = daemon_settings(tcfg.bench_id, auth.users_file, auth.operators, files, own)
+    return settings, doors
+
+
 async def run_daemon(
     cfg: DaemonConfig,
     *,
@@ -114,7 +148,10 @@ async def run_daemon(
     session = None
     running = asyncio.get_running_loop()
     if cfg.telemetry.enabled:
-        session = open_session(cfg.telemetry.listen, cfg.telemetry.connect)
+        settings, doors = network_settings(cfg.telemetry)
+        if doors:
+            log.warning("insecure network", endpoints=doors)
+        session = open_session(cfg.telemetry.listen, cfg.telemetry.connect, settings)
         if bench_id_taken(session, cfg.telemetry.bench_id):
             session.close()  # type: ignore[no-untyped-call]
             raise OSError(
@@ -159,7 +196,24 @@ async def run_daemon(
         def refused(name: str, why: str) -> None:
             log.warning("command refused", name=name, error=why)
 
-        server = CommandServer(session, cfg.telemetry.bench_id, handle, refused)
+        def audit(name: str, value: Any, reply: dict[str, Any], source: str | None) -> None:
+            doc = {
+                "command": name,
+                "value": preview(value) if value is not None else None,
+                "ok": bool(reply.get("ok")),
+                "error": reply.get("error"),
+                # who: the sender's Zenoh id if its query carries one; the authenticated user
+                # is the access control's business and Zenoh does not hand it to a queryable
+                "source_zid": source,
+            }
+            if telemetry is not None:  # published from the loop's thread, as every record
+                running.call_soon_threadsafe(publish_audit, doc)
+
+        def publish_audit(doc: dict[str, Any]) -> None:
+            if telemetry is not None:  # (device time: on the loop's thread only)
+                telemetry.audit({"t": loop.hal.now() / 1e9 if loop.running else None, **doc})
+
+        server = CommandServer(session, cfg.telemetry.bench_id, handle, refused, audit)
     notifier = Notifier()
 
     def ready() -> None:

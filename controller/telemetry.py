@@ -19,7 +19,7 @@ from __future__ import annotations
 import collections
 import json
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,15 +29,21 @@ import zenoh.ext as ze
 from controller.commands import MAX_PAYLOAD_BYTES, Command, CommandError, oversize, parse
 
 SCHEMA = 1
-RELIABLE_KINDS = ("impact", "fault", "summary")
+RELIABLE_KINDS = ("impact", "fault", "summary", "audit")
 DROPPABLE_KINDS = ("state", "samples/current", "loop")
 
 
-def zenoh_config(listen: Sequence[str], connect: Sequence[str]) -> zenoh.Config:
-    """Peer mode, no multicast scouting: the daemon is found only where it is told to be."""
+def zenoh_config(
+    listen: Sequence[str], connect: Sequence[str], settings: Mapping[str, Any] | None = None
+) -> zenoh.Config:
+    """Peer mode, no scouting: the daemon is found only where it is told to be, and a peer
+    never learns of another from it (gossip off: a client would connect to a stranger's
+    endpoint directly, past the daemon's access control). `settings`: more entries by their
+    paths (controller/network.py: auth, TLS, access control)."""
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     # a peer not there yet (a recorder started before its daemon) is found within a second
@@ -45,13 +51,17 @@ def zenoh_config(listen: Sequence[str], connect: Sequence[str]) -> zenoh.Config:
         "connect/retry",
         '{"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}',
     )
+    for path, value in (settings or {}).items():
+        conf.insert_json5(path, json.dumps(value))
     return conf
 
 
-def open_session(listen: Sequence[str], connect: Sequence[str]) -> zenoh.Session:
+def open_session(
+    listen: Sequence[str], connect: Sequence[str], settings: Mapping[str, Any] | None = None
+) -> zenoh.Session:
     """A session, or a clear error naming the endpoints."""
     try:
-        return zenoh.open(zenoh_config(listen, connect))
+        return zenoh.open(zenoh_config(listen, connect, settings))
     except Exception as exc:  # zenoh raises ZError with the cause in its text
         raise OSError(
             f"zenoh: cannot open a session listening on {list(listen)} and connecting to "
@@ -59,9 +69,9 @@ def open_session(listen: Sequence[str], connect: Sequence[str]) -> zenoh.Session
         ) from None
 
 
-def open_client(connect: str) -> zenoh.Session:
+def open_client(connect: str, settings: Mapping[str, Any] | None = None) -> zenoh.Session:
     """A client-side session that listens nowhere and connects to one endpoint."""
-    return open_session([], [connect])
+    return open_session([], [connect], settings)
 
 
 def encode(doc: dict[str, Any]) -> bytes:
@@ -139,6 +149,10 @@ class Telemetry:
     def summary(self, doc: dict[str, Any]) -> None:
         """The run's end: impacts, v_avg_last100, t_s_final, exit_reason."""
         self._record("summary", doc)
+
+    def audit(self, doc: dict[str, Any]) -> None:
+        """A command and its outcome (thread-safe: from Zenoh's thread)."""
+        self._record("audit", doc)
 
     def _record(self, kind: str, doc: dict[str, Any]) -> None:
         payload = encode(doc)
@@ -224,14 +238,16 @@ class Telemetry:
 
 
 Handler = Callable[[Command], dict[str, Any]]
+# (command name, its value or None, the reply, the sender's Zenoh id when its query says it)
+Audit = Callable[[str, Any, dict[str, Any], str | None], None]
 
 
 class CommandServer:
     """Queryables on hammer/<bench_id>/cmd/<name>. The payload is checked here, on Zenoh's
     thread (controller/commands.py: at most 4 KiB, `{"value": …}` or empty, a value of the
     command's kind); `handle(command)` gets only what passed, and answers `{"ok": true, …}` or
-    `{"ok": false, "error": …}`. Every query gets exactly one reply, whatever happens.
-    `handle` must be thread-safe (the daemon hands it to its loop)."""
+    `{"ok": false, "error": …}`. Every query gets exactly one reply, whatever happens, and then
+    `audit` hears of it. `handle` must be thread-safe (the daemon hands it to its loop)."""
 
     def __init__(
         self,
@@ -239,22 +255,31 @@ class CommandServer:
         bench_id: str,
         handle: Handler,
         refused: Callable[[str, str], None] | None = None,
+        audit: Audit | None = None,
     ) -> None:
         self.prefix = f"hammer/{bench_id}/cmd"
         self._handle = handle
         self._refused = refused  # (name, why) of each command refused here
+        self._audit = audit
         self._queryable = session.declare_queryable(f"{self.prefix}/*", self._on_query)
 
     def _on_query(self, query: zenoh.Query) -> None:
+        name, value = str(query.key_expr).removeprefix(self.prefix + "/")[:32], None
         try:
-            name = str(query.key_expr).removeprefix(self.prefix + "/")
-            reply = self._answer(name, query.payload)
+            command, reply = self._answer(name, query.payload)
+            value = command.value if command is not None else None
             text = json.dumps({"schema": SCHEMA, **reply}, allow_nan=False)
         except Exception as exc:  # one reply, whatever went wrong (never the value back)
-            text = json.dumps({"schema": SCHEMA, "ok": False, "error": type(exc).__name__})
+            reply = {"ok": False, "error": type(exc).__name__}
+            text = json.dumps({"schema": SCHEMA, **reply})
         query.reply(query.key_expr, text.encode())
+        if self._audit is not None:
+            info = query.source_info  # set by the sender, if at all: a claim, not a proof
+            self._audit(name, value, reply, str(info.source_id.zid) if info else None)
 
-    def _answer(self, name: str, payload: zenoh.ZBytes | None) -> dict[str, Any]:
+    def _answer(
+        self, name: str, payload: zenoh.ZBytes | None
+    ) -> tuple[Command | None, dict[str, Any]]:
         size = len(payload) if payload is not None else 0
         try:
             if size > MAX_PAYLOAD_BYTES:  # refused by its length, never copied out
@@ -262,12 +287,12 @@ class CommandServer:
             command = parse(name, payload.to_bytes() if payload is not None else b"")
         except CommandError as exc:
             if self._refused is not None:
-                self._refused(name[:32], str(exc))
-            return {"ok": False, "error": str(exc)}
+                self._refused(name, str(exc))
+            return None, {"ok": False, "error": str(exc)}
         try:
-            return self._handle(command)
+            return command, self._handle(command)
         except Exception as exc:  # a command must answer, whatever went wrong
-            return {"ok": False, "error": f"{command.name}: {type(exc).__name__}"}
+            return command, {"ok": False, "error": f"{command.name}: {type(exc).__name__}"}
 
     def close(self) -> None:
         self._queryable.undeclare()  # type: ignore[no-untyped-call]

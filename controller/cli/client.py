@@ -4,12 +4,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 from typing import Any
 
-from controller.cli.common import EXIT_OK, POSITIVE, fail
+from controller.cli.common import (
+    EXIT_OK,
+    POSITIVE,
+    add_credential_flags,
+    fail,
+    session_settings,
+)
 from controller.commands import COMMANDS
+from controller.network import USER_ENV
 
 EXIT_REFUSED, EXIT_NO_DAEMON = 1, 3
 
@@ -40,6 +48,7 @@ def _add_client_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--timeout", type=POSITIVE, default=3.0, metavar="S", help="how long to wait for a reply"
     )
+    add_credential_flags(p)
 
 
 def _ask(
@@ -55,7 +64,7 @@ def _ask(
         fail(args, f"--bench-id {args.bench_id!r}: 1 to 64 of A-Z, a-z, 0-9, _ and -")
     from controller import telemetry
 
-    session = telemetry.open_client(args.connect)
+    session = telemetry.open_client(args.connect, session_settings(args))
     try:
         reply = telemetry.query(session, args.bench_id, name, value, timeout_s=args.timeout)
         if reply is not None and last_impact:
@@ -64,6 +73,17 @@ def _ask(
         return reply
     finally:
         session.close()  # type: ignore[no-untyped-call]
+
+
+def _no_reply(args: argparse.Namespace) -> str:
+    """Why a query may go unanswered: no daemon, or (auth on) one that let this one not in."""
+    text = f"no daemon answered on {args.connect} (bench {args.bench_id})"
+    if args.user or args.ca or os.environ.get(USER_ENV):
+        text += (
+            ": or its access control dropped the query (a wrong user or password, a "
+            "certificate of another CA; a viewer may only ask status and config)"
+        )
+    return text
 
 
 def _fixed(value: Any, scale: float, digits: int) -> str:
@@ -117,10 +137,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
     reply = _ask(args, "status", None, last_impact=True)
     if reply is None:
-        print(
-            f"hammer status: no daemon answered on {args.connect} (bench {args.bench_id})",
-            file=sys.stderr,
-        )
+        print(f"hammer status: {_no_reply(args)}", file=sys.stderr)
         return EXIT_NO_DAEMON
     if args.json:
         print(json.dumps(reply))
@@ -141,10 +158,7 @@ def cmd_cmd(args: argparse.Namespace) -> int:
             value = args.value  # a bare word: a mode name
     reply = _ask(args, args.name, value)
     if reply is None:
-        print(
-            f"hammer cmd: no daemon answered on {args.connect} (bench {args.bench_id})",
-            file=sys.stderr,
-        )
+        print(f"hammer cmd: {_no_reply(args)}", file=sys.stderr)
         return EXIT_NO_DAEMON
     print(json.dumps(reply))
     return EXIT_OK if reply.get("ok") else EXIT_REFUSED

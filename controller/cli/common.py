@@ -229,3 +229,29 @@ def progress_bar(label: str) -> Callable[[int, int], None] | None:
         sys.stderr.flush()
 
     return show
+
+
+def add_credential_flags(p: argparse.ArgumentParser) -> None:
+    """Who this client is to a daemon with auth and TLS (README, "Who may command")."""
+    g = p.add_argument_group("credentials (a daemon with [telemetry.auth] / [telemetry.tls])")
+    g.add_argument("--user", metavar="NAME", help="the user name ($HAMMER_ZENOH_USER)")
+    g.add_argument(
+        "--password-file",
+        type=Path,
+        metavar="FILE",
+        help="its password, the first line of a file only you can read ($HAMMER_ZENOH_PASSWORD)",
+    )
+    g.add_argument("--ca", type=Path, metavar="CA.pem", help="the CA of the daemon's certificate")
+    g.add_argument("--cert", type=Path, metavar="CERT.pem", help="mutual TLS: this client's")
+    g.add_argument("--key", type=Path, metavar="KEY.pem", help="mutual TLS: its private key")
+
+
+def session_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The Zenoh settings of the credential flags (an error naming the flag: exit 2)."""
+    from controller.network import NetworkConfigError, client_credentials
+
+    try:
+        creds = client_credentials(args.user, args.password_file, args.ca, args.cert, args.key)
+    except NetworkConfigError as err:
+        fail(args, str(err))
+    return creds.settings()

@@ -26,10 +26,12 @@ from controller.cli.common import (
     EXIT_OK,
     POSITIVE,
     SEED,
+    add_credential_flags,
     add_json_flag,
     emit_json,
     fail,
     output_dir,
+    session_settings,
     warn,
 )
 
@@ -143,6 +145,7 @@ def _add_plan_flags(p: argparse.ArgumentParser) -> None:
         metavar="EP",
         help=f"its endpoint, repeatable; default {DEFAULT_LISTEN}",
     )
+    add_credential_flags(p)
     g.add_argument("--bench-id", default="bench0", metavar="ID", help="its bench id")
     g.add_argument(
         "--timeout", type=POSITIVE, default=3.0, metavar="S", help="how long a reply may take"
@@ -286,11 +289,12 @@ def _open_bench(args: argparse.Namespace, out: Path) -> tuple[Bench, Any, Daemon
 
     connect = _endpoints(args)
     bench_id = _bench_id(args, args.bench_id)
-    bench = ZenohBench(connect, bench_id, timeout_s=args.timeout)
+    settings = session_settings(args)
+    bench = ZenohBench(connect, bench_id, timeout_s=args.timeout, settings=settings)
     try:
         cfg = bench.config()
         _check_drive(args, cfg)
-        return bench, RemoteRecorder(mcap, bench_id, connect), cfg
+        return bench, RemoteRecorder(mcap, bench_id, connect, settings), cfg
     except BaseException:
         bench.close()
         raise

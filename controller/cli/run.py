@@ -196,6 +196,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     from controller import daemon
     from controller.config import RUN_FLAGS, load_config
+    from controller.network import NetworkConfigError
 
     _refuse_contradictions(args)
     cfg = load_config(args.config, {dest: getattr(args, dest) for dest in RUN_FLAGS})
@@ -214,7 +215,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 cfg, duration_s=args.duration, impacts=args.impacts, status_line=args.status
             )
         )
-    except OSError as exc:  # the Zenoh session could not open (a port taken, …)
+    except (OSError, NetworkConfigError) as exc:  # a port taken, an open door, …
         fail(args, str(exc))
     daemon.write_summary(doc, args.summary_json)
     reason = str(doc["exit_reason"])

@@ -14,12 +14,14 @@ from controller.cli.common import (
     EXIT_OK,
     NONNEG,
     POSITIVE,
+    add_credential_flags,
     add_json_flag,
     emit_json,
     fail,
     new_file,
     output_dir,
     output_file,
+    session_settings,
 )
 
 BENCH_DEFAULT = "bench0"
@@ -34,6 +36,7 @@ def _add_network_flags(p: argparse.ArgumentParser) -> None:
         metavar="EP",
         help=f"a daemon's (or a router's) endpoint, repeatable; default {DEFAULT_LISTEN}",
     )
+    add_credential_flags(p)
 
 
 def _endpoints(args: argparse.Namespace, flag: str = "connect") -> list[str]:
@@ -46,6 +49,24 @@ def _endpoints(args: argparse.Namespace, flag: str = "connect") -> list[str]:
         if not re.match(ENDPOINT_PATTERN, ep):
             fail(args, f"--{flag} {ep!r}: not an endpoint (e.g. tcp/127.0.0.1:7448)")
     return list(given)
+
+
+def _loopback_host(args: argparse.Namespace, what: str) -> None:
+    """A page or a WebSocket that can send commands is served on this machine only: it has
+    no TLS and no token of its own (its commands go out with this client's credentials)."""
+    import ipaddress
+
+    host = args.host.strip("[]")
+    try:
+        local = host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        local = False
+    if not local:
+        fail(
+            args,
+            f"--host {args.host}: {what} serves this machine only (it has no TLS and no token): "
+            f"reach it from elsewhere through ssh -L {args.port}:127.0.0.1:{args.port} <bench PC>",
+        )
 
 
 def _bench_id(args: argparse.Namespace, value: str) -> str:
@@ -169,7 +190,8 @@ def cmd_dash(args: argparse.Namespace) -> int:
 
     from controller.watch.dashboard import serve
 
-    connect = _endpoints(args)
+    _loopback_host(args, "the dashboard")
+    connect, settings = _endpoints(args), session_settings(args)
     preselect = None if args.bench_id is None else _bench_id(args, args.bench_id)
     if args.screenshot is not None:
         output_file(args, "--screenshot", args.screenshot)
@@ -199,6 +221,7 @@ def cmd_dash(args: argparse.Namespace) -> int:
                 allow_commands=args.allow_commands,
                 ready=ready,
                 stop=stop,
+                settings=settings,
             )
         )
         if args.screenshot is not None or args.duration is not None:
@@ -225,11 +248,14 @@ def cmd_foxglove(args: argparse.Namespace) -> int:
 
     from controller.watch.foxglove import Bridge
 
+    _loopback_host(args, "the Foxglove bridge")
     bench = _bench_id(args, args.bench_id)
     connect = _endpoints(args)
     stopped = _stop_flag()
     try:
-        bridge = Bridge(connect, bench, args.host, args.port, args.allow_commands)
+        bridge = Bridge(
+            connect, bench, args.host, args.port, args.allow_commands, session_settings(args)
+        )
     except RuntimeError as err:  # the port is taken
         fail(args, f"--host {args.host} --port {args.port}: {err}")
     print(f"hammer foxglove: ws://{args.host}:{bridge.port} (bench {bench})", file=sys.stderr)
@@ -275,7 +301,10 @@ def cmd_record(args: argparse.Namespace) -> int:
             sys.stderr.write(f"\r{args.out}: {written.get('impact', 0)} impacts ")
             sys.stderr.flush()
 
-    result = record(args.out, bench, connect, args.duration, lambda: bool(stopped), progress)
+    settings = session_settings(args)
+    result = record(
+        args.out, bench, connect, args.duration, lambda: bool(stopped), progress, settings
+    )
     written = result["written"]
     if tty:
         sys.stderr.write("\n")

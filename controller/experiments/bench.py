@@ -20,7 +20,7 @@ import json
 import queue
 import threading
 import time
-from collections.abc import Awaitable
+from collections.abc import Awaitable, Mapping
 from typing import Any, Protocol, TypeVar
 
 from controller.commands import CommandError, parse
@@ -182,7 +182,13 @@ class SimBench:
 class ZenohBench:
     """A daemon over Zenoh: `hammer/<bench_id>/cmd/<name>`, `…/impact`, `…/alive`."""
 
-    def __init__(self, connect: list[str], bench_id: str, timeout_s: float = 3.0) -> None:
+    def __init__(
+        self,
+        connect: list[str],
+        bench_id: str,
+        timeout_s: float = 3.0,
+        settings: Mapping[str, Any] | None = None,
+    ) -> None:
         import zenoh
         import zenoh.ext as ze
 
@@ -190,7 +196,7 @@ class ZenohBench:
 
         self.bench_id, self.timeout_s = bench_id, timeout_s
         self._query = query
-        self.session = open_session([], connect)
+        self.session = open_session([], connect, settings)
         self._impacts: queue.Queue[dict[str, Any]] = queue.Queue()
         self._present = threading.Event()
         self.gone: str | None = None  # why the daemon is gone

@@ -21,6 +21,7 @@ import dataclasses
 import json
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from typing import Any
@@ -93,8 +94,10 @@ def references(config: dict[str, Any]) -> dict[str, Any]:
 class Watcher:
     """The Zenoh side: subscribers on every bench, the status poll, the config fetch."""
 
-    def __init__(self, connect: list[str], preselect: str | None) -> None:
-        self.session = open_session([], connect)
+    def __init__(
+        self, connect: list[str], preselect: str | None, settings: Mapping[str, Any] | None = None
+    ) -> None:
+        self.session = open_session([], connect, settings)
         self.benches: dict[str, BenchView] = {}
         self.malformed = 0
         self.preselect = preselect
@@ -374,9 +377,10 @@ async def serve(
     allow_commands: bool,
     ready: Any = None,
     stop: asyncio.Event | None = None,
+    settings: Mapping[str, Any] | None = None,
 ) -> None:
     """Serve until `stop` is set (or forever)."""
-    watcher = Watcher(connect, preselect)
+    watcher = Watcher(connect, preselect, settings)
     dashboard = Dashboard(watcher, allow_commands)
     runner = web.AppRunner(dashboard.app, access_log=None)
     await runner.setup()

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import foxglove
@@ -43,10 +44,16 @@ def _schema(doc: dict[str, Any]) -> foxglove.Schema:
 
 class Bridge:
     def __init__(
-        self, connect: list[str], bench_id: str, host: str, port: int, allow_commands: bool
+        self,
+        connect: list[str],
+        bench_id: str,
+        host: str,
+        port: int,
+        allow_commands: bool,
+        settings: Mapping[str, Any] | None = None,
     ) -> None:
         self.bench_id = bench_id
-        self.session = open_session([], connect)
+        self.session = open_session([], connect, settings)
         self.context = foxglove.Context()
         self.malformed = 0
         self.forwarded = 0

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +29,15 @@ GONE_GRACE_S = 1.0  # after the summary or the token's withdrawal: the last reco
 class RemoteRecorder:
     """Subscribers on `hammer/<bench_id>/…` feeding a Recorder."""
 
-    def __init__(self, out: Path, bench_id: str, connect: list[str]) -> None:
+    def __init__(
+        self,
+        out: Path,
+        bench_id: str,
+        connect: list[str],
+        settings: Mapping[str, Any] | None = None,
+    ) -> None:
         self.bench_id = bench_id
-        self.session = open_session([], connect)
+        self.session = open_session([], connect, settings)
         self.recorder = Recorder(out, bench_id, version=package_version())
         self.malformed = 0
         self.ended_at: float | None = None  # monotonic: the daemon said its run is over
@@ -104,9 +110,10 @@ def record(
     duration_s: float | None,
     stop: Callable[[], bool],
     progress: Callable[[dict[str, int]], None] | None = None,
+    settings: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Record until the duration, a stop, or the daemon's end; what was written."""
-    remote = RemoteRecorder(out, bench_id, connect)
+    remote = RemoteRecorder(out, bench_id, connect, settings)
     t_end = None if duration_s is None else time.monotonic() + duration_s
     why = "stopped"
     try:

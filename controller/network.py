@@ -1,0 +1,318 @@
+"""Who may reach a daemon over Zenoh: the users file and its roles, the access-control config
+the daemon makes from them (default deny), TLS, the clients' credentials, and the rule that a
+network endpoint needs authentication and TLS both.
+
+Roles: a *viewer* subscribes to `hammer/<id>/**` (telemetry, liveliness, the late joiners'
+history) and queries `cmd/status` and `cmd/config`; an *operator* may query every `cmd/*`
+besides. Nobody but the daemon puts on its keys or declares its liveliness token: there is no
+rule that lets a put or a token in (ingress), only rules that let the daemon's own out
+(egress), so a viewer's put on `hammer/<id>/impact` stops at the daemon.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import stat
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+READ_COMMANDS = ("status", "config")  # what a viewer may ask
+# a Zenoh dictionary line is `user:password`; names as the ACL's subjects take them
+PASSWORD_ENV = "HAMMER_ZENOH_PASSWORD"
+USER_ENV = "HAMMER_ZENOH_USER"
+
+
+class NetworkConfigError(ValueError):
+    """A bad auth, TLS or endpoint setting: one line naming the field and the value."""
+
+
+# --- files that hold secrets ------------------------------------------------------------------
+
+
+def private_file(field: str, path: Path) -> Path:
+    """`path`, a regular file that only its owner may read (else an error naming `field`)."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise NetworkConfigError(f"{field} = '{path}': no such file") from None
+    except OSError as exc:
+        raise NetworkConfigError(f"{field} = '{path}': cannot read it ({exc.strerror})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise NetworkConfigError(f"{field} = '{path}': not a regular file")
+    if st.st_mode & 0o077:
+        raise NetworkConfigError(
+            f"{field} = '{path}': readable by group or others (mode "
+            f"{stat.S_IMODE(st.st_mode):04o}): chmod 600 it"
+        )
+    return path
+
+
+def read_users(path: Path, field: str = "telemetry.auth.users_file") -> list[str]:
+    """The user names in a Zenoh `user:password` dictionary (one per line), in file order."""
+    private_file(field, path)
+    names: list[str] = []
+    for k, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        user, sep, password = line.partition(":")
+        if not sep or not user or not password or user != user.strip():
+            raise NetworkConfigError(f"{field} = '{path}', line {k}: not `user:password`")
+        if user in names:
+            raise NetworkConfigError(f"{field} = '{path}', line {k}: user {user!r} again")
+        names.append(user)
+    if not names:
+        raise NetworkConfigError(f"{field} = '{path}': no users")
+    return names
+
+
+def read_password(field: str, path: Path) -> str:
+    """The first line of a private password file."""
+    private_file(field, path)
+    lines = path.read_text().splitlines()
+    if not lines or not lines[0]:
+        raise NetworkConfigError(f"{field} = '{path}': empty (the password is its first line)")
+    return lines[0]
+
+
+# --- endpoints ---------------------------------------------------------------------------------
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint (`proto/host:port[#config]`) stays on this machine."""
+    proto, _, rest = endpoint.partition("/")
+    if proto in ("unixsock-stream", "unixpipe"):
+        return True
+    address = rest.split("#", 1)[0].split("?", 1)[0]
+    host = address.rsplit(":", 1)[0] if ":" in address else address
+    host = host.strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: whatever it resolves to, it is the network
+
+
+def open_doors(
+    listen: Sequence[str], connect: Sequence[str], *, auth: bool, tls: bool
+) -> list[str]:
+    """What each endpoint off this machine lacks: `tcp/0.0.0.0:7448 (listen): no
+    authentication ([telemetry.auth]), no TLS ([telemetry.tls])`; none for loopback ones."""
+    doors = []
+    for role, endpoints in (("listen", listen), ("connect", connect)):
+        for ep in endpoints:
+            if is_loopback(ep):
+                continue
+            lacks = [] if auth else ["authentication ([telemetry.auth])"]
+            if not tls:
+                lacks.append("TLS ([telemetry.tls])")
+            elif not ep.startswith(("tls/", "quic/")):
+                lacks.append("TLS on it (a tls/ endpoint)")
+            if lacks:
+                doors.append(f"{ep} ({role}): no {', no '.join(lacks)}")
+    return doors
+
+
+# --- the daemon's side -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Roles:
+    """Who is who: the users of the dictionary (all of them viewers), the operators among
+    them, and with mutual TLS the certificates' common names that are operators."""
+
+    users: tuple[str, ...]
+    operators: tuple[str, ...]
+    mutual_tls: bool = False
+
+
+def access_control(bench_id: str, roles: Roles) -> dict[str, Any]:
+    """Zenoh's `access_control` section for one daemon: default deny, the viewers' and the
+    operators' rules, ingress and egress apart."""
+    own = f"hammer/{bench_id}"
+    reads = [f"{own}/cmd/{name}" for name in READ_COMMANDS]
+    history = f"{own}/*/@adv/**"  # zenoh-ext's caches and miss recovery (impact, fault, …)
+
+    def rule(rule_id: str, messages: list[str], flow: str, keys: list[str]) -> dict[str, Any]:
+        return {
+            "id": rule_id,
+            "messages": messages,
+            "flows": [flow],
+            "permission": "allow",
+            "key_exprs": keys,
+        }
+
+    viewer_rules = [
+        # what a viewer declares on the daemon: subscriptions and queries for liveliness
+        rule(
+            "viewer_subscribe",
+            ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+            "ingress",
+            ["hammer/**"],
+        ),
+        rule("viewer_read", ["query"], "ingress", [*reads, history]),
+        # what the daemon sends a viewer: its records, tokens, queryables and replies
+        rule("daemon_publishes", ["put", "delete", "liveliness_token"], "egress", [f"{own}/**"]),
+        rule("daemon_answers", ["declare_queryable"], "egress", [f"{own}/cmd/*", history]),
+        rule("daemon_replies_read", ["reply"], "egress", [*reads, history]),
+    ]
+    operator_rules = [
+        rule("operator_command", ["query"], "ingress", [f"{own}/cmd/*"]),
+        rule("daemon_replies_command", ["reply"], "egress", [f"{own}/cmd/*"]),
+    ]
+    subjects: list[dict[str, Any]] = []
+    viewers: list[str] = []
+    operators: list[str] = []
+    if roles.users:
+        subjects.append({"id": "users", "usernames": list(roles.users)})
+        viewers.append("users")
+        if roles.operators:
+            subjects.append({"id": "operator_users", "usernames": list(roles.operators)})
+            operators.append("operator_users")
+    if roles.mutual_tls:  # a certificate of the CA is a viewer's, its common name says more
+        subjects.append({"id": "certificates", "link_protocols": ["tls"]})
+        viewers.append("certificates")
+        if roles.operators:
+            names = list(roles.operators)
+            subjects.append({"id": "operator_certificates", "cert_common_names": names})
+            operators.append("operator_certificates")
+    policies = [{"id": "viewers", "rules": [r["id"] for r in viewer_rules], "subjects": viewers}]
+    if operators:
+        policies.append(
+            {
+                "id": "operators",
+                "rules": [r["id"] for r in viewer_rules + operator_rules],
+                "subjects": operators,
+            }
+        )
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": viewer_rules + operator_rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+# --- settings for a session --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Tls:
+    """The CA that signs the other side, and this side's certificate and key (a listener's
+    always; a client's for mutual TLS)."""
+
+    ca: Path | None = None
+    cert: Path | None = None
+    key: Path | None = None
+    mutual: bool = False
+
+
+def tls_settings(tls: Tls, *, listening: bool) -> dict[str, Any]:
+    """Zenoh's `transport/link/tls/*` entries for one side."""
+    side = "listen" if listening else "connect"
+    out: dict[str, Any] = {}
+    if tls.ca is not None:
+        out["transport/link/tls/root_ca_certificate"] = str(tls.ca)
+    if tls.cert is not None and tls.key is not None:
+        out[f"transport/link/tls/{side}_certificate"] = str(tls.cert)
+        out[f"transport/link/tls/{side}_private_key"] = str(tls.key)
+    if tls.mutual:
+        out["transport/link/tls/enable_mtls"] = True
+    return out
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """A client's proof of who it is: a user and password (the dictionary's), TLS files."""
+
+    user: str | None = None
+    password: str | None = None
+    tls: Tls | None = None
+
+    def settings(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        if self.user is not None and self.password is not None:
+            out["transport/auth/usrpwd"] = {"user": self.user, "password": self.password}
+        if self.tls is not None:
+            out |= tls_settings(self.tls, listening=False)
+        return out
+
+
+def client_credentials(
+    user: str | None,
+    password_file: Path | None,
+    ca: Path | None,
+    cert: Path | None,
+    key: Path | None,
+    environ: Mapping[str, str] = os.environ,
+) -> Credentials:
+    """A client's credentials from its flags, the password from a private file or from
+    $HAMMER_ZENOH_PASSWORD (never the command line); errors name the flag."""
+    user = user if user is not None else environ.get(USER_ENV) or None
+    password = None
+    if password_file is not None:
+        password = read_password("--password-file", password_file)
+    elif user is not None:
+        password = environ.get(PASSWORD_ENV) or None
+        if password is None:
+            raise NetworkConfigError(
+                f"--user {user}: no password (--password-file FILE, or ${PASSWORD_ENV})"
+            )
+    if password is not None and user is None:
+        raise NetworkConfigError(f"--password-file: whose? (--user NAME, or ${USER_ENV})")
+    if (cert is None) != (key is None):
+        raise NetworkConfigError("--cert and --key: both or neither (mutual TLS)")
+    for flag, path in (("--ca", ca), ("--cert", cert)):
+        if path is not None and not path.is_file():
+            raise NetworkConfigError(f"{flag} {path}: no such file")
+    if key is not None:
+        private_file("--key", key)
+    tls = Tls(ca, cert, key, mutual=cert is not None) if ca or cert else None
+    return Credentials(user, password, tls)
+
+
+def daemon_settings(
+    bench_id: str,
+    users_file: Path | None,
+    operators: Sequence[str],
+    tls: Tls | None,
+    own: Credentials | None = None,
+) -> dict[str, Any]:
+    """Zenoh settings for a daemon with auth (`users_file` and/or mutual TLS) and TLS: the
+    dictionary, the generated access control, the listener's certificate; `own` is the
+    daemon's name and password where it joins a router. Files are checked here."""
+    mutual = tls is not None and tls.mutual
+    users = tuple(read_users(users_file)) if users_file is not None else ()
+    if not users and not mutual:
+        raise NetworkConfigError(
+            "telemetry.auth: who are the users? (users_file, or tls.mutual = true)"
+        )
+    for name in operators:
+        if name not in users and not mutual:
+            raise NetworkConfigError(
+                f"telemetry.auth.operators: {name!r} is not a user in '{users_file}'"
+            )
+    out: dict[str, Any] = {}
+    usrpwd: dict[str, str] = {}
+    if users_file is not None:
+        usrpwd["dictionary_file"] = str(users_file)
+    if own is not None and own.user is not None and own.password is not None:
+        usrpwd |= {"user": own.user, "password": own.password}
+    if usrpwd:
+        out["transport/auth/usrpwd"] = usrpwd
+    if tls is not None:
+        for field, path in (("ca", tls.ca), ("cert", tls.cert)):
+            if path is not None and not path.is_file():
+                raise NetworkConfigError(f"telemetry.tls.{field} = '{path}': no such file")
+        if tls.key is not None:
+            private_file("telemetry.tls.key", tls.key)
+        out |= tls_settings(tls, listening=True)
+        if tls.cert is not None and tls.key is not None:  # the same pair when it connects
+            out["transport/link/tls/connect_certificate"] = str(tls.cert)
+            out["transport/link/tls/connect_private_key"] = str(tls.key)
+    out["access_control"] = access_control(bench_id, Roles(users, tuple(operators), mutual))
+    return out
