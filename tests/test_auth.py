@@ -27,7 +27,7 @@ from controller.network import (
     open_doors,
     read_users,
 )
-from controller.telemetry import open_client, query
+from controller.telemetry import open_client, query, recent_records
 
 pytestmark = pytest.mark.xdist_group("auth")
 
@@ -109,6 +109,8 @@ def test_a_viewer_watches_an_operator_commands_and_strangers_get_nothing(
     assert after["mode"] == "partial" and after["t_s"] == t_s_before
     assert after["driving"] and after["stopped_reason"] is None, after
     assert _wait(lambda: len(seen) >= 3, 10.0), "the viewer saw no impact records"
+    history = recent_records(viewer, bench, "impact", 1000)  # zenoh-ext's cache, from seq 1
+    assert history and history[0]["seq"] == 1, history[:1]
 
     # a viewer's put on the daemon's keys reaches no one; a token of its own neither
     heard: list[dict[str, Any]] = []

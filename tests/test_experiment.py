@@ -32,10 +32,6 @@ from estimator import closed_form as cf
 from estimator.params import HammerParams
 
 HAMMER = [sys.executable, "-m", "controller.cli"]
-# one worker runs these and the HIL kit's inner session one after the other (`make test`:
-# --dist loadgroup): an in-process plan takes a core at 100 %, and beside the kit's two
-# workers of real-time links it starved a board for 101 ms (a lost link) on 2 cores
-pytestmark = pytest.mark.xdist_group("cores")
 
 
 def _closed_form_hz(current_A: float) -> float:

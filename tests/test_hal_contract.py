@@ -30,7 +30,14 @@ from hal.serial import SerialHal
 from hal.types import CoilCommand, CurrentSamples, Event, FaultEvent, ImpactEvent, ReflexPolicy
 
 PARAMS = HammerParams()
-BACKENDS = ["sim", "serial", "can-virtual", "can-hammer_tcp"]
+# the board in a thread of this process, in real time: one such test at a time (conftest.py)
+BACKENDS = [
+    "sim",
+    *(
+        pytest.param(b, marks=pytest.mark.realtime)
+        for b in ("serial", "can-virtual", "can-hammer_tcp")
+    ),
+]
 # the boards are threads of this (busy) test process: a watchdog that a starved thread does
 # not trip by accident (the trip itself is tested below, on purpose, with this same value)
 WATCHDOG_NS = 300_000_000

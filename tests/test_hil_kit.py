@@ -95,7 +95,7 @@ def test_the_readme_example_is_the_file_users_copy() -> None:
     assert block is not None and block.group(1) == EXAMPLE.read_text()
 
 
-@pytest.mark.xdist_group("cores")  # never beside the experiment tests (tests/test_experiment.py)
+@pytest.mark.realtime  # its inner session starts boards (tests/conftest.py)
 def test_users_run_the_kit_from_outside_the_repo(tmp_path: Path) -> None:
     files = {"test_my_bench.py": EXAMPLE.read_text(), "test_failing.py": FAILING}
     t0 = time.monotonic()
