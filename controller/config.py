@@ -81,6 +81,11 @@ class LoopConfig(BaseModel):
     )
     seed: Annotated[int, Field(ge=0)] = 0
     autostart: bool = True  # drive from the start (False: wait for cmd/start)
+    # the loop's thread under SCHED_FIFO at rt_priority, the memory locked, optionally on one
+    # CPU (firmware_sim/realtime.py); without the privilege: exit 2 naming it
+    realtime: bool = False
+    rt_priority: Annotated[int, Field(ge=1, le=99)] = 50
+    cpu: Annotated[int | None, Field(ge=0)] = None
 
 
 class SafetyConfig(BaseModel):
@@ -244,6 +249,7 @@ RUN_FLAGS: Flags = {
     "zenoh_connect": ("telemetry", "connect"),
     "telemetry": ("telemetry", "enabled"),
     "autostart": ("loop", "autostart"),
+    "realtime": ("loop", "realtime"),
     "record": ("recording", "path"),
     "force": ("recording", "force"),
 }

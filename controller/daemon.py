@@ -13,6 +13,7 @@ import math
 import signal
 import sys
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -36,6 +37,7 @@ from controller.strategies.online import DaemonStrategies
 from controller.supervisor import SafetyLatch, SafetyLimits, Supervisor
 from controller.telemetry import CommandServer, Telemetry, bench_id_taken, open_session
 from firmware_sim.device import DeviceSettings
+from firmware_sim.realtime import enter_realtime, leave_realtime, probe_realtime
 from hal.base import open_backend
 from hal.clock import RealClock, VirtualClock
 
@@ -138,6 +140,8 @@ async def run_daemon(
 ) -> dict[str, Any]:
     status = StatusLine(sys.stderr)
     log = configure_logging(status)
+    if cfg.loop.realtime:  # refused before anything starts, naming the missing privilege
+        probe_realtime(cfg.loop.rt_priority, cfg.loop.cpu)
     clock: VirtualClock | RealClock = (
         VirtualClock()
         if cfg.loop.clock == "virtual"
@@ -217,6 +221,10 @@ async def run_daemon(
     notifier = Notifier()
 
     def ready() -> None:
+        if cfg.loop.realtime:  # the loop's thread only: the workers so far stay normal, and
+            # the executor's (the tuner's fits) leave it as they start
+            running.set_default_executor(ThreadPoolExecutor(initializer=leave_realtime))
+            enter_realtime(cfg.loop.rt_priority, cfg.loop.cpu)
         log.info("ready", device=cfg.hal.backend)
         notifier.ready("loop running")
 

@@ -88,6 +88,14 @@ def write_toml(path: Path, doc: Mapping[str, Mapping[str, Any]]) -> Path:
 
 
 NICE_ENV = "HAMMER_HIL_NICE"
+REALTIME_ENV = "HAMMER_HIL_REALTIME"
+
+
+def realtime_flags() -> list[str]:
+    """`--realtime` for the boards and real-time daemons when $HAMMER_HIL_REALTIME is 1: as
+    a bench runs them (SCHED_FIFO, memory locked; without the privilege they exit 2 saying
+    which is missing)."""
+    return ["--realtime"] if os.environ.get(REALTIME_ENV) == "1" else []
 
 
 def _realtime_priority() -> None:
@@ -297,6 +305,7 @@ class Board(Process):
                 argv += [flag] if value else []
             else:
                 argv += [flag, str(float(value))]
+        argv += realtime_flags()
         super().__init__(f"board ({link})", argv, json_from="stdout", stdin=True, realtime=True)
         self.first: dict[str, Any] | None = None
 
@@ -573,6 +582,8 @@ class Daemon(Process):
         self.board = board
         try:
             realtime = board is not None or clock == "real"
+            if realtime:
+                argv += realtime_flags()
             super().__init__(
                 f"daemon {self.bench_id}", argv, json_from="stderr", env=env, realtime=realtime
             )

@@ -157,7 +157,9 @@ def access_control(bench_id: str, roles: Roles) -> dict[str, Any]:
         # what the daemon sends a viewer: its records, tokens, queryables and replies
         rule("daemon_publishes", ["put", "delete", "liveliness_token"], "egress", [f"{own}/**"]),
         rule("daemon_answers", ["declare_queryable"], "egress", [f"{own}/cmd/*", history]),
-        rule("daemon_replies_read", ["reply"], "egress", [*reads, history]),
+        # (a cache's replies carry the records' own keys, hammer/<id>/impact, …: one chunk,
+        # so never a command's)
+        rule("daemon_replies_read", ["reply"], "egress", [*reads, history, f"{own}/*"]),
     ]
     operator_rules = [
         rule("operator_command", ["query"], "ingress", [f"{own}/cmd/*"]),

@@ -64,6 +64,12 @@ def parser() -> argparse.ArgumentParser:
         default="induced",
         help="F_mag against the reflex current: (I/15 A)² induced (the bench), I/15 A saturated",
     )
+    ap.add_argument(
+        "--realtime",
+        action="store_true",
+        help="as firmware runs: SCHED_FIFO, memory locked (exit 2 without the privilege)",
+    )
+    ap.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority (50)")
     g = ap.add_argument_group("fault injection (also over the link, or on stdin)")
     g.add_argument("--corrupt-rate", type=_rate, default=0.0, help="per byte, both directions")
     g.add_argument("--drop-rate", type=_rate, default=0.0, help="per byte (CAN: frame)")
@@ -115,6 +121,15 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as err:
         print(f"firmware_sim: {err}", file=sys.stderr)
         return 2
+    if args.realtime:  # after the warm-up and the port's threads, which stay normal
+        from firmware_sim.realtime import RealtimeError, enter_realtime
+
+        try:
+            enter_realtime(args.rt_priority)
+        except RealtimeError as err:
+            close()
+            print(f"firmware_sim: {err.strerror}", file=sys.stderr)
+            return 2
     emit({**where, "protocol_version": p.PROTOCOL_VERSION, "t0_monotonic_ns": shell.t0})
     stopping: list[str] = []
     for sig in (signal.SIGTERM, signal.SIGINT):

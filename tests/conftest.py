@@ -33,6 +33,11 @@ def pytest_configure(config: pytest.Config) -> None:
     if "HAMMER_HIL_NICE" not in os.environ:
         os.environ["HAMMER_HIL_NICE"] = str(os.getpriority(os.PRIO_PROCESS, 0))
         os.nice(10)
+    # and where the session may, the kit's boards and real-time daemons run as a bench runs
+    # them (--realtime: SCHED_FIFO, memory locked): the test machines' proactive reclaim paged
+    # a board's code out and stalled it for 100 ms, whatever its niceness
+    if os.geteuid() == 0:
+        os.environ.setdefault("HAMMER_HIL_REALTIME", "1")
 
 
 # a fixture that starts a firmware_sim board: 1 kHz host and board, a 50 ms watchdog

@@ -507,3 +507,54 @@ def test_the_plans_over_the_serial_hil_link(
     for k in trips[trips_at_ready:]:
         modes = [e["mode"] for e in events[k + 1 :] if e.get("event") == "mode"]
         assert modes[:2] == ["off", "partial"], events[k:]
+
+
+class _TrippingBench:
+    """A bench whose impacts come at 10 Hz, then a watchdog trip, then 20 Hz: a scripted
+    daemon for the step logic (which records and faults it sees, in what order)."""
+
+    bench_id = "scripted"
+
+    def __init__(self, trip_at: int) -> None:
+        self.k, self.t, self.trip_at = 0, 0.0, trip_at
+        self._faults: list[dict[str, Any]] = []
+
+    def command(self, name: str, value: Any = None) -> dict[str, Any]:
+        return {"ok": True, "t": self.t}
+
+    def next_impact(self, timeout_s: float) -> dict[str, Any] | None:
+        if timeout_s <= 0:  # what is queued only: nothing
+            return None
+        self.k += 1
+        dt = 0.1 if self.k <= self.trip_at else 0.05
+        self.t += dt
+        if self.k == self.trip_at:  # reported a moment after the impact before it
+            self._faults.append({"t": self.t - 0.01, "code": "watchdog_trip"})
+        return {"seq": self.k, "t": self.t, "dt": dt, "t_s": 0.03, "v_pre": 1.0}
+
+    def faults(self) -> list[dict[str, Any]]:
+        out, self._faults = self._faults, []
+        return out
+
+    def now_s(self) -> float:
+        return self.t
+
+    def config(self) -> DaemonConfig:
+        return DaemonConfig()
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("trip_at", [5, 15])  # while settling, while measuring
+def test_a_fault_during_a_step_means_settling_and_measuring_again(
+    tmp_path: Path, trip_at: int
+) -> None:
+    run = Run(_TrippingBench(trip_at), "scripted", tmp_path)  # type: ignore[arg-type]
+    run.set(mode="partial")
+    settings = plans.StepSettings(settle_impacts=8, measure_impacts=10)
+    step = plans._step(run, "t_s_set", 0.03, settings)
+    # the 10 Hz drive before the trip is never measured: 20 Hz, from impacts after it only
+    assert step["freq_hz"] == pytest.approx(20.0) and step["impacts"] == 10
+    assert step["disturbances"] == 1 and step["disturbed"] is False and step["settled"]
+    assert run.faults == [{"t": pytest.approx(0.1 * trip_at - 0.01), "code": "watchdog_trip"}]

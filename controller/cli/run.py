@@ -167,6 +167,12 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
         help="no Zenoh session: no telemetry, no commands ([telemetry] enabled = false)",
     )
     p.add_argument(
+        "--realtime",
+        action="store_const",
+        const=True,
+        help="the loop under SCHED_FIFO, memory locked ([loop] realtime, rt_priority, cpu)",
+    )
+    p.add_argument(
         "--wait-start",
         dest="autostart",
         action="store_const",
@@ -215,7 +221,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 cfg, duration_s=args.duration, impacts=args.impacts, status_line=args.status
             )
         )
-    except (OSError, NetworkConfigError) as exc:  # a port taken, an open door, …
+    except (OSError, NetworkConfigError) as exc:  # a port taken, an open door, no privilege
         fail(args, str(exc))
     daemon.write_summary(doc, args.summary_json)
     reason = str(doc["exit_reason"])

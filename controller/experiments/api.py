@@ -113,6 +113,9 @@ class Run:
         )
         self.impacts_seen = 0
         self._since_t = -math.inf  # device time (s) of the last `set`
+        self.faults: list[dict[str, Any]] = []  # the daemon's fault records during the run
+        # faults since the last `set` (a watchdog trip, a lost link: the drive was disturbed)
+        self.disturbances = 0
 
     # --- the drive ------------------------------------------------------------------------
 
@@ -177,12 +180,21 @@ class Run:
             if left <= 0:
                 return None
             doc = self.bench.next_impact(min(left, 0.25))
+            self.poll_faults()
             if doc is not None:
                 self._keep(doc)
                 t = doc.get("t")
                 if isinstance(t, int | float) and t < self._since_t:
                     continue  # an impact of the drive before the last `set`
                 return doc
+
+    def poll_faults(self) -> None:
+        """Take the fault records that came; those since the last `set` count as disturbances."""
+        for fault in self.bench.faults():
+            self.faults.append(fault)
+            t = fault.get("t")
+            if not isinstance(t, int | float) or t >= self._since_t:
+                self.disturbances += 1
 
     def wait_steady(
         self,
@@ -196,10 +208,13 @@ class Run:
         when `timeout_s` of the bench's time passes first."""
         deadline = self.bench.now_s() + timeout_s
         freqs: list[float] = []
+        disturbances = self.disturbances
         while True:
             doc = self.next_impact(deadline)
             if doc is None:
                 return False
+            if self.disturbances != disturbances:  # a fault broke the build-up: again
+                freqs, disturbances = [], self.disturbances
             dt = doc.get("dt")
             if isinstance(dt, float) and dt > 0:
                 freqs = [*freqs[-(impacts - 1) :], 1.0 / dt] if impacts > 1 else [1.0 / dt]

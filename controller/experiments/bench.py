@@ -51,6 +51,10 @@ class Bench(Protocol):
         one; BenchGone when the daemon has gone."""
         ...
 
+    def faults(self) -> list[dict[str, Any]]:
+        """The fault records that came since the last call (`t` in device s, `code`)."""
+        ...
+
     def now_s(self) -> float:
         """The bench's time, s (the device's in virtual time, the host's otherwise)."""
         ...
@@ -68,6 +72,7 @@ class _Records:
 
     def __init__(self, recorder: Recorder | None) -> None:
         self.impacts: collections.deque[dict[str, Any]] = collections.deque()
+        self.faults: collections.deque[dict[str, Any]] = collections.deque()
         self.recording = RecorderSink(recorder) if recorder is not None else None
 
     def impact(self, doc: dict[str, Any]) -> None:
@@ -76,6 +81,7 @@ class _Records:
             self.recording.impact(doc)
 
     def fault(self, doc: dict[str, Any]) -> None:
+        self.faults.append(doc)
         if self.recording is not None:
             self.recording.fault(doc)
 
@@ -161,6 +167,9 @@ class SimBench:
             await asyncio.sleep(0)  # the loop's task runs its next ticks
         return {"schema": 1, **impacts.popleft()}
 
+    def faults(self) -> list[dict[str, Any]]:
+        return _drain(self._records.faults)
+
     def now_s(self) -> float:
         return self.clock.now_ns() / NS
 
@@ -198,6 +207,7 @@ class ZenohBench:
         self._query = query
         self.session = open_session([], connect, settings)
         self._impacts: queue.Queue[dict[str, Any]] = queue.Queue()
+        self._faults: collections.deque[dict[str, Any]] = collections.deque()
         self._present = threading.Event()
         self.gone: str | None = None  # why the daemon is gone
         prefix = f"hammer/{bench_id}/"
@@ -206,6 +216,11 @@ class ZenohBench:
             doc = record_of(sample)
             if doc is not None:
                 self._impacts.put(doc)
+
+        def fault(sample: zenoh.Sample) -> None:
+            doc = record_of(sample)
+            if doc is not None:
+                self._faults.append(doc)
 
         def alive(sample: zenoh.Sample) -> None:
             if sample.kind == zenoh.SampleKind.PUT:
@@ -221,6 +236,7 @@ class ZenohBench:
                 recovery=ze.RecoveryConfig(periodic_queries=None, heartbeat=True),
                 subscriber_detection=True,
             ),
+            self.session.declare_subscriber(prefix + "fault", fault),
             self.session.liveliness().declare_subscriber(prefix + "alive", alive, history=True),
         ]
         try:
@@ -266,6 +282,9 @@ class ZenohBench:
             except queue.Empty:
                 continue
 
+    def faults(self) -> list[dict[str, Any]]:
+        return _drain(self._faults)
+
     def now_s(self) -> float:
         return time.monotonic()
 
@@ -280,3 +299,11 @@ class ZenohBench:
             sub.undeclare()
         self._subs = []
         self.session.close()  # type: ignore[no-untyped-call]
+
+
+def _drain(queued: collections.deque[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Everything in `queued` (appended to by another thread meanwhile, popped one by one)."""
+    out = []
+    while queued:
+        out.append(queued.popleft())
+    return out

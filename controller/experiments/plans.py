@@ -36,19 +36,35 @@ class StepSettings:
     measure_timeout_s: float = 60.0
 
 
+# a fault during a measurement (a watchdog trip cuts the coils for a cycle): settle and
+# measure again, this many times at most
+MEASURE_ATTEMPTS = 3
+
+
 def _step(
     run: Run, key: str, setpoint: float, settings: StepSettings, **extra: Any
 ) -> dict[str, Any]:
     label = f"{key}={setpoint:g}"
-    settled = run.wait_steady(
-        settings.settle_impacts, timeout_s=settings.settle_timeout_s, label=label
-    )
-    if not settled:
-        run.check_driving()  # a safety stop ends the plan, not every step's timeout
-    measured = run.measure(
-        settings.measure_impacts, timeout_s=settings.measure_timeout_s, label=label
-    )
-    return {key: setpoint, "settled": settled, **measured.as_json(), **extra}
+    first = run.disturbances
+    for _ in range(MEASURE_ATTEMPTS):
+        settled = run.wait_steady(
+            settings.settle_impacts, timeout_s=settings.settle_timeout_s, label=label
+        )
+        if not settled:
+            run.check_driving()  # a safety stop ends the plan, not every step's timeout
+        before = run.disturbances
+        measured = run.measure(
+            settings.measure_impacts, timeout_s=settings.measure_timeout_s, label=label
+        )
+        run.poll_faults()
+        if run.disturbances == before:
+            break
+    step = {key: setpoint, "settled": settled, **measured.as_json(), **extra}
+    # faults during the step (each one's measurement was taken again, up to the attempts)
+    return step | {
+        "disturbances": run.disturbances - first,
+        "disturbed": before != run.disturbances,
+    }
 
 
 def manual_tuning(
