@@ -92,8 +92,8 @@ REALTIME_ENV = "HAMMER_HIL_REALTIME"
 
 
 def realtime_flags() -> list[str]:
-    """`--realtime` for the boards and real-time daemons when $HAMMER_HIL_REALTIME is 1: as
-    a bench runs them (SCHED_FIFO, memory locked; without the privilege they exit 2 saying
+    """`--realtime` for the boards and the daemons that drive them when $HAMMER_HIL_REALTIME
+    is 1: as a bench runs them (SCHED_FIFO, memory locked; without the privilege they exit 2 saying
     which is missing)."""
     return ["--realtime"] if os.environ.get(REALTIME_ENV) == "1" else []
 
@@ -582,7 +582,7 @@ class Daemon(Process):
         self.board = board
         try:
             realtime = board is not None or clock == "real"
-            if realtime:
+            if board is not None:  # (sim-backend daemons ran worse under FIFO beside boards)
                 argv += realtime_flags()
             super().__init__(
                 f"daemon {self.bench_id}", argv, json_from="stderr", env=env, realtime=realtime

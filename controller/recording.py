@@ -31,7 +31,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-RECORDS = ("impact", "fault", "summary")  # never dropped
+RECORDS = ("impact", "fault", "summary", "audit")  # never dropped
 STREAMS = ("state", "samples/current", "loop")  # may give way under overload
 KINDS = (*RECORDS, *STREAMS)
 
@@ -63,6 +63,18 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "title": "hammer.Fault",
         "type": "object",
         "properties": {"t": _NUMBER, "code": {"type": "string"}, "detail": {"type": "string"}},
+    },
+    "audit": {
+        "title": "hammer.Audit",
+        "type": "object",
+        "properties": {
+            "t": _NULLABLE,
+            "command": {"type": "string"},
+            "value": {"type": ["string", "null"]},
+            "ok": {"type": "boolean"},
+            "error": {"type": ["string", "null"]},
+            "source_zid": {"type": ["string", "null"]},
+        },
     },
     "state": {
         "title": "hammer.State",
@@ -206,6 +218,8 @@ class Recorder:
     ) -> None:
         """Queue one message, a JSON payload or a document this thread need not encode;
         returns at once."""
+        if kind not in SCHEMAS:  # here, in the caller: the writer thread must never die of it
+            raise ValueError(f"recording: no channel for {kind!r} (one of {', '.join(KINDS)})")
         item = (kind, payload, time.time_ns() if log_ns is None else log_ns, device_ns)
         if kind in RECORDS:  # (no wake-up: the thread comes by every `batch_s`)
             self._records.append(item)

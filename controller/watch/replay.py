@@ -22,6 +22,7 @@ PUBLISH = {
     "state": Telemetry.state,
     "samples/current": Telemetry.samples,
     "summary": Telemetry.summary,
+    "audit": Telemetry.audit,
 }
 
 
