@@ -29,8 +29,6 @@ from controller.network import (
 )
 from controller.telemetry import open_client, query, recent_records
 
-pytestmark = pytest.mark.xdist_group("auth")
-
 USERS = {"olga": "op-secret-1", "viktor": "view-secret-2"}  # an operator, a viewer
 NO_REPLY_S = 1.5  # a denied query is dropped: the client hears nothing
 
@@ -84,14 +82,21 @@ def _ask(session: zenoh.Session, bench: str, name: str, value: Any = None) -> An
 # --- the roles, over user/password authentication ------------------------------------------
 
 
-def test_a_viewer_watches_an_operator_commands_and_strangers_get_nothing(
-    tmp_path: Path, stop_after: list[Any]
-) -> None:
-    endpoint, bench = f"tcp/127.0.0.1:{free_port()}", "secured1"
+def _user_password_daemon(tmp_path: Path, bench: str, stop_after: list[Any]) -> tuple[str, Process]:
+    """A daemon on plain loopback TCP with the users file and olga its operator."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     users = _users_file(tmp_path)
     config = _toml(tmp_path / "d.toml", endpoint, f'users_file = "{users}"\noperators = ["olga"]')
     daemon = _daemon(config, bench)
     stop_after.append(daemon)
+    return endpoint, daemon
+
+
+def test_a_viewer_watches_an_operator_commands_and_strangers_get_nothing(
+    tmp_path: Path, stop_after: list[Any]
+) -> None:
+    bench = "secured1"
+    endpoint, daemon = _user_password_daemon(tmp_path, bench, stop_after)
     viewer = _session(endpoint, stop_after, user="viktor", password=USERS["viktor"])
     operator = _session(endpoint, stop_after, user="olga", password=USERS["olga"])
 
@@ -172,10 +177,8 @@ def _wait(condition: Any, timeout_s: float) -> bool:
 def test_the_hammer_clients_take_a_user_and_a_password_file(
     tmp_path: Path, stop_after: list[Any]
 ) -> None:
-    endpoint, bench = f"tcp/127.0.0.1:{free_port()}", "secured2"
-    users = _users_file(tmp_path)
-    config = _toml(tmp_path / "d.toml", endpoint, f'users_file = "{users}"\noperators = ["olga"]')
-    stop_after.append(_daemon(config, bench))
+    bench = "secured2"
+    endpoint, _ = _user_password_daemon(tmp_path, bench, stop_after)
     secret = tmp_path / "olga.pw"
     secret.write_text(USERS["olga"] + "\n")
     secret.chmod(0o600)

@@ -71,7 +71,9 @@ def _inner(tmp_path: Path, files: dict[str, str], timeout: float) -> tuple[dict[
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
     env |= {"PYTEST_DISABLE_PLUGIN_AUTOLOAD": "1", marker.split("=")[0]: marker.split("=")[1]}
     junit = work / "report.xml"
-    argv = [sys.executable, "-m", "pytest", "-p", "hammer", "-p", "xdist", "-n", "2"]
+    # one xdist worker: the fixtures work under xdist, and the noisy-link example never shares
+    # the two cores with the other examples' boards (it tripped its watchdog beside them)
+    argv = [sys.executable, "-m", "pytest", "-p", "hammer", "-p", "xdist", "-n", "1"]
     argv += ["-p", "no:cacheprovider", f"--junitxml={junit}", "-q", str(work)]
     assert str(REPO) not in str(work)
     proc = subprocess.run(
