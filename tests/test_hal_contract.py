@@ -142,12 +142,14 @@ def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> No
         await b.hal.open()
         await b.hal.command(ReflexPolicy("partial", default_t_s(PARAMS)))
         await b.run_for(0.8)
+        closed_ns = b.device_now()  # (read after the close, a stall would hide bounces)
         await b.hal.close()
         assert b.hal.coils_off and b.device.mode == "off"
-        n_before = len(b.device.true_speeds)
         await b.run_for(0.5, heartbeats=False)
         # from the impact that ended the cycle the close cut short: each bounce slower
-        coasting = b.device.true_speeds[n_before:]
+        times, speeds = list(b.device.true_impact_ns), list(b.device.true_speeds)
+        n = min(len(times), len(speeds))  # (the board's thread appends to both meanwhile)
+        coasting = [v for t, v in zip(times[:n], speeds[:n], strict=True) if t > closed_ns]
         assert len(coasting) >= 3 and np.all(np.diff(coasting) < 0)
 
     run(backend, go)
