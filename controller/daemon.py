@@ -210,8 +210,8 @@ async def run_daemon(
                 # is the access control's business and Zenoh does not hand it to a queryable
                 "source_zid": source,
             }
-            if telemetry is not None:  # published from the loop's thread, as every record
-                running.call_soon_threadsafe(publish_audit, doc)
+            if telemetry is not None and not running.is_closed():  # from the loop's thread,
+                running.call_soon_threadsafe(publish_audit, doc)  # as every record
 
         def publish_audit(doc: dict[str, Any]) -> None:
             if telemetry is not None:  # (device time: on the loop's thread only)
