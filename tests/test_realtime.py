@@ -1,7 +1,8 @@
 """The real-time mode (`hammer run --realtime`, `python -m firmware_sim --realtime`): the loop's
 thread under SCHED_FIFO with the memory locked while the other threads stay normal, and
 without the privilege one clear error naming what is missing, exit 2. The privileges are
-taken away from a child here (capabilities dropped, limits lowered), so this needs root."""
+taken away from a child here (capabilities dropped, limits lowered); what needs them granted
+needs root."""
 
 from __future__ import annotations
 
@@ -21,10 +22,13 @@ from controller.hil import Process, free_port, loopback
 CAP_IPC_LOCK, CAP_SYS_NICE = 14, 23
 PR_CAPBSET_DROP = 24
 
-if os.geteuid() != 0:
-    if os.environ.get("CI") == "true":
-        raise RuntimeError("tests/test_realtime.py: CI runs as root, and these must run there")
-    pytest.skip("needs root to take the privileges away from a child", allow_module_level=True)
+ROOT = os.geteuid() == 0
+# CI runs as root: there these run, and fail if they cannot
+needs_root = pytest.mark.skipif(
+    not ROOT and os.environ.get("CI") != "true",
+    reason="SCHED_FIFO and memory locking need CAP_SYS_NICE and CAP_IPC_LOCK (root): the "
+    "success path uses them, and the scheduler's refusal is reached only with memory locked",
+)
 
 
 def _without(*caps: int, rtprio: int = 0, memlock: int | None = 65536) -> Any:
@@ -36,7 +40,7 @@ def _without(*caps: int, rtprio: int = 0, memlock: int | None = 65536) -> Any:
         if memlock is not None:
             resource.setrlimit(resource.RLIMIT_MEMLOCK, (memlock, memlock))
         libc = ctypes.CDLL(None, use_errno=True)
-        for cap in caps:
+        for cap in caps if ROOT else ():  # (a user has none of them to lose)
             if libc.prctl(PR_CAPBSET_DROP, cap, 0, 0, 0) != 0:
                 raise OSError(ctypes.get_errno(), f"prctl(PR_CAPBSET_DROP, {cap})")
 
@@ -52,7 +56,9 @@ BOARD = [sys.executable, "-m", "firmware_sim", "--serial-pty", "--realtime"]
     [
         ((CAP_IPC_LOCK, CAP_SYS_NICE), 65536, "CAP_IPC_LOCK or a larger RLIMIT_MEMLOCK (now 65536"),
         # memory may be locked (CAP_IPC_LOCK kept): the scheduler is next
-        ((CAP_SYS_NICE,), None, "CAP_SYS_NICE or RLIMIT_RTPRIO >= 50 (now 0"),
+        pytest.param(
+            (CAP_SYS_NICE,), None, "CAP_SYS_NICE or RLIMIT_RTPRIO >= 50 (now 0", marks=needs_root
+        ),
     ],
 )
 @pytest.mark.parametrize("who", ["daemon", "board"])
@@ -84,6 +90,7 @@ def _threads(pid: int) -> dict[int, tuple[str, int, int]]:
     return out
 
 
+@needs_root
 def test_the_loop_thread_runs_fifo_with_locked_memory_and_the_rest_stays_normal() -> None:
     argv = [*HAMMER, "run", "--realtime", "--hal", "sim", "--clock", "real", "--duration", "8"]
     argv += ["--zenoh-listen", loopback(free_port()), "--bench-id", "rt", "--summary-json", "-"]
