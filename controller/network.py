@@ -86,7 +86,11 @@ def is_loopback(endpoint: str) -> bool:
     if proto in ("unixsock-stream", "unixpipe"):
         return True
     address = rest.split("#", 1)[0].split("?", 1)[0]
-    host = address.rsplit(":", 1)[0] if ":" in address else address
+    return is_loopback_host(address.rsplit(":", 1)[0] if ":" in address else address)
+
+
+def is_loopback_host(host: str) -> bool:
+    """Whether a host (an address, `[::1]`, `localhost`) is this machine's loopback."""
     host = host.strip("[]")
     if host == "localhost":
         return True

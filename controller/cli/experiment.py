@@ -86,20 +86,14 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--strategy", choices=("open-square", "open-sine", "partial"), required=True)
     p.add_argument("--freq-min", type=POSITIVE, required=True, metavar="HZ")
     p.add_argument("--freq-max", type=POSITIVE, required=True, metavar="HZ")
-    p.add_argument("--points", type=COUNT, required=True, metavar="N")
-    p.add_argument(
-        "--current", type=POSITIVE, metavar="A", help="the drive current (default: the daemon's)"
-    )
+    _add_points_and_current(p)
     _add_plan_flags(p)
     p.set_defaults(func=cmd_plan)
 
     p = plans.add_parser("ts-scan", help="the manual tuning curve: frequency and speed against t_s")
     p.add_argument("--ts-min", type=POSITIVE, required=True, metavar="S")
     p.add_argument("--ts-max", type=POSITIVE, required=True, metavar="S")
-    p.add_argument("--points", type=COUNT, required=True, metavar="N")
-    p.add_argument(
-        "--current", type=POSITIVE, metavar="A", help="the drive current (default: the daemon's)"
-    )
+    _add_points_and_current(p)
     _add_plan_flags(p)
     p.set_defaults(func=cmd_plan)
 
@@ -115,6 +109,14 @@ def add_parsers(sub: Any) -> None:
     )
     add_json_flag(p)
     p.set_defaults(func=cmd_fit)
+
+
+def _add_points_and_current(p: argparse.ArgumentParser) -> None:
+    """A sweep's number of points, and the drive current it runs at."""
+    p.add_argument("--points", type=COUNT, required=True, metavar="N")
+    p.add_argument(
+        "--current", type=POSITIVE, metavar="A", help="the drive current (default: the daemon's)"
+    )
 
 
 def _add_plan_flags(p: argparse.ArgumentParser) -> None:

@@ -54,14 +54,9 @@ def _endpoints(args: argparse.Namespace, flag: str = "connect") -> list[str]:
 def _loopback_host(args: argparse.Namespace, what: str) -> None:
     """A page or a WebSocket that can send commands is served on this machine only: it has
     no TLS and no token of its own (its commands go out with this client's credentials)."""
-    import ipaddress
+    from controller.network import is_loopback_host
 
-    host = args.host.strip("[]")
-    try:
-        local = host == "localhost" or ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        local = False
-    if not local:
+    if not is_loopback_host(args.host):
         fail(
             args,
             f"--host {args.host}: {what} serves this machine only (it has no TLS and no token): "

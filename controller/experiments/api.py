@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -47,14 +47,7 @@ class Measurement:
     t_s: float | None
 
     def as_json(self) -> dict[str, Any]:
-        return {
-            "impacts": self.impacts,
-            "freq_hz": self.freq_hz,
-            "freq_sd_hz": self.freq_sd_hz,
-            "v_mean": self.v_mean,
-            "v_sd": self.v_sd,
-            "t_s": self.t_s,
-        }
+        return asdict(self)
 
 
 def summarize(records: list[dict[str, Any]]) -> Measurement:
