@@ -28,9 +28,18 @@ from pydantic import (
 from estimator.params import HammerParams, ParamsError
 from firmware_sim.config_file import ConfigError, read_toml
 
-__all__ = ["ConfigError", "DaemonConfig", "load_config", "read_toml", "robot_config"]
+__all__ = [
+    "ConfigError",
+    "DaemonConfig",
+    "RouterConfig",
+    "load_config",
+    "load_router_config",
+    "read_toml",
+    "robot_config",
+]
 
-DEFAULT_LISTEN = "tcp/127.0.0.1:7448"  # 7447 is left to a zenohd router
+DEFAULT_LISTEN = "tcp/127.0.0.1:7448"  # 7447 is left to a router
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"  # (zenohd's port)
 ENDPOINT_PATTERN = r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+$"
 BENCH_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 OPEN_LOOP_FREQ_HZ = 7.8  # the open loops' default drive: the square wave's peak (Fig. 4.3)
@@ -165,15 +174,28 @@ class TlsConfig(BaseModel):
 
     model_config = _Strict
     ca: FilePath
-    cert: FilePath
-    key: FilePath
+    # the daemon's own pair: needed to listen on tls/, and for mutual TLS; a daemon that only
+    # connects to a router checks the router's certificate against `ca` and needs none
+    cert: FilePath | None = None
+    key: FilePath | None = None
     mutual: bool = False
+
+    @model_validator(mode="after")
+    def _pair(self) -> TlsConfig:
+        if (self.cert is None) != (self.key is None):
+            raise ValueError("cert and key: both or neither")
+        if self.mutual and self.cert is None:
+            raise ValueError("mutual = true: needs this side's cert and key")
+        return self
 
 
 class TelemetryConfig(BaseModel):
     model_config = _Strict
     enabled: bool = True
     bench_id: Annotated[str, Field(pattern=BENCH_ID_PATTERN)] = "bench0"
+    # "client": behind a router (`hammer router`), which routes between its clients but not
+    # between peers (those it expects to reach each other); a client listens nowhere
+    mode: Literal["peer", "client"] = "peer"
     listen: list[Endpoint] = [DEFAULT_LISTEN]
     connect: list[Endpoint] = []
     # impact and fault records kept for late joiners (zenoh-ext's advanced publisher)
@@ -183,6 +205,16 @@ class TelemetryConfig(BaseModel):
     # endpoints off this machine without auth and TLS: refused unless this is set (and then
     # a warning at every start)
     insecure_network: bool = False
+
+    @model_validator(mode="after")
+    def _client_listens_nowhere(self) -> TelemetryConfig:
+        if self.mode == "client" and self.listen:
+            raise ValueError(
+                f"telemetry.listen = {self.listen!r}: a client listens nowhere (listen = [])"
+            )
+        if self.mode == "client" and not self.connect:
+            raise ValueError("telemetry.connect: a client needs a router to connect to")
+        return self
 
 
 class RecordingConfig(BaseModel):
@@ -225,6 +257,55 @@ class DaemonConfig(BaseModel):
                 "cmd/start"
             )
         return self
+
+
+class RouterAuthConfig(BaseModel):
+    """The router's users (a Zenoh `user:password` dictionary; every person in it a viewer)
+    and the operators among them (with mutual TLS: certificates' common names)."""
+
+    model_config = _Strict
+    users_file: FilePath | None = None
+    operators: list[UserName] = []
+
+
+BenchId = Annotated[str, Field(pattern=BENCH_ID_PATTERN)]
+
+
+class RouterConfig(BaseModel):
+    """`hammer router`'s TOML (controller/router.py): a Zenoh router for a lab's benches that
+    carries their access control; `benches` names each bench's daemon (bench id → the user,
+    or the certificate's common name, it joins with)."""
+
+    model_config = _Strict
+    listen: Annotated[list[Endpoint], Field(min_length=1)] = [DEFAULT_ROUTER_LISTEN]
+    benches: Annotated[dict[BenchId, UserName], Field(min_length=1)]
+    auth: RouterAuthConfig
+    tls: TlsConfig | None = None
+    insecure_network: bool = False
+
+    @model_validator(mode="after")
+    def _consistent(self) -> RouterConfig:
+        daemons = list(self.benches.values())
+        for name in self.auth.operators:
+            if name in daemons:
+                raise ValueError(f"auth.operators: {name!r} is a bench's daemon (benches)")
+        if len(set(daemons)) != len(daemons):
+            raise ValueError("benches: one daemon user per bench (a user is named twice)")
+        return self
+
+
+def load_router_config(path: Path, listen: list[str] | None = None) -> RouterConfig:
+    """The router's TOML, `--listen` on top; errors name the file and key or the flag."""
+    doc: dict[str, Any] = read_toml(path)
+    origin: dict[tuple[str, str], str] = {}
+    if listen is not None:
+        doc["listen"] = listen
+    try:
+        return RouterConfig(**doc)
+    except ValidationError as err:
+        if listen is not None and err.errors()[0]["loc"][:1] == ("listen",):
+            origin = {("listen", str(err.errors()[0]["loc"][1])): "--listen"}
+        raise ConfigError(describe(err, str(path), origin, RouterConfig)) from None
 
 
 Flags = Mapping[str, tuple[str, str]]  # an argparse dest → (section, key)
@@ -292,7 +373,10 @@ def robot_config(path: Path | None, overrides: Mapping[str, Any]) -> HammerParam
 
 
 def describe(
-    err: ValidationError, where: str, origin: Mapping[tuple[str, str], str] | None = None
+    err: ValidationError,
+    where: str,
+    origin: Mapping[tuple[str, str], str] | None = None,
+    model: type[BaseModel] = DaemonConfig,
 ) -> str:
     """The first error of a validation, naming the flag that set the value, or the file and
     key (`where: section.key`)."""
@@ -308,12 +392,18 @@ def describe(
     name = flag or f"{where}: {'.'.join(loc)}"
     if first["type"] == "extra_forbidden":
         if len(loc) == 1:
-            known = ", ".join(f"[{s}]" for s in DaemonConfig.model_fields)
+            if model is not DaemonConfig:  # (its top-level keys are not all sections)
+                return f"{name}: unknown key (known: {', '.join(model.model_fields)})"
+            known = ", ".join(f"[{s}]" for s in model.model_fields)
             return f"{name}: unknown section or key (sections: {known})"
         return f"{name}: unknown key"
+    if first["type"] == "missing":
+        return f"{name}: missing (a required key)"
     message = str(first["msg"]).removeprefix("Value error, ")
     if first["type"] == "value_error" and not flag:  # a check across fields names them
-        return f"{where}: {message}"
+        section = ".".join(loc)
+        named = not section or message.startswith(section)
+        return f"{where}: {message}" if named else f"{where}: {section}: {message}"
     value = first.get("input")
     shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
     return f"{name} = {shown}: {message}"

@@ -110,7 +110,14 @@ def network_settings(tcfg: TelemetryConfig) -> tuple[dict[str, Any], list[str]]:
     this machine that lack them (allowed only with `insecure_network`: a NetworkConfigError
     names them otherwise)."""
     auth, tls = tcfg.auth, tcfg.tls
-    doors = open_doors(tcfg.listen, tcfg.connect, auth=auth is not None, tls=tls is not None)
+    mutual = tls is not None and tls.mutual
+    doors = open_doors(
+        tcfg.listen,
+        tcfg.connect,
+        auth=auth is not None and (auth.users_file is not None or mutual),
+        connect_auth=auth is not None and (auth.user is not None or mutual),
+        tls=tls is not None,
+    )
     if doors and not tcfg.insecure_network:
         raise NetworkConfigError(
             "refused: an endpoint off this machine needs auth and TLS (or [telemetry] "
@@ -120,6 +127,13 @@ def network_settings(tcfg: TelemetryConfig) -> tuple[dict[str, Any], list[str]]:
         raise NetworkConfigError(
             "telemetry.tls without telemetry.auth: who may command? (add [telemetry.auth])"
         )
+    if tls is not None and tls.cert is None:
+        for ep in tcfg.listen:
+            if ep.startswith(("tls/", "quic/")):
+                raise NetworkConfigError(
+                    f"telemetry.listen: {ep} needs the daemon's certificate (telemetry.tls "
+                    "cert and key)"
+                )
     if auth is None:
         return {}, doors
     own = None
@@ -155,7 +169,9 @@ async def run_daemon(
         settings, doors = network_settings(cfg.telemetry)
         if doors:
             log.warning("insecure network", endpoints=doors)
-        session = open_session(cfg.telemetry.listen, cfg.telemetry.connect, settings)
+        session = open_session(
+            cfg.telemetry.listen, cfg.telemetry.connect, settings, cfg.telemetry.mode
+        )
         if bench_id_taken(session, cfg.telemetry.bench_id):
             session.close()  # type: ignore[no-untyped-call]
             raise OSError(

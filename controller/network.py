@@ -101,18 +101,30 @@ def is_loopback_host(host: str) -> bool:
 
 
 def open_doors(
-    listen: Sequence[str], connect: Sequence[str], *, auth: bool, tls: bool
+    listen: Sequence[str],
+    connect: Sequence[str],
+    *,
+    auth: bool,
+    tls: bool,
+    connect_auth: bool | None = None,
+    section: str = "telemetry",
 ) -> list[str]:
     """What each endpoint off this machine lacks: `tcp/0.0.0.0:7448 (listen): no
-    authentication ([telemetry.auth]), no TLS ([telemetry.tls])`; none for loopback ones."""
+    authentication ([telemetry.auth]), no TLS ([telemetry.tls])`; none for loopback ones.
+    `auth`: who connects is checked (a users file, mutual TLS); `connect_auth`: this side
+    proves who it is where it connects (its own user, a certificate; default `auth`)."""
+    prefix = f"{section}." if section else ""
     doors = []
-    for role, endpoints in (("listen", listen), ("connect", connect)):
+    for role, endpoints, proven in (
+        ("listen", listen, auth),
+        ("connect", connect, auth if connect_auth is None else connect_auth),
+    ):
         for ep in endpoints:
             if is_loopback(ep):
                 continue
-            lacks = [] if auth else ["authentication ([telemetry.auth])"]
+            lacks = [] if proven else [f"authentication ([{prefix}auth])"]
             if not tls:
-                lacks.append("TLS ([telemetry.tls])")
+                lacks.append(f"TLS ([{prefix}tls])")
             elif not ep.startswith(("tls/", "quic/")):
                 lacks.append("TLS on it (a tls/ endpoint)")
             if lacks:
@@ -133,71 +145,145 @@ class Roles:
     mutual_tls: bool = False
 
 
-def access_control(bench_id: str, roles: Roles) -> dict[str, Any]:
-    """Zenoh's `access_control` section for one daemon: default deny, the viewers' and the
-    operators' rules, ingress and egress apart."""
+ALL_MESSAGES = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "liveliness_query",
+    "declare_liveliness_subscriber",
+]
+
+
+def _rule(rule_id: str, messages: list[str], flows: list[str], keys: list[str]) -> dict[str, Any]:
+    return {
+        "id": rule_id,
+        "messages": messages,
+        "flows": flows,
+        "permission": "allow",
+        "key_exprs": keys,
+    }
+
+
+def _bench_rules(bench_id: str) -> tuple[list[dict[str, Any]], ...]:
+    """One bench's rules: the viewers', the operators' (on top) and its daemon's (where a
+    router stands between the daemon and its clients)."""
     own = f"hammer/{bench_id}"
     reads = [f"{own}/cmd/{name}" for name in READ_COMMANDS]
     history = f"{own}/*/@adv/**"  # zenoh-ext's caches and miss recovery (impact, fault, …)
-
-    def rule(rule_id: str, messages: list[str], flow: str, keys: list[str]) -> dict[str, Any]:
-        return {
-            "id": rule_id,
-            "messages": messages,
-            "flows": [flow],
-            "permission": "allow",
-            "key_exprs": keys,
-        }
-
-    viewer_rules = [
-        # what a viewer declares on the daemon: subscriptions and queries for liveliness
-        rule(
-            "viewer_subscribe",
+    ingress, egress = ["ingress"], ["egress"]
+    viewer = [
+        # what a viewer declares: subscriptions and queries for liveliness (hammer/**: the
+        # dashboard's wildcards over benches, hammer/*/impact, must be let in whole)
+        _rule(
+            f"{bench_id}_viewer_subscribe",
             ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
-            "ingress",
+            ingress,
             ["hammer/**"],
         ),
-        rule("viewer_read", ["query"], "ingress", [*reads, history]),
+        _rule(f"{bench_id}_viewer_read", ["query"], ingress, [*reads, history]),
         # what the daemon sends a viewer: its records, tokens, queryables and replies
-        rule("daemon_publishes", ["put", "delete", "liveliness_token"], "egress", [f"{own}/**"]),
-        rule("daemon_answers", ["declare_queryable"], "egress", [f"{own}/cmd/*", history]),
+        _rule(
+            f"{bench_id}_daemon_publishes",
+            ["put", "delete", "liveliness_token"],
+            egress,
+            [f"{own}/**"],
+        ),
+        _rule(
+            f"{bench_id}_daemon_answers", ["declare_queryable"], egress, [f"{own}/cmd/*", history]
+        ),
         # (a cache's replies carry the records' own keys, hammer/<id>/impact, …: one chunk,
         # so never a command's)
-        rule("daemon_replies_read", ["reply"], "egress", [*reads, history, f"{own}/*"]),
+        _rule(f"{bench_id}_daemon_replies_read", ["reply"], egress, [*reads, history, f"{own}/*"]),
     ]
-    operator_rules = [
-        rule("operator_command", ["query"], "ingress", [f"{own}/cmd/*"]),
-        rule("daemon_replies_command", ["reply"], "egress", [f"{own}/cmd/*"]),
+    operator = [
+        _rule(f"{bench_id}_operator_command", ["query"], ingress, [f"{own}/cmd/*"]),
+        _rule(f"{bench_id}_daemon_replies_command", ["reply"], egress, [f"{own}/cmd/*"]),
     ]
+    # the daemon itself does everything on its own keys, and nothing on another bench's; it
+    # hears of every subscription (hammer/*/impact too: without it, it would send no record)
+    daemon = [
+        # (`**` stops at a verbatim chunk: `@adv`, the caches', is named apart)
+        _rule(f"{bench_id}_daemon", ALL_MESSAGES, ["ingress", "egress"], [f"{own}/**", history]),
+        _rule(
+            f"{bench_id}_daemon_interest",
+            ["declare_subscriber", "declare_liveliness_subscriber"],
+            egress,
+            ["hammer/**"],
+        ),
+    ]
+    return viewer, operator, daemon
+
+
+def _subjects(subject_id: str, names: Sequence[str], roles: Roles) -> list[dict[str, Any]]:
+    """Who `names` are on the link: dictionary users, and with mutual TLS the certificates'
+    common names."""
+    out: list[dict[str, Any]] = []
+    users = [n for n in names if n in roles.users]
+    if users:
+        out.append({"id": f"{subject_id}_users", "usernames": users})
+    if roles.mutual_tls and names:
+        out.append({"id": f"{subject_id}_certificates", "cert_common_names": list(names)})
+    return out
+
+
+def access_control(
+    bench_ids: Sequence[str], roles: Roles, daemons: Mapping[str, str] | None = None
+) -> dict[str, Any]:
+    """Zenoh's `access_control` section: default deny, the viewers' and the operators' rules
+    for every bench, ingress and egress apart. A daemon's own has no `daemons`; a router's
+    names each bench's daemon (bench id → its user, or its certificate's common name), the
+    only one that may put on that bench's keys."""
+    daemons = dict(daemons or {})
+    viewer_rules: list[dict[str, Any]] = []
+    operator_rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
-    viewers: list[str] = []
-    operators: list[str] = []
-    if roles.users:
-        subjects.append({"id": "users", "usernames": list(roles.users)})
+    policies: list[dict[str, Any]] = []
+    rules: list[dict[str, Any]] = []
+    for bench_id in bench_ids:
+        viewer, operator, daemon = _bench_rules(bench_id)
+        viewer_rules += viewer
+        operator_rules += operator
+        if bench_id in daemons:
+            own = _subjects(f"{bench_id}_daemon", [daemons[bench_id]], roles)
+            subjects += own
+            rules += daemon
+            policies.append(
+                {
+                    "id": f"{bench_id}_daemon",
+                    "rules": [r["id"] for r in daemon],
+                    "subjects": [s["id"] for s in own],
+                }
+            )
+    people = [u for u in roles.users if u not in daemons.values()]
+    viewers = []
+    if people:
+        subjects.append({"id": "users", "usernames": people})
         viewers.append("users")
-        if roles.operators:
-            subjects.append({"id": "operator_users", "usernames": list(roles.operators)})
-            operators.append("operator_users")
     if roles.mutual_tls:  # a certificate of the CA is a viewer's, its common name says more
         subjects.append({"id": "certificates", "link_protocols": ["tls"]})
         viewers.append("certificates")
-        if roles.operators:
-            names = list(roles.operators)
-            subjects.append({"id": "operator_certificates", "cert_common_names": names})
-            operators.append("operator_certificates")
-    policies = [{"id": "viewers", "rules": [r["id"] for r in viewer_rules], "subjects": viewers}]
+    operators = _subjects("operator", roles.operators, roles)
+    subjects += operators
+    if viewers:
+        policies.append(
+            {"id": "viewers", "rules": [r["id"] for r in viewer_rules], "subjects": viewers}
+        )
     if operators:
         policies.append(
             {
                 "id": "operators",
                 "rules": [r["id"] for r in viewer_rules + operator_rules],
-                "subjects": operators,
+                "subjects": [s["id"] for s in operators],
             }
         )
     return {
         "enabled": True,
         "default_permission": "deny",
-        "rules": viewer_rules + operator_rules,
+        "rules": viewer_rules + operator_rules + rules,
         "subjects": subjects,
         "policies": policies,
     }
@@ -281,6 +367,15 @@ def client_credentials(
     return Credentials(user, password, tls)
 
 
+def check_tls_files(tls: Tls, section: str) -> None:
+    """The CA and certificate exist, the key is private (errors name `section.field`)."""
+    for field, path in (("ca", tls.ca), ("cert", tls.cert)):
+        if path is not None and not path.is_file():
+            raise NetworkConfigError(f"{section}.{field} = '{path}': no such file")
+    if tls.key is not None:
+        private_file(f"{section}.key", tls.key)
+
+
 def daemon_settings(
     bench_id: str,
     users_file: Path | None,
@@ -290,12 +385,21 @@ def daemon_settings(
 ) -> dict[str, Any]:
     """Zenoh settings for a daemon with auth (`users_file` and/or mutual TLS) and TLS: the
     dictionary, the generated access control, the listener's certificate; `own` is the
-    daemon's name and password where it joins a router. Files are checked here."""
+    daemon's name and password where it joins a router. With `own` alone (no users, no
+    mutual TLS) the daemon is behind a router, which holds the access control: no ACL here.
+    Files are checked here."""
     mutual = tls is not None and tls.mutual
     users = tuple(read_users(users_file)) if users_file is not None else ()
-    if not users and not mutual:
+    behind_router = not users and not mutual and own is not None and own.user is not None
+    if not users and not mutual and not behind_router:
         raise NetworkConfigError(
-            "telemetry.auth: who are the users? (users_file, or tls.mutual = true)"
+            "telemetry.auth: who are the users? (users_file, or tls.mutual = true; or the "
+            "daemon's own user and password_file to join a router)"
+        )
+    if behind_router and operators:
+        raise NetworkConfigError(
+            "telemetry.auth.operators: no users_file here (behind a router, the router's "
+            "config names the operators)"
         )
     for name in operators:
         if name not in users and not mutual:
@@ -311,14 +415,11 @@ def daemon_settings(
     if usrpwd:
         out["transport/auth/usrpwd"] = usrpwd
     if tls is not None:
-        for field, path in (("ca", tls.ca), ("cert", tls.cert)):
-            if path is not None and not path.is_file():
-                raise NetworkConfigError(f"telemetry.tls.{field} = '{path}': no such file")
-        if tls.key is not None:
-            private_file("telemetry.tls.key", tls.key)
+        check_tls_files(tls, "telemetry.tls")
         out |= tls_settings(tls, listening=True)
         if tls.cert is not None and tls.key is not None:  # the same pair when it connects
             out["transport/link/tls/connect_certificate"] = str(tls.cert)
             out["transport/link/tls/connect_private_key"] = str(tls.key)
-    out["access_control"] = access_control(bench_id, Roles(users, tuple(operators), mutual))
+    if not behind_router:
+        out["access_control"] = access_control([bench_id], Roles(users, tuple(operators), mutual))
     return out

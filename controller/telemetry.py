@@ -34,14 +34,18 @@ DROPPABLE_KINDS = ("state", "samples/current", "loop")
 
 
 def zenoh_config(
-    listen: Sequence[str], connect: Sequence[str], settings: Mapping[str, Any] | None = None
+    listen: Sequence[str],
+    connect: Sequence[str],
+    settings: Mapping[str, Any] | None = None,
+    mode: str = "peer",
 ) -> zenoh.Config:
     """Peer mode, no scouting: the daemon is found only where it is told to be, and a peer
     never learns of another from it (gossip off: a client would connect to a stranger's
     endpoint directly, past the daemon's access control). `settings`: more entries by their
-    paths (controller/network.py: auth, TLS, access control)."""
+    paths (controller/network.py: auth, TLS, access control); `mode` "router" for
+    `hammer router`."""
     conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
@@ -57,11 +61,14 @@ def zenoh_config(
 
 
 def open_session(
-    listen: Sequence[str], connect: Sequence[str], settings: Mapping[str, Any] | None = None
+    listen: Sequence[str],
+    connect: Sequence[str],
+    settings: Mapping[str, Any] | None = None,
+    mode: str = "peer",
 ) -> zenoh.Session:
     """A session, or a clear error naming the endpoints."""
     try:
-        return zenoh.open(zenoh_config(listen, connect, settings))
+        return zenoh.open(zenoh_config(listen, connect, settings, mode))
     except Exception as exc:  # zenoh raises ZError with the cause in its text
         raise OSError(
             f"zenoh: cannot open a session listening on {list(listen)} and connecting to "

@@ -27,7 +27,7 @@ from controller.network import (
     open_doors,
     read_users,
 )
-from controller.telemetry import open_client, query, recent_records
+from controller.telemetry import open_client, open_session, query, recent_records
 
 USERS = {"olga": "op-secret-1", "viktor": "view-secret-2"}  # an operator, a viewer
 NO_REPLY_S = 1.5  # a denied query is dropped: the client hears nothing
@@ -287,6 +287,142 @@ def test_mutual_tls_takes_the_role_from_the_certificates_common_name(
     assert _ask(no_cert, bench, "status") is None
 
 
+# --- a router in front: the lab set-up ------------------------------------------------------
+
+DAEMONS = {"hammerd-ra": "daemon-secret-3", "hammerd-rb": "daemon-secret-4"}
+
+
+def _router(tmp_path: Path, pki: dict[str, Path], port: int) -> Process:
+    """`hammer router` on tls/127.0.0.1:port for benches ra and rb (their daemons' users
+    hammerd-ra and hammerd-rb), olga the operator, viktor a viewer."""
+    users = tmp_path / "router-users.txt"
+    users.write_text("".join(f"{u}:{p}\n" for u, p in {**USERS, **DAEMONS}.items()))
+    users.chmod(0o600)
+    config = tmp_path / "router.toml"
+    config.write_text(
+        f'listen = ["tls/127.0.0.1:{port}"]\n'
+        '[benches]\nra = "hammerd-ra"\nrb = "hammerd-rb"\n'
+        f'[auth]\nusers_file = "{users}"\noperators = ["olga"]\n'
+        f'[tls]\nca = "{pki["ca"]}"\ncert = "{pki["daemon_cert"]}"\nkey = "{pki["daemon_key"]}"\n'
+    )
+    argv = [sys.executable, "-m", "controller.cli", "router", "--config", str(config)]
+    router = Process("router", argv, json_from="stderr")
+    router.wait_for(lambda d: d.get("event") == "ready", 60.0, "the router's 'ready' record")
+    return router
+
+
+def test_a_router_carries_the_access_control_of_its_benches(
+    tmp_path: Path, pki: dict[str, Path], stop_after: list[Any]
+) -> None:
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    stop_after.append(_router(tmp_path, pki, port))
+    # the daemon of bench ra listens nowhere: it joins the router as a client, with its user
+    secret = tmp_path / "ra.pw"
+    secret.write_text(DAEMONS["hammerd-ra"] + "\n")
+    secret.chmod(0o600)
+    config = tmp_path / "ra.toml"
+    config.write_text(
+        f'[telemetry]\nmode = "client"\nlisten = []\nconnect = ["{endpoint}"]\nhistory = 100\n'
+        f'[telemetry.auth]\nuser = "hammerd-ra"\npassword_file = "{secret}"\n'
+        f'[telemetry.tls]\nca = "{pki["ca"]}"\n'
+    )
+    stop_after.append(_daemon(config, "ra"))
+    tls = Tls(ca=pki["ca"])
+    viewer = _session(endpoint, stop_after, tls=tls, user="viktor", password=USERS["viktor"])
+    operator = _session(endpoint, stop_after, tls=tls, user="olga", password=USERS["olga"])
+    # bench rb's daemon as it joins: a client with its user
+    b_creds = Credentials(user="hammerd-rb", password=DAEMONS["hammerd-rb"], tls=tls)
+    daemon_b = open_session([], [endpoint], b_creds.settings(), mode="client")
+    stop_after.append(daemon_b)
+
+    # a viewer watches (the dashboard's wildcard too) and reads; its commands go nowhere
+    status = _ask(viewer, "ra", "status")
+    assert status is not None and status["mode"] == "partial", status
+    seen: list[dict[str, Any]] = []
+    viewer.declare_subscriber("hammer/*/impact", lambda s: seen.append(_doc(s)))
+    for name, value in (("start", None), ("estop", None), ("t_s", 0.02)):
+        assert _ask(viewer, "ra", name, value) is None, name
+    after = _ask(operator, "ra", "status")
+    assert after["driving"] and after["t_s"] == status["t_s"], after
+    assert _wait(lambda: len(seen) >= 3, 10.0), "the viewer saw no impact records"
+    assert recent_records(viewer, "ra", "impact", 1000)[0]["seq"] == 1
+
+    # the operator commands, and its command is audited
+    audits: list[dict[str, Any]] = []
+    operator.declare_subscriber("hammer/ra/audit", lambda s: audits.append(_doc(s)))
+    time.sleep(0.3)
+    assert _ask(operator, "ra", "t_s", 0.0294)["ok"]
+    assert _ask(viewer, "ra", "status")["t_s"] == 0.0294
+    assert _wait(lambda: any(a.get("command") == "t_s" for a in audits), 5.0), audits
+
+    # fakes: a viewer's put and answers, and bench rb's daemon on bench ra's keys
+    heard: list[dict[str, Any]] = []
+    operator.declare_subscriber("hammer/*/impact", lambda s: heard.append(_doc(s)))
+    fake = json.dumps({"schema": 1, "ok": True, "seq": -1, "fake": True})
+    viewer.declare_queryable("hammer/ra/cmd/status", lambda q: q.reply(q.key_expr, fake))
+    viewer.declare_queryable("hammer/rb/cmd/status", lambda q: q.reply(q.key_expr, fake))
+    daemon_b.declare_queryable("hammer/ra/cmd/config", lambda q: q.reply(q.key_expr, fake))
+    time.sleep(0.5)
+    viewer.put("hammer/ra/impact", fake)
+    daemon_b.put("hammer/ra/impact", fake)
+    daemon_b.put("hammer/rb/impact", json.dumps({"schema": 1, "seq": 1, "rb": True}))
+    assert _wait(lambda: len([d for d in heard if "v_post" in d]) >= 3, 10.0)
+    time.sleep(0.5)
+    assert not [d for d in heard if d.get("fake")], "a fake put reached the operator"
+    assert [d for d in heard if d.get("rb")], "bench rb's daemon could not put on its own keys"
+    for name in ("status", "config"):  # the daemon's answer only
+        replies = [r for r in operator.get(f"hammer/ra/cmd/{name}", timeout=NO_REPLY_S) if r.ok]
+        assert [_doc(r.ok).get("fake") for r in replies] == [None], (name, replies)
+    assert not [r for r in operator.get("hammer/rb/cmd/status", timeout=NO_REPLY_S) if r.ok]
+
+    # strangers: a wrong password, no password, plain TCP to the TLS port, another CA
+    olga = {"user": "olga"}
+    for creds in (
+        {"tls": tls, "password": "wrong", **olga},
+        {"tls": tls},
+        {"tls": Tls(ca=pki["stranger_ca"]), "password": USERS["olga"], **olga},
+    ):
+        assert _ask(_session(endpoint, stop_after, **creds), "ra", "status") is None, creds
+    plain = _session(f"tcp/127.0.0.1:{port}", stop_after, password=USERS["olga"], **olga)
+    assert _ask(plain, "ra", "status") is None
+
+
+def test_the_routers_config_is_checked_before_it_routes(
+    tmp_path: Path, pki: dict[str, Path]
+) -> None:
+    users = _users_file(tmp_path)
+
+    def router(toml: str) -> subprocess.CompletedProcess[str]:
+        config = tmp_path / "router.toml"
+        config.write_text(toml)
+        argv = [sys.executable, "-m", "controller.cli", "router", "--config", str(config)]
+        return subprocess.run(argv, capture_output=True, text=True, timeout=60)
+
+    auth = f'[auth]\nusers_file = "{users}"\noperators = ["olga"]\n'
+    for toml, message in (
+        (
+            f'listen = ["tcp/0.0.0.0:{free_port()}"]\n[benches]\nb = "viktor"\n{auth}',
+            "(listen): no TLS ([tls])",
+        ),
+        ('[benches]\nb = "hammerd"\n' + auth, "benches.b = 'hammerd': not a user in"),
+        ('[benches]\nb = "olga"\n' + auth, "auth.operators: 'olga' is a bench's daemon"),
+        (auth, "router.toml: benches: missing (a required key)"),
+        ('[benches]\nb = "viktor"\n', "router.toml: auth: missing (a required key)"),
+        (
+            '[benches]\nb = "viktor"\n' + auth + "[acl]\n",
+            "router.toml: acl: unknown key (known: listen, benches",
+        ),
+    ):
+        proc = router(toml)
+        assert proc.returncode == 2 and message in proc.stderr, (message, proc.stderr)
+        assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    # a daemon behind a router is a client: it listens nowhere
+    proc = _run(tmp_path, '[telemetry]\nmode = "client"\nconnect = ["tcp/127.0.0.1:7447"]\n')
+    assert proc.returncode == 2, proc.stderr
+    assert "a client listens nowhere (listen = [])" in proc.stderr, proc.stderr
+
+
 # --- no open door, and config errors -------------------------------------------------------
 
 
@@ -407,12 +543,158 @@ def test_the_lab_example_in_deploy_is_a_valid_secured_config(
     assert settings["transport/auth/usrpwd"] == {"dictionary_file": str(tmp_path / "users.txt")}
 
 
-@pytest.mark.parametrize(
-    ("tool", "what"), [("dash", "the dashboard"), ("foxglove", "the Foxglove bridge")]
-)
-def test_the_dashboard_and_the_bridge_serve_loopback_only(tool: str, what: str) -> None:
-    argv = [sys.executable, "-m", "controller.cli", tool, "--host", "0.0.0.0", "--duration", "1"]
-    proc = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+def test_the_lab_router_example_and_its_daemon_are_valid(
+    tmp_path: Path, pki: dict[str, Path]
+) -> None:
+    from controller.config import load_config, load_router_config
+    from controller.daemon import network_settings
+    from controller.router import router_settings
+
+    users = tmp_path / "router-users.txt"
+    users.write_text("olga:a\nviktor:b\nhammerd-bench0:c\nhammerd-bench1:d\n")
+    users.chmod(0o600)
+    password = tmp_path / "bench0.pw"
+    password.write_text("c\n")
+    password.chmod(0o600)
+    lab = Path(__file__).resolve().parents[1] / "deploy" / "lab"
+    files = {
+        "/etc/hammer/router-users.txt": users,
+        "/etc/hammer/bench0.pw": password,
+        "/etc/hammer/tls/ca.pem": pki["ca"],
+        "/etc/hammer/tls/router.pem": pki["daemon_cert"],
+        "/etc/hammer/tls/router.key": pki["daemon_key"],
+    }
+    for name in ("router.toml", "hammerd-behind-router.toml"):
+        text = (lab / name).read_text()
+        for old, path in files.items():
+            text = text.replace(old, str(path))
+        (tmp_path / name).write_text(text)
+    settings, doors = router_settings(load_router_config(tmp_path / "router.toml"))
+    assert doors == [] and settings["transport/link/tls/listen_certificate"]
+    acl = settings["access_control"]
+    assert acl["default_permission"] == "deny"
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert subjects["users"]["usernames"] == ["olga", "viktor"]  # the daemons are not viewers
+    assert subjects["bench1_daemon_users"]["usernames"] == ["hammerd-bench1"]
+    policies = {p["id"]: p for p in acl["policies"]}
+    assert "bench0_operator_command" in policies["operators"]["rules"]
+    assert "bench0_operator_command" not in policies["viewers"]["rules"]
+    assert policies["bench0_daemon"]["subjects"] == ["bench0_daemon_users"]
+
+    daemon = load_config(tmp_path / "hammerd-behind-router.toml", {}).telemetry
+    settings, doors = network_settings(daemon)
+    assert doors == [] and daemon.mode == "client" and "access_control" not in settings
+    assert settings["transport/auth/usrpwd"] == {"user": "hammerd-bench0", "password": "c"}
+    assert settings["transport/link/tls/root_ca_certificate"] == str(pki["ca"])
+
+
+def test_the_foxglove_bridge_serves_loopback_only() -> None:
+    argv = [sys.executable, "-m", "controller.cli", "foxglove", "--host", "0.0.0.0"]
+    proc = subprocess.run([*argv, "--duration", "1"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2, proc.stderr
-    assert f"--host 0.0.0.0: {what} serves this machine only" in proc.stderr
+    assert "--host 0.0.0.0: the Foxglove bridge serves this machine only" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+TOKEN = "dash-token-0123456789abcdef"
+
+
+def test_the_dashboard_off_this_machine_needs_tls_and_a_token(
+    tmp_path: Path, pki: dict[str, Path], stop_after: list[Any]
+) -> None:
+    import asyncio
+    import ssl
+
+    import aiohttp
+
+    token_file = tmp_path / "dash.token"
+    token_file.write_text(TOKEN + "\n")
+    token_file.chmod(0o600)
+    tls = ["--tls-cert", str(pki["daemon_cert"]), "--tls-key", str(pki["daemon_key"])]
+    token = ["--token-file", str(token_file)]
+    base = [sys.executable, "-m", "controller.cli", "dash", "--host", "0.0.0.0"]
+    base += ["--connect", f"tcp/127.0.0.1:{free_port()}"]
+    for extra, lacks in (
+        ([], "needs TLS (--tls-cert FILE --tls-key FILE) and a token (--token-file FILE)"),
+        (tls, "needs a token (--token-file FILE)"),
+        (token, "needs TLS (--tls-cert FILE --tls-key FILE);"),
+    ):
+        proc = subprocess.run(
+            [*base, *extra, "--duration", "1"], capture_output=True, text=True, timeout=60
+        )
+        assert proc.returncode == 2 and lacks in proc.stderr, (extra, proc.stderr)
+        assert "Traceback" not in proc.stderr
+    token_file.chmod(0o644)
+    proc = subprocess.run([*base, *tls, *token], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "readable by group or others" in proc.stderr, proc.stderr
+    token_file.chmod(0o600)
+
+    port = free_port()
+    argv = [*base, *tls, *token, "--port", str(port), "--allow-commands", "--duration", "120"]
+    dash = Process("dash", argv, json_from="none")
+    stop_after.append(dash)
+    assert _wait(lambda: any("hammer dash: https://" in x for x in dash.lines()), 60.0), dash.tail()
+    assert not [x for x in dash.lines() if TOKEN in x], "the token was printed"
+    url = f"https://127.0.0.1:{port}"
+    trusted = ssl.create_default_context(cafile=str(pki["ca"]))
+    estop = {"bench": "nobench", "value": None}
+
+    async def probe() -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        async with aiohttp.ClientSession() as http:
+            out["plain_http"] = await _status(http, f"http://127.0.0.1:{port}/", None)
+            out["no_token"] = await _status(http, f"{url}/", trusted)
+            out["wrong_token"] = await _status(http, f"{url}/?token=wrong", trusted)
+            out["no_token_cmd"] = await _status(http, f"{url}/api/cmd/estop", trusted, estop)
+        # a browser: ?token= once, then the cookie (kept for an address, as browsers do)
+        async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as http:
+            async with http.get(f"{url}/?token={TOKEN}", ssl=trusted) as r:
+                out["with_token"] = (r.status, str(r.url), "hammer" in (await r.text()).lower())
+                out["cookie"] = [c for c in http.cookie_jar if c.key == "hammer_dash_token"]
+            out["cmd"] = await _status(http, f"{url}/api/cmd/estop", trusted, estop)
+            out["cross_site"] = await _status(
+                http, f"{url}/api/cmd/estop", trusted, estop, {"Origin": "https://evil.example"}
+            )
+            async with http.post(
+                f"{url}/api/cmd/estop", data=json.dumps(estop), ssl=trusted
+            ) as r:  # a form's text/plain: no preflight, so refused here
+                out["not_json"] = r.status
+            try:
+                async with http.ws_connect(
+                    f"wss://127.0.0.1:{port}/ws", ssl=trusted, origin="https://evil.example"
+                ):
+                    out["cross_site_ws"] = "opened"
+            except aiohttp.WSServerHandshakeError as err:
+                out["cross_site_ws"] = err.status
+            async with http.ws_connect(f"wss://127.0.0.1:{port}/ws", ssl=trusted) as ws:
+                out["ws_hello"] = json.loads((await ws.receive(timeout=10)).data)["type"]
+        async with aiohttp.ClientSession(headers={"Authorization": f"Bearer {TOKEN}"}) as http:
+            out["bearer_cmd"] = await _status(http, f"{url}/api/cmd/estop", trusted, estop)
+        return out
+
+    got = asyncio.run(probe())
+    assert got["plain_http"] == "failed", got
+    assert got["no_token"] == 401 and got["wrong_token"] == 401, got
+    assert got["no_token_cmd"] == 401, got
+    assert got["with_token"] == (200, f"{url}/", True), got  # redirected off the token
+    cookie = got["cookie"][0]
+    assert cookie["httponly"] and cookie["secure"] and cookie["samesite"] == "Strict", cookie
+    assert got["cmd"] == 400 and got["bearer_cmd"] == 400, got  # past the guard: no such bench
+    assert got["cross_site"] == 403 and got["not_json"] == 415, got
+    assert got["cross_site_ws"] == 403 and got["ws_hello"] == "hello", got
+
+
+async def _status(
+    http: Any, url: str, ssl: Any, body: Any = None, headers: dict[str, str] | None = None
+) -> int | str:
+    """The HTTP status of a GET (or a JSON POST with `body`), "failed" if no answer."""
+    import aiohttp
+
+    try:
+        if body is None:
+            async with http.get(url, ssl=ssl, allow_redirects=False, headers=headers) as r:
+                return int(r.status)
+        async with http.post(url, json=body, ssl=ssl, headers=headers) as r:
+            return int(r.status)
+    except (aiohttp.ClientError, ConnectionError):
+        return "failed"

@@ -390,10 +390,14 @@ def test_the_dashboard_shows_the_run_live_and_its_estop_stops_the_coils(
             # read-only: no controls, and the server refuses them
             assert page.is_hidden("#controls")
             body = json.dumps({"bench": bench})
-            refused = page.evaluate(
-                f"fetch('/api/cmd/start', {{method: 'POST', body: '{body}'}}).then(r => r.status)"
-            )
+            post = "{method: 'POST', headers: {'Content-Type': 'application/json'}, body: '%s'}"
+            refused = page.evaluate(f"fetch('/api/cmd/start', {post % body}).then(r => r.status)")
             assert refused == 403
+            # a form's text/plain body (another site can post one without asking): refused
+            plain = page.evaluate(
+                f"fetch('/api/cmd/estop', {{method: 'POST', body: '{body}'}}).then(r => r.status)"
+            )
+            assert plain == 415 and daemon.cmd("status")["driving"]
             page.click("#estop")
             page.wait_for_function("document.getElementById('reply').textContent.includes('estop')")
             status = daemon.cmd("status")

@@ -42,6 +42,24 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--dry-run", action="store_true", help="print the unit instead of writing it")
     p.set_defaults(func=cmd_install_unit)
 
+    p = sub.add_parser(
+        "router", help="a Zenoh router for a lab's benches, carrying their access control"
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        required=True,
+        metavar="FILE",
+        help="the router's TOML: listen, [benches], [auth], [tls] (deploy/lab/router.toml)",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="EP",
+        help="listen endpoint, repeatable (over the file's listen; default tcp/127.0.0.1:7447)",
+    )
+    p.set_defaults(func=cmd_router)
+
 
 def cmd_install_unit(args: argparse.Namespace) -> int:
     """The packaged unit with @HAMMERD@ rendered as the installed hammerd."""
@@ -71,6 +89,18 @@ def cmd_install_unit(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return EXIT_OK
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from controller.config import load_router_config
+    from controller.network import NetworkConfigError
+    from controller.router import run_router
+
+    cfg = load_router_config(args.config, args.listen)
+    try:
+        return run_router(cfg)
+    except (OSError, NetworkConfigError) as exc:  # a port taken, an open door, a bad file
+        fail(args, str(exc))
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:

@@ -52,16 +52,53 @@ def _endpoints(args: argparse.Namespace, flag: str = "connect") -> list[str]:
 
 
 def _loopback_host(args: argparse.Namespace, what: str) -> None:
-    """A page or a WebSocket that can send commands is served on this machine only: it has
-    no TLS and no token of its own (its commands go out with this client's credentials)."""
+    """The Foxglove bridge serves this machine only: foxglove-sdk's server has no hook to
+    check a token (its commands go out with this client's credentials)."""
     from controller.network import is_loopback_host
 
     if not is_loopback_host(args.host):
         fail(
             args,
-            f"--host {args.host}: {what} serves this machine only (it has no TLS and no token): "
+            f"--host {args.host}: {what} serves this machine only (it cannot check a token): "
             f"reach it from elsewhere through ssh -L {args.port}:127.0.0.1:{args.port} <bench PC>",
         )
+
+
+def _dash_access(args: argparse.Namespace) -> tuple[Any, str | None]:
+    """The dashboard's TLS context and token from its flags: both needed off this machine
+    (a page that sends commands with this client's credentials); errors name the flag."""
+    import ssl
+
+    from controller.network import NetworkConfigError, is_loopback_host, read_password
+
+    if (args.tls_cert is None) != (args.tls_key is None):
+        fail(args, "--tls-cert and --tls-key: both or neither")
+    if not is_loopback_host(args.host):
+        lacks = [] if args.tls_cert is not None else ["TLS (--tls-cert FILE --tls-key FILE)"]
+        if args.token_file is None:
+            lacks.append("a token (--token-file FILE)")
+        if lacks:
+            fail(
+                args,
+                f"--host {args.host}: the dashboard off this machine needs {' and '.join(lacks)}"
+                f"; or reach it through ssh -L {args.port}:127.0.0.1:{args.port} <bench PC>",
+            )
+    token = None
+    try:
+        if args.token_file is not None:
+            token = read_password("--token-file", args.token_file)
+            if len(token) < 16:
+                fail(args, f"--token-file {args.token_file}: a token of 16 characters or more")
+        context = None
+        if args.tls_cert is not None:
+            read_password("--tls-key", args.tls_key)  # private, and there
+            context = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+            context.load_cert_chain(args.tls_cert, args.tls_key)
+    except NetworkConfigError as exc:
+        fail(args, str(exc))
+    except (OSError, ssl.SSLError) as exc:
+        fail(args, f"--tls-cert {args.tls_cert}, --tls-key {args.tls_key}: {exc}")
+    return context, token
 
 
 def _bench_id(args: argparse.Namespace, value: str) -> str:
@@ -96,6 +133,16 @@ def add_parsers(sub: Any) -> None:
         "--allow-commands",
         action="store_true",
         help="show start, stop, rearm, mode and t_s (the E-STOP is always there)",
+    )
+    p.add_argument(
+        "--tls-cert", type=Path, metavar="FILE", help="serve HTTPS with this certificate (PEM)"
+    )
+    p.add_argument("--tls-key", type=Path, metavar="FILE", help="… and its key (mode 600)")
+    p.add_argument(
+        "--token-file",
+        type=Path,
+        metavar="FILE",
+        help="every request shows this token (its first line; mode 600): ?token= once, a cookie",
     )
     p.add_argument("--open", action="store_true", help="open the page in the default browser")
     p.add_argument(
@@ -182,10 +229,11 @@ def _port(text: str) -> int:
 
 def cmd_dash(args: argparse.Namespace) -> int:
     import asyncio
+    from urllib.parse import quote
 
     from controller.watch.dashboard import serve
 
-    _loopback_host(args, "the dashboard")
+    tls, token = _dash_access(args)
     connect, settings = _endpoints(args), session_settings(args)
     preselect = None if args.bench_id is None else _bench_id(args, args.bench_id)
     if args.screenshot is not None:
@@ -200,8 +248,10 @@ def cmd_dash(args: argparse.Namespace) -> int:
 
         def ready(addresses: list[Any]) -> None:
             host, port = addresses[0][:2]
-            urls.append(f"http://{host}:{port}/")
-            print(f"hammer dash: {urls[0]}", file=sys.stderr)
+            url = f"{'https' if tls is not None else 'http'}://{host}:{port}/"
+            urls.append(url if token is None else f"{url}?token={quote(token)}")
+            shown = "" if token is None else " (once with ?token=<the token file's line>)"
+            print(f"hammer dash: {url}{shown}", file=sys.stderr)
             if args.open:
                 import webbrowser
 
@@ -217,6 +267,8 @@ def cmd_dash(args: argparse.Namespace) -> int:
                 ready=ready,
                 stop=stop,
                 settings=settings,
+                tls=tls,
+                token=token,
             )
         )
         if args.screenshot is not None or args.duration is not None:
@@ -225,7 +277,13 @@ def cmd_dash(args: argparse.Namespace) -> int:
             if args.screenshot is not None and urls:
                 from controller.watch.browser import screenshot
 
-                await asyncio.to_thread(screenshot, urls[0], args.screenshot, args.duration or 5.0)
+                await asyncio.to_thread(
+                    screenshot,
+                    urls[0],
+                    args.screenshot,
+                    args.duration or 5.0,
+                    own_certificate=tls is not None,
+                )
             elif args.duration is not None:
                 await asyncio.sleep(args.duration)
             stop.set()

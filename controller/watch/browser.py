@@ -32,8 +32,9 @@ def chromium_path() -> str | None:
     return None
 
 
-def screenshot(url: str, path: Path, wait_s: float) -> Path:
-    """The page at `url`, `wait_s` after it loads, as a PNG."""
+def screenshot(url: str, path: Path, wait_s: float, own_certificate: bool = False) -> Path:
+    """The page at `url`, `wait_s` after it loads, as a PNG; `own_certificate`: the page is
+    this process's own HTTPS server, whose certificate the browser need not know."""
     from playwright.sync_api import sync_playwright
 
     executable = chromium_path()
@@ -45,6 +46,7 @@ def screenshot(url: str, path: Path, wait_s: float) -> Path:
             executable_path=executable,
             args=FLAGS,
             viewport={"width": 1400, "height": 600},
+            ignore_https_errors=own_certificate,
         )
         try:
             page = context.new_page()

@@ -11,6 +11,12 @@ second (link counters, device, coils), the `[robot]` parameters from `cmd/config
 closed-form v_res and the best fixed-t_s speed, and whether the daemon is alive. Malformed
 payloads are dropped and counted; nothing a daemon sends can stop the server. Commands: the
 E-STOP always; start, stop, rearm, mode and t_s only with `allow_commands`.
+
+Who may use it: a request from another site's page (an `Origin` not the dashboard's own: a
+form posted at it, a WebSocket opened from elsewhere) is refused, and a command must be JSON
+(a cross-site page cannot send that without asking first). With a token (`--token-file`,
+required off this machine, with TLS) every request shows it: `?token=` once (it becomes a
+cookie), the cookie, or `Authorization: Bearer`.
 """
 
 from __future__ import annotations
@@ -18,7 +24,9 @@ from __future__ import annotations
 import asyncio
 import collections
 import dataclasses
+import hmac
 import json
+import ssl
 import threading
 import time
 from collections.abc import Mapping
@@ -29,6 +37,7 @@ from typing import Any
 import zenoh
 import zenoh.ext as ze
 from aiohttp import WSMsgType, web
+from aiohttp.typedefs import Handler
 
 from controller.commands import COMMANDS, MAX_PAYLOAD_BYTES
 from controller.telemetry import open_session, query
@@ -39,6 +48,7 @@ KEEP_IMPACTS = 20_000
 KEEP_SAMPLES = 5_000  # per coil: 5 s at 1 kHz
 READ_ONLY = ("status", "config")
 ALWAYS = ("estop",)
+TOKEN_COOKIE = "hammer_dash_token"
 
 
 @dataclass
@@ -258,10 +268,11 @@ def _update(view: BenchView, sent: dict[str, int], full: bool) -> dict[str, Any]
 class Dashboard:
     """The aiohttp application over a Watcher."""
 
-    def __init__(self, watcher: Watcher, allow_commands: bool) -> None:
+    def __init__(self, watcher: Watcher, allow_commands: bool, token: str | None = None) -> None:
         self.watcher = watcher
         self.allow_commands = allow_commands
-        self.app = web.Application(client_max_size=MAX_PAYLOAD_BYTES)
+        self.token = token
+        self.app = web.Application(client_max_size=MAX_PAYLOAD_BYTES, middlewares=[self._guard])
         self.app.add_routes(
             [
                 web.get("/", self.index),
@@ -270,6 +281,40 @@ class Dashboard:
                 web.post("/api/cmd/{name}", self.command),
             ]
         )
+
+    @web.middleware
+    async def _guard(self, request: web.Request, handler: Handler) -> web.StreamResponse:
+        """Another site's page, a command that is not JSON, a missing or wrong token: refused
+        before any handler runs."""
+        origin = request.headers.get("Origin")
+        if origin is not None and origin != f"{request.scheme}://{request.host}":
+            return _refusal(403, f"a request from another site's page ({origin[:80]})")
+        if request.method == "POST" and request.content_type != "application/json":
+            return _refusal(415, "a command is sent as application/json")
+        if self.token is None:
+            return await handler(request)
+        given = request.query.get("token")
+        if given is not None:
+            if not hmac.compare_digest(given.encode(), self.token.encode()):
+                return _refusal(401, "wrong token")
+            # into a cookie, and off the address bar (and out of the browser's history)
+            rest = {k: v for k, v in request.query.items() if k != "token"}
+            response = web.HTTPSeeOther(request.rel_url.with_query(rest))
+            response.set_cookie(
+                TOKEN_COOKIE,
+                self.token,
+                httponly=True,
+                samesite="Strict",
+                secure=request.secure,
+                path="/",
+            )
+            return response
+        header = request.headers.get("Authorization", "")
+        shown = header.removeprefix("Bearer ") if header.startswith("Bearer ") else None
+        shown = shown if shown is not None else request.cookies.get(TOKEN_COOKIE)
+        if shown is None or not hmac.compare_digest(shown.encode(), self.token.encode()):
+            return _refusal(401, "a token is needed (open the page as ?token=<the token>)")
+        return await handler(request)
 
     async def index(self, request: web.Request) -> web.Response:
         return web.Response(text=_static("index.html"), content_type="text/html")
@@ -364,6 +409,10 @@ class Dashboard:
         return web.json_response(reply)
 
 
+def _refusal(status: int, why: str) -> web.Response:
+    return web.json_response({"ok": False, "error": f"refused: {why}"}, status=status)
+
+
 def _static(name: str) -> str:
     return resources.files("controller.watch").joinpath("static", name).read_text()
 
@@ -378,13 +427,16 @@ async def serve(
     ready: Any = None,
     stop: asyncio.Event | None = None,
     settings: Mapping[str, Any] | None = None,
+    tls: ssl.SSLContext | None = None,
+    token: str | None = None,
 ) -> None:
-    """Serve until `stop` is set (or forever)."""
+    """Serve until `stop` is set (or forever); over HTTPS with `tls`, to the holders of
+    `token` only when it is given."""
     watcher = Watcher(connect, preselect, settings)
-    dashboard = Dashboard(watcher, allow_commands)
+    dashboard = Dashboard(watcher, allow_commands, token)
     runner = web.AppRunner(dashboard.app, access_log=None)
     await runner.setup()
-    site = web.TCPSite(runner, host, port)
+    site = web.TCPSite(runner, host, port, ssl_context=tls)
     try:
         await site.start()
         if ready is not None:
