@@ -588,6 +588,24 @@ def test_the_lab_router_example_and_its_daemon_are_valid(
     assert settings["transport/link/tls/root_ca_certificate"] == str(pki["ca"])
 
 
+def test_a_replay_stays_on_this_machine_unless_told(tmp_path: Path) -> None:
+    recording = tmp_path / "none.mcap"  # (refused before the file is read)
+    recording.write_bytes(b"")
+    argv = [sys.executable, "-m", "controller.cli", "replay", str(recording)]
+    proc = subprocess.run(
+        [*argv, "--listen", "tcp/0.0.0.0:7448"], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "tcp/0.0.0.0:7448: off this machine, and a replay has no auth" in proc.stderr
+    told = subprocess.run(
+        [*argv, "--listen", "tcp/0.0.0.0:7448", "--insecure-network"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert told.returncode == 2 and "not an MCAP file" in told.stderr, told.stderr
+
+
 def test_the_foxglove_bridge_serves_loopback_only() -> None:
     argv = [sys.executable, "-m", "controller.cli", "foxglove", "--host", "0.0.0.0"]
     proc = subprocess.run([*argv, "--duration", "1"], capture_output=True, text=True, timeout=60)

@@ -197,6 +197,12 @@ def add_parsers(sub: Any) -> None:
         "--connect", action="append", metavar="EP", help="join a router or a peer, repeatable"
     )
     p.add_argument(
+        "--insecure-network",
+        action="store_true",
+        help="let --listen/--connect be off this machine (a replay has no auth: anyone there "
+        "sees the recording)",
+    )
+    p.add_argument(
         "--linger",
         type=NONNEG,
         default=2.0,
@@ -370,12 +376,20 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    from controller.network import is_loopback
     from controller.watch.replay import replay
 
-    recording = _recording(args, args.recording)
-    bench = _bench_id(args, args.bench_id or recording.bench_id or BENCH_DEFAULT)
     listen = _endpoints(args, "listen") or ["tcp/127.0.0.1:7448"]
     connect = _endpoints(args, "connect") if args.connect else []
+    doors = [ep for ep in listen + connect if not is_loopback(ep)]
+    if doors and not args.insecure_network:
+        fail(
+            args,
+            f"{', '.join(doors)}: off this machine, and a replay has no auth (anyone there "
+            "would see the recording): --insecure-network if that is meant",
+        )
+    recording = _recording(args, args.recording)
+    bench = _bench_id(args, args.bench_id or recording.bench_id or BENCH_DEFAULT)
     stopped = _stop_flag()
     try:
         sent = replay(
