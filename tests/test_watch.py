@@ -12,6 +12,7 @@ import re
 import struct
 import sys
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,20 @@ from controller.watch.browser import FLAGS, chromium_path
 
 HAMMER = [sys.executable, "-m", "controller.cli"]
 SUMMARY_KEYS = ("impacts", "v_avg_last100", "t_s_final", "faults", "exit_reason")
+
+
+@pytest.fixture
+def spawn() -> Iterator[Callable[..., Process]]:
+    """Processes (recorders, replays) stopped at teardown, whatever the test did."""
+    started: list[Process] = []
+
+    def start(name: str, argv: list[str], **kwargs: Any) -> Process:
+        started.append(Process(name, argv, **kwargs))
+        return started[-1]
+
+    yield start
+    for proc in reversed(started):
+        proc.stop()
 
 
 def _server(argv: list[str], marker: str) -> tuple[Process, str]:
@@ -153,14 +168,14 @@ def _same_summary(recorded: dict[str, Any], daemon: dict[str, Any]) -> None:
 
 
 def test_record_and_run_record_keep_every_impact_and_report_gives_the_daemons_summary(
-    tmp_path: Path, hammer_daemon: Any
+    tmp_path: Path, hammer_daemon: Any, spawn: Callable[..., Process]
 ) -> None:
     inside = tmp_path / "inside.mcap"
     outside = tmp_path / "outside.mcap"
     daemon = hammer_daemon(clock="real", strategy="auto", duration=8.0, record=inside)
     daemon.ready(timeout=120)
     time.sleep(2.0)  # the recorder joins mid-run: the history brings the first impacts
-    recorder = Process(
+    recorder = spawn(
         "recorder",
         [
             *HAMMER,
@@ -196,12 +211,15 @@ def test_record_and_run_record_keep_every_impact_and_report_gives_the_daemons_su
 
 
 def test_a_recorder_killed_loses_at_most_its_last_second(
-    tmp_path: Path, hammer_daemon: Any, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path,
+    hammer_daemon: Any,
+    capsys: pytest.CaptureFixture[str],
+    spawn: Callable[..., Process],
 ) -> None:
     out = tmp_path / "killed.mcap"
     daemon = hammer_daemon(clock="real", strategy="partial", duration=30.0)
     daemon.ready(timeout=120)
-    recorder = Process(
+    recorder = spawn(
         "recorder",
         [
             *HAMMER,
@@ -229,7 +247,9 @@ def test_a_recorder_killed_loses_at_most_its_last_second(
     assert doc["impacts"] == len(recovered) and doc["exit_reason"].startswith("unknown")
 
 
-def test_a_replay_into_a_second_recorder_gives_the_same_impact_records(tmp_path: Path) -> None:
+def test_a_replay_into_a_second_recorder_gives_the_same_impact_records(
+    tmp_path: Path, spawn: Callable[..., Process]
+) -> None:
     first = tmp_path / "first.mcap"
     assert (
         main(
@@ -249,7 +269,7 @@ def test_a_replay_into_a_second_recorder_gives_the_same_impact_records(tmp_path:
         == 0
     )
     port = free_port()
-    replay = Process(
+    replay = spawn(
         "replay",
         [
             *HAMMER,
@@ -265,7 +285,7 @@ def test_a_replay_into_a_second_recorder_gives_the_same_impact_records(tmp_path:
         json_from="stdout",
     )
     second = tmp_path / "second.mcap"
-    recorder = Process(
+    recorder = spawn(
         "recorder",
         [
             *HAMMER,
@@ -483,13 +503,13 @@ async def _dash_status(url: str, timeout: float) -> dict[str, Any]:
 
 
 def test_over_the_serial_hil_link_recording_report_and_dashboard_work_alike(
-    tmp_path: Path, hammer_board: Any, hammer_daemon: Any
+    tmp_path: Path, hammer_board: Any, hammer_daemon: Any, spawn: Callable[..., Process]
 ) -> None:
     board = hammer_board(link="serial")
     inside, outside = tmp_path / "inside.mcap", tmp_path / "outside.mcap"
     daemon = hammer_daemon(board=board, strategy="auto", duration=10.0, record=inside)
     daemon.ready(timeout=120)
-    recorder = Process(
+    recorder = spawn(
         "recorder",
         [
             *HAMMER,
