@@ -25,7 +25,13 @@ from pydantic import (
     model_validator,
 )
 
-from estimator.params import HammerParams, ParamsError
+from controller.network import (
+    BENCH_ID_PATTERN,
+    DEFAULT_LISTEN,
+    DEFAULT_ROUTER_LISTEN,
+    ENDPOINT_PATTERN,
+)
+from estimator.params import OPEN_LOOP_FREQ_HZ, HammerParams, ParamsError
 from firmware_sim.config_file import ConfigError, read_toml
 
 __all__ = [
@@ -37,12 +43,6 @@ __all__ = [
     "read_toml",
     "robot_config",
 ]
-
-DEFAULT_LISTEN = "tcp/127.0.0.1:7448"  # 7447 is left to a router
-DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"  # (zenohd's port)
-ENDPOINT_PATTERN = r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+$"
-BENCH_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
-OPEN_LOOP_FREQ_HZ = 7.8  # the open loops' default drive: the square wave's peak (Fig. 4.3)
 
 
 def _robot_section(value: Any) -> HammerParams:

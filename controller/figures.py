@@ -16,7 +16,6 @@ import matplotlib.pyplot as plt
 import numpy as np
 import numpy.typing as npt
 
-from controller.config import OPEN_LOOP_FREQ_HZ
 from controller.simulation import (
     BenchDrive,
     average_speed,
@@ -29,7 +28,7 @@ from controller.simulation import (
 from estimator import closed_form as cf
 from estimator.bench_coils import LENGTH_M, Bench
 from estimator.magnetics import MS_STEEL_A_PER_M
-from estimator.params import HammerParams
+from estimator.params import OPEN_LOOP_FREQ_HZ, HammerParams
 from estimator.partial_loop import Array, Plant, delta_t, thresholds
 from firmware_sim.plant import EventKind
 

@@ -21,9 +21,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from controller.commands import COMMANDS
-from controller.config import OPEN_LOOP_FREQ_HZ
 from controller.strategies.online import Drive, Strategy
 from controller.supervisor import HOLDING, GuardedHal, Supervisor
+from estimator.params import OPEN_LOOP_FREQ_HZ
 from estimator.partial_loop import Plant
 from estimator.velocity import estimate_v0
 from hal.base import Hal

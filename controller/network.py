@@ -19,6 +19,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+DEFAULT_LISTEN = "tcp/127.0.0.1:7448"  # 7447 is left to a router
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"  # (zenohd's port)
+ENDPOINT_PATTERN = r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+$"
+BENCH_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 READ_COMMANDS = ("status", "config")  # what a viewer may ask
 # a Zenoh dictionary line is `user:password`; names as the ACL's subjects take them
 PASSWORD_ENV = "HAMMER_ZENOH_PASSWORD"

@@ -10,14 +10,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.config import OPEN_LOOP_FREQ_HZ
 from controller.strategies import plant_policy
 from estimator import closed_form as cf
 from estimator.bench_coils import Bench
 from estimator.closed_form import ideal_switch_time
 from estimator.force_law import BenchForceLaw
 from estimator.magnetics import MS_STEEL_A_PER_M
-from estimator.params import HammerParams
+from estimator.params import OPEN_LOOP_FREQ_HZ, HammerParams
 from firmware_sim.coils import BenchCoilForceLaw, CoilParams
 from firmware_sim.numeric import simulate_numeric
 from firmware_sim.plant import Trajectory, simulate_exact

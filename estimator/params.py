@@ -11,6 +11,7 @@ from typing import Literal, get_args
 
 STANDARD_GRAVITY_M_PER_S2 = 9.80665
 MS_STEEL_A_PER_M = 1.6e6  # saturation magnetisation of bearing steel, μ0·Ms ≈ 2.0 T (docs)
+OPEN_LOOP_FREQ_HZ = 7.8  # the open loops' default drive: the square wave's peak (Fig. 4.3)
 
 FrictionModel = Literal["coulomb", "rolling"]
 FRICTION_MODELS: tuple[str, ...] = get_args(FrictionModel)

@@ -36,7 +36,7 @@ def add_parsers(sub: Any) -> None:
 
 
 def _add_client_flags(p: argparse.ArgumentParser) -> None:
-    from controller.config import DEFAULT_LISTEN
+    from controller.network import DEFAULT_LISTEN
 
     p.add_argument(
         "--connect",
@@ -56,7 +56,7 @@ def _ask(
 ) -> dict[str, Any] | None:
     """The daemon's reply (None: none came); with last_impact, its newest impact record from
     the daemon's history as reply["last_impact"]."""
-    from controller.config import BENCH_ID_PATTERN, ENDPOINT_PATTERN
+    from controller.network import BENCH_ID_PATTERN, ENDPOINT_PATTERN
 
     if not re.match(ENDPOINT_PATTERN, args.connect):
         fail(args, f"--connect {args.connect!r}: not an endpoint (e.g. tcp/127.0.0.1:7448)")

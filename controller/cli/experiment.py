@@ -120,7 +120,7 @@ def _add_points_and_current(p: argparse.ArgumentParser) -> None:
 
 
 def _add_plan_flags(p: argparse.ArgumentParser) -> None:
-    from controller.config import DEFAULT_LISTEN
+    from controller.network import DEFAULT_LISTEN
 
     g = p.add_argument_group("the step (impacts; bench time)")
     g.add_argument(

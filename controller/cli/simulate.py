@@ -25,8 +25,7 @@ from controller.cli.common import (
     warn,
 )
 from controller.cli.magnets import add_magnet_flags
-from controller.config import OPEN_LOOP_FREQ_HZ
-from estimator.params import HammerParams
+from estimator.params import OPEN_LOOP_FREQ_HZ, HammerParams
 
 STRATEGIES = ("ideal", "partial", "open-square", "open-sine")
 

@@ -28,7 +28,7 @@ BENCH_DEFAULT = "bench0"
 
 
 def _add_network_flags(p: argparse.ArgumentParser) -> None:
-    from controller.config import DEFAULT_LISTEN
+    from controller.network import DEFAULT_LISTEN
 
     p.add_argument(
         "--connect",
@@ -42,7 +42,7 @@ def _add_network_flags(p: argparse.ArgumentParser) -> None:
 def _endpoints(args: argparse.Namespace, flag: str = "connect") -> list[str]:
     import re
 
-    from controller.config import DEFAULT_LISTEN, ENDPOINT_PATTERN
+    from controller.network import DEFAULT_LISTEN, ENDPOINT_PATTERN
 
     given = getattr(args, flag) or ([DEFAULT_LISTEN] if flag == "connect" else [])
     for ep in given:
@@ -104,7 +104,7 @@ def _dash_access(args: argparse.Namespace) -> tuple[Any, str | None]:
 def _bench_id(args: argparse.Namespace, value: str) -> str:
     import re
 
-    from controller.config import BENCH_ID_PATTERN
+    from controller.network import BENCH_ID_PATTERN
 
     if not re.match(BENCH_ID_PATTERN, value):
         fail(args, f"--bench-id {value!r}: 1 to 64 of A-Z, a-z, 0-9, _ and -")
