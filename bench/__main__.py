@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from bench import link, soak, watch
+from bench import link, soak, start, watch
 from bench.thesis_method import ideal_impact_speeds
 from controller.simulation import linspace, run_strategy, sweep
 from controller.strategies import PartiallyClosedLoop
@@ -338,48 +338,63 @@ def virtual_1000_impacts_s() -> None:
 
 
 def loop_1khz() -> None:
-    """A 20 s real-time run of the daemon with the auto tuner (its own summary: lateness and
-    whole-process CPU), beside a plain C clock_nanosleep loop measured right after it."""
+    """A 20 s real-time run of the daemon with the auto tuner, telemetry on (its own summary:
+    lateness and whole-process CPU), beside a plain C clock_nanosleep loop measured right
+    after it under the same scheduling; one line per mode (normal, then SCHED_FIFO)."""
     import subprocess
 
     from bench.wakeup import floor
+    from firmware_sim.realtime import RealtimeError, probe_realtime
 
-    seconds = 20.0
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "controller.cli",
-            "run",
-            "--clock",
-            "real",
-            "--strategy",
-            "auto",
-            "--duration",
-            str(seconds),
-            "--summary-json",
-            "-",
-        ],
-        check=True,
-        capture_output=True,
-        text=True,
-    )
-    loop = json.loads(out.stdout)["loop"]
-    c = floor(seconds)
-    lat = loop["lateness_us"]
-    _emit(
-        name="loop_1khz",
-        value=lat["p99"],
-        unit="us",
-        baseline=c.get("p99"),
-        ratio=lat["p99"] / c["p99"] if c.get("p99") else None,
-        lateness_us=lat,
-        overruns=loop["overruns"],
-        cpu_percent=loop["cpu_percent"],
-        c_floor_us={k: c.get(k) for k in ("p50", "p99", "p999", "max")},
-        c_floor_cpu_percent=c.get("cpu_percent"),
-        goal="p99 <= 100 us and cpu_percent <= 15",
-    )
+    seconds, rate_hz, rt_priority = 20.0, 1000.0, 50
+    for realtime in (False, True):
+        if realtime:
+            try:
+                probe_realtime(rt_priority, None)
+            except RealtimeError as exc:
+                _emit(name="loop_1khz", realtime=True, value=None, skipped=str(exc))
+                continue
+        argv = [sys.executable, "-m", "controller.cli", "run", "--clock", "real"]
+        argv += ["--strategy", "auto", "--duration", str(seconds), "--summary-json", "-"]
+        argv += ["--zenoh-listen", f"tcp/127.0.0.1:{_free_port()}", "--bench-id", "bench1k"]
+        out = subprocess.run(
+            argv + (["--realtime"] if realtime else []),
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        loop = json.loads(out.stdout)["loop"]
+        c = floor(seconds, rt_priority=rt_priority if realtime else 0)
+        lat = loop["lateness_us"]
+        c_cpu = c.get("cpu_percent")
+        goal = (
+            "p99 <= max(25, c_floor p99 + 10) us, max <= 1000 us, 0 overruns; cpu_ratio <= 5"
+            if realtime
+            else "cpu_ratio <= 5 (lateness no worse than before)"
+        )
+        _emit(
+            name="loop_1khz",
+            realtime=realtime,
+            value=lat["p99"],
+            unit="us",
+            baseline=c.get("p99"),
+            ratio=lat["p99"] / c["p99"] if c.get("p99") else None,
+            lateness_us=lat,
+            overruns=loop["overruns"],
+            cpu_percent=loop["cpu_percent"],
+            cpu_us_per_tick=loop["cpu_percent"] / 100.0 * 1e6 / rate_hz,
+            cpu_ratio=loop["cpu_percent"] / c_cpu if c_cpu else None,
+            c_floor_us={k: c.get(k) for k in ("p50", "p99", "p999", "max")},
+            c_floor_cpu_percent=c_cpu,
+            c_floor_error=c.get("error"),
+            goal=goal,
+        )
+
+
+def _free_port() -> int:
+    from controller.hil import free_port
+
+    return free_port()
 
 
 def wakeup_study() -> None:
@@ -479,6 +494,8 @@ BENCHMARKS = {
     "record_records_per_s": lambda: _emit(**watch.record_records_per_s()),
     "loop_1khz_record": lambda: _emit(**watch.loop_1khz_record()),
     "soak_faults": lambda: _emit(**soak.soak_faults()),
+    "client_start_s": lambda: _emit(**start.client_start_s()),
+    "daemon_start_s": lambda: _emit(**start.daemon_start_s()),
 }
 LONG = {"soak_faults"}  # 10 minutes: `make soak` (or `python -m bench soak_faults`)
 

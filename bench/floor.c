@@ -1,10 +1,14 @@
 /* The floor for the loop's wake-up: a plain C loop on clock_nanosleep(TIMER_ABSTIME) at a
- * fixed rate, timer slack as given. Prints one JSON line: lateness percentiles (µs) and CPU.
- * usage: floor RATE_HZ SECONDS SLACK_NS */
+ * fixed rate, timer slack as given; with RT_PRIORITY > 0 under SCHED_FIFO at it, memory locked
+ * (as the daemon's real-time mode). Prints one JSON line: lateness percentiles (µs) and CPU.
+ * usage: floor RATE_HZ SECONDS SLACK_NS [RT_PRIORITY] */
 #define _GNU_SOURCE
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <errno.h>
+#include <sched.h>
+#include <sys/mman.h>
 #include <sys/prctl.h>
 #include <sys/resource.h>
 #include <time.h>
@@ -26,15 +30,24 @@ static double pct(const long long *v, long n, double p) {
 }
 
 int main(int argc, char **argv) {
-    if (argc != 4) {
-        fprintf(stderr, "usage: floor RATE_HZ SECONDS SLACK_NS\n");
+    if (argc != 4 && argc != 5) {
+        fprintf(stderr, "usage: floor RATE_HZ SECONDS SLACK_NS [RT_PRIORITY]\n");
         return 2;
     }
     double rate = atof(argv[1]), seconds = atof(argv[2]);
     long slack = atol(argv[3]);
-    if (rate <= 0 || seconds <= 0 || slack < 1) {
+    int rt_priority = argc == 5 ? atoi(argv[4]) : 0;
+    if (rate <= 0 || seconds <= 0 || slack < 1 || rt_priority < 0 || rt_priority > 99) {
         fprintf(stderr, "floor: bad arguments\n");
         return 2;
+    }
+    if (rt_priority > 0) {
+        struct sched_param sp = {.sched_priority = rt_priority};
+        if (mlockall(MCL_CURRENT | MCL_FUTURE) != 0 ||
+            sched_setscheduler(0, SCHED_FIFO, &sp) != 0) {
+            printf("{\"error\": \"real-time refused: %s\"}\n", strerror(errno));
+            return 0;
+        }
     }
     prctl(PR_SET_TIMERSLACK, (unsigned long)slack, 0, 0, 0);
     long n = (long)(rate * seconds), period = (long)(1e9 / rate);
@@ -59,9 +72,9 @@ int main(int argc, char **argv) {
                           r0.ru_stime.tv_usec) / 1e6;
     qsort(late, (size_t)n, sizeof(long long), cmp);
     printf("{\"ticks\": %ld, \"p50\": %.3f, \"p99\": %.3f, \"p999\": %.3f, \"max\": %.3f, "
-           "\"cpu_percent\": %.3f}\n",
+           "\"cpu_percent\": %.3f, \"rt_priority\": %d}\n",
            n, pct(late, n, 50), pct(late, n, 99), pct(late, n, 99.9), pct(late, n, 100),
-           100.0 * cpu / wall);
+           100.0 * cpu / wall, rt_priority);
     free(late);
     return 0;
 }

@@ -132,8 +132,9 @@ def run_variant(name: str, seconds: float) -> dict[str, Any]:
     return {"variant": name, **row}
 
 
-def floor(seconds: float, slack_ns: int = 1000) -> dict[str, Any]:
-    """The C loop; None-valued if no C compiler is found."""
+def floor(seconds: float, slack_ns: int = 1000, rt_priority: int = 0) -> dict[str, Any]:
+    """The C loop (under SCHED_FIFO at `rt_priority`, memory locked, if > 0); an `error`
+    row if no C compiler is found or the scheduler refuses."""
     cc = shutil.which("cc") or shutil.which("gcc")
     if cc is None:
         return {"variant": "c_clock_nanosleep", "error": "no C compiler"}
@@ -141,7 +142,7 @@ def floor(seconds: float, slack_ns: int = 1000) -> dict[str, Any]:
         exe = Path(tmp) / "floor"
         subprocess.run([cc, "-O2", "-o", str(exe), str(HERE / "floor.c")], check=True)
         out = subprocess.run(
-            [str(exe), str(RATE_HZ), str(seconds), str(slack_ns)],
+            [str(exe), str(RATE_HZ), str(seconds), str(slack_ns), str(rt_priority)],
             check=True,
             capture_output=True,
             text=True,

@@ -1,0 +1,86 @@
+"""Start-up where users feel it: `hammer status`/`hammer cmd` to their first Zenoh call, and
+the daemon to its `ready` record, warm and with an empty numba cache; each beside the bare
+interpreter's start measured in the same run."""
+
+from __future__ import annotations
+
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+from controller.hil import Process, free_port, loopback
+from controller.telemetry import open_session
+
+HAMMER = [sys.executable, "-m", "controller.cli"]
+
+
+def _wall(argv: list[str], repeats: int, env: dict[str, str] | None = None) -> float:
+    """The median wall time of a command, run `repeats` times after one warm-up run."""
+    times = []
+    for k in range(repeats + 1):
+        t0 = time.perf_counter()
+        subprocess.run(argv, capture_output=True, timeout=120, env=env, check=False)
+        if k:
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def client_start_s(repeats: int = 7) -> dict[str, Any]:
+    """`hammer status` and `hammer cmd status` against a Zenoh listener with no daemon behind
+    it (the query finds no queryable and returns at once: no timeout is waited)."""
+    endpoint = loopback(free_port())
+    listener = open_session([endpoint], [])
+    try:
+        base = ["--connect", endpoint, "--timeout", "0.2"]
+        status = _wall([*HAMMER, "status", *base], repeats)
+        cmd = _wall([*HAMMER, "cmd", "status", *base], repeats)
+    finally:
+        listener.close()  # type: ignore[no-untyped-call]
+    floor = _wall([sys.executable, "-c", "pass"], repeats)
+    return {
+        "name": "client_start_s",
+        "value": status,
+        "unit": "s (median wall, hammer status to its answer from an empty network)",
+        "baseline": floor,
+        "ratio": status / floor,
+        "cmd_s": cmd,
+        "detail": "baseline: the bare interpreter's start (python -c pass)",
+        "goal": "value <= 0.3 s",
+    }
+
+
+def _to_ready(env: dict[str, str] | None = None) -> float:
+    """Process start → the daemon's `ready` record (sim backend, real clock, telemetry on)."""
+    argv = [*HAMMER, "run", "--clock", "real", "--strategy", "auto", "--duration", "0.5"]
+    argv += ["--zenoh-listen", loopback(free_port()), "--bench-id", f"start{os.getpid()}"]
+    t0 = time.monotonic_ns()
+    daemon = Process("daemon", argv, json_from="stderr", env=env)
+    try:
+        ready = daemon.wait_for(lambda d: d.get("event") == "ready", 120.0, "'ready'")
+        return (int(ready["_host_ns"]) - t0) / 1e9
+    finally:
+        daemon.stop()
+
+
+def daemon_start_s(repeats: int = 3) -> dict[str, Any]:
+    """Warm (numba's cache filled) and cold (an empty cache directory) starts to `ready`."""
+    _to_ready()  # fill the cache
+    warm = statistics.median(_to_ready() for _ in range(repeats))
+    with tempfile.TemporaryDirectory(prefix="hammer-cold-") as cache:
+        cold = _to_ready({"NUMBA_CACHE_DIR": cache})
+    floor = _wall([sys.executable, "-c", "pass"], repeats)
+    return {
+        "name": "daemon_start_s",
+        "value": warm,
+        "unit": "s (process start to the 'ready' record)",
+        "baseline": floor,
+        "ratio": warm / floor,
+        "warm_s": warm,
+        "cold_s": cold,
+        "detail": "baseline: the bare interpreter's start; cold: an empty NUMBA_CACHE_DIR",
+        "goal": "warm_s <= 1.0 and cold_s <= 10",
+    }
