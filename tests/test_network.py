@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from controller.cli import main
+from controller.config import LoopConfig
 from controller.hil import Daemon, HilError, free_port, loopback
 from controller.telemetry import Telemetry
 
@@ -226,6 +227,13 @@ def test_install_unit_renders_it_and_systemd_accepts_it(tmp_path: Path) -> None:
     assert (REPO / "deploy" / "hammerd.service").read_text().replace("@HAMMERD@", hammerd) == unit
     for directive in ("CacheDirectory=", "NUMBA_CACHE_DIR=", "LogsDirectory=", "StateDirectory="):
         assert directive in unit
+    # [loop] realtime without root: SCHED_FIFO up to the limit, any amount of memory locked
+    # (raising the limits needs CAP_SYS_RESOURCE, which these containers withhold, so the
+    # daemon cannot be started under them here: the probe's refusals are tested instead)
+    limits = dict(line.split("=", 1) for line in unit.splitlines() if line.startswith("Limit"))
+    assert int(limits["LimitRTPRIO"]) >= LoopConfig().rt_priority, limits
+    assert limits["LimitMEMLOCK"] == "infinity", limits
+    assert not [x for x in unit.splitlines() if x.startswith("CPUSchedulingPolicy")]
     assert main(["install-unit", "--prefix", str(tmp_path / "nowhere"), "--dry-run"]) == 2
     check = subprocess.run(
         ["systemd-analyze", "verify", str(path)], capture_output=True, text=True, timeout=60
