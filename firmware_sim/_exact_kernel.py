@@ -10,8 +10,11 @@ extrema in between, and bracketing with Brent's method to ~1e-15 s.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
+from numba import types
+from numba.extending import overload
 
 from estimator._jit import njit, njit_generic
 from firmware_sim.policy import SwitchingPolicy
@@ -259,9 +262,128 @@ def _log(
     return n + 1
 
 
-@njit_generic
-def run_exact(
-    policy: SwitchingPolicy,
+# The reflexes (firmware_sim/policies.py: the ideal and the partially closed loop, a constant
+# level) as one float64 array, [mode, level, t_s, t_switch], and the functions on it. The
+# plant takes that array straight (`run_exact_reflex`, cached on disk: numba caches no kernel
+# that takes a jitclass, and compiling the plant for one costs seconds at every daemon's and
+# board's start). They live here because numba checks only a kernel's own file for changes.
+POSTERIOR = -1.0
+ANTERIOR = 1.0
+_CONSTANT, _PARTIAL, _IDEAL = 0, 1, 2
+_MODE, _LEVEL, _T_S, _T_SWITCH = 0, 1, 2, 3
+
+
+@njit
+def reflex_drive(state: np.ndarray, t: float) -> tuple[float, float, float, float]:
+    return state[_LEVEL], 0.0, 0.0, 0.0
+
+
+@njit
+def reflex_next_scheduled(state: np.ndarray) -> float:
+    return float(state[_T_SWITCH])
+
+
+@njit
+def reflex_on_impact(state: np.ndarray, t: float, speed_before: float, speed_after: float) -> None:
+    if state[_MODE] != _CONSTANT:
+        state[_LEVEL] = POSTERIOR
+    if state[_MODE] == _PARTIAL:
+        state[_T_SWITCH] = t + state[_T_S]
+
+
+@njit
+def reflex_on_reversal(state: np.ndarray, t: float, x: float) -> None:
+    if state[_MODE] == _IDEAL:  # the sphere was moving along the force; now the other way
+        state[_LEVEL] = -state[_LEVEL]
+
+
+@njit
+def reflex_on_scheduled(state: np.ndarray, t: float) -> None:
+    if state[_MODE] == _PARTIAL:
+        state[_LEVEL] = ANTERIOR
+        state[_T_SWITCH] = math.inf
+
+
+def _drive(policy: Any, t: float) -> tuple[float, float, float, float]:
+    raise NotImplementedError  # compiled only: the overloads below
+
+
+def _next_scheduled(policy: Any) -> float:
+    raise NotImplementedError
+
+
+def _on_impact(policy: Any, t: float, speed_before: float, speed_after: float) -> None:
+    raise NotImplementedError
+
+
+def _on_reversal(policy: Any, t: float, x: float) -> None:
+    raise NotImplementedError
+
+
+def _on_scheduled(policy: Any, t: float) -> None:
+    raise NotImplementedError
+
+
+# The plant calls its policy through these: a jitclass's methods, or a reflex's state array
+# (firmware_sim/policies.py) through plain functions, so that one source compiles to both
+# kernels below.
+@overload(_drive)
+def _drive_of(policy: Any, t: Any) -> Any:
+    def of_array(policy: Any, t: Any) -> Any:
+        return reflex_drive(policy, t)
+
+    def of_class(policy: Any, t: Any) -> Any:
+        return policy.drive(t)
+
+    return of_array if isinstance(policy, types.Array) else of_class
+
+
+@overload(_next_scheduled)
+def _next_scheduled_of(policy: Any) -> Any:
+    def of_array(policy: Any) -> Any:
+        return reflex_next_scheduled(policy)
+
+    def of_class(policy: Any) -> Any:
+        return policy.next_scheduled()
+
+    return of_array if isinstance(policy, types.Array) else of_class
+
+
+@overload(_on_impact)
+def _on_impact_of(policy: Any, t: Any, speed_before: Any, speed_after: Any) -> Any:
+    def of_array(policy: Any, t: Any, speed_before: Any, speed_after: Any) -> Any:
+        reflex_on_impact(policy, t, speed_before, speed_after)
+
+    def of_class(policy: Any, t: Any, speed_before: Any, speed_after: Any) -> Any:
+        policy.on_impact(t, speed_before, speed_after)
+
+    return of_array if isinstance(policy, types.Array) else of_class
+
+
+@overload(_on_reversal)
+def _on_reversal_of(policy: Any, t: Any, x: Any) -> Any:
+    def of_array(policy: Any, t: Any, x: Any) -> Any:
+        reflex_on_reversal(policy, t, x)
+
+    def of_class(policy: Any, t: Any, x: Any) -> Any:
+        policy.on_reversal(t, x)
+
+    return of_array if isinstance(policy, types.Array) else of_class
+
+
+@overload(_on_scheduled)
+def _on_scheduled_of(policy: Any, t: Any) -> Any:
+    def of_array(policy: Any, t: Any) -> Any:
+        reflex_on_scheduled(policy, t)
+
+    def of_class(policy: Any, t: Any) -> Any:
+        policy.on_scheduled(t)
+
+    return of_array if isinstance(policy, types.Array) else of_class
+
+
+def _run_exact(
+    policy: SwitchingPolicy | np.ndarray,
     prm: np.ndarray,
     beams: np.ndarray,
     x0: float,
@@ -332,8 +454,8 @@ def run_exact(
         if t >= t_max:
             status = STATUS_TIME
             break
-        lvl_c, lvl_a, om, phi = policy.drive(t)
-        t_sched = policy.next_scheduled()
+        lvl_c, lvl_a, om, phi = _drive(policy, t)
+        t_sched = _next_scheduled(policy)
         tau_s = _INF
         if t_sched < _INF:
             tau_s = max((t_sched - t_hi) - t_lo, 0.0)
@@ -550,7 +672,7 @@ def run_exact(
         # -- handle the event --
         if kind == -1:
             if tau_evt == tau_s:
-                policy.on_scheduled(t)
+                _on_scheduled(policy, t)
         elif kind == EV_UNSTICK:
             stuck = False
             at_plate = False
@@ -570,7 +692,7 @@ def run_exact(
                 imp_v[n_imp] = v_pre
                 n_imp += 1
                 n_ev = _log(log_t, log_kind, log_x, log_v, n_ev, t, EV_IMPACT, x, v_pre)
-                policy.on_impact(t, v_pre, e * v_pre)
+                _on_impact(policy, t, v_pre, e * v_pre)
         elif kind == EV_SPRING_CONTACT:
             x = 0.0
             in_spring = True
@@ -582,9 +704,9 @@ def run_exact(
         elif kind == EV_REVERSAL:
             v = 0.0
             n_ev = _log(log_t, log_kind, log_x, log_v, n_ev, t, EV_REVERSAL, x, 0.0)
-            policy.on_reversal(t, x)
+            _on_reversal(policy, t, x)
             if not rolling:
-                c2, a2, _om2, phi2 = policy.drive(t)
+                c2, a2, _om2, phi2 = _drive(policy, t)
                 fnet = fmag * (c2 + a2 * math.sin(phi2)) - (k * x if in_spring else 0.0)
                 if abs(fnet) <= fc:
                     stuck = True
@@ -605,3 +727,9 @@ def run_exact(
     final[4] = 1.0 if stuck else 0.0
     final[5] = 1.0 if in_spring else 0.0
     return status, n_imp, n_ev, seg
+
+
+# one source, two kernels: any policy class (compiled per class in each process), and a
+# reflex's state array (cached on disk: the device's and the board's plant)
+run_exact = njit_generic(_run_exact)
+run_exact_reflex = njit(_run_exact)

@@ -16,6 +16,7 @@ import numpy.typing as npt
 
 from estimator.params import HammerParams
 from firmware_sim import _exact_kernel as _k
+from firmware_sim.policies import Reflex
 from firmware_sim.policy import SwitchingPolicy
 
 FloatArray = npt.NDArray[np.float64]
@@ -179,8 +180,14 @@ def simulate_exact(
     log_x = np.empty(cap)
     log_v = np.empty(cap)
     final = np.empty(6)
-    status, n_imp, n_ev, n_seg = _k.run_exact(
-        policy,
+    # a reflex runs on its state array through the cached kernel (the device's every cycle)
+    policy_arg: SwitchingPolicy | npt.NDArray[np.float64]
+    if isinstance(policy, Reflex):
+        kernel, policy_arg = _k.run_exact_reflex, policy.state
+    else:
+        kernel, policy_arg = _k.run_exact, policy
+    status, n_imp, n_ev, n_seg = kernel(
+        policy_arg,
         prm,
         beam_arr,
         float(start.x),

@@ -9,48 +9,59 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from estimator._jit import float64, int64, jitclass, njit_generic
+from firmware_sim._exact_kernel import (
+    _CONSTANT,
+    _IDEAL,
+    _LEVEL,
+    _MODE,
+    _PARTIAL,
+    _T_S,
+    _T_SWITCH,
+    ANTERIOR,
+    POSTERIOR,
+    reflex_drive,
+    reflex_next_scheduled,
+    reflex_on_impact,
+    reflex_on_reversal,
+    reflex_on_scheduled,
+)
 
-POSTERIOR = -1.0
-ANTERIOR = 1.0
 
-
-_CONSTANT, _PARTIAL, _IDEAL = 0, 1, 2
-
-
-@jitclass([("mode", int64), ("level", float64), ("t_s", float64), ("t_switch", float64)])
+# A reflex's state is one float64 array, [mode, level, t_s, t_switch]; the functions on it
+# live beside the plant's kernel, which takes the array in a reflex's place (a kernel that
+# took a jitclass could not be cached, and numba checks only the kernel's own file for
+# changes: its callees must live there too).
+@jitclass([("state", float64[::1])])
 class Reflex:
     """The policies that switch at the sphere's own events, as one compiled type: the ideal
-    closed loop (§4.1), the partially closed loop (§4.2) and a constant level. One type means
-    one compile of the plant per process for all three (numba cannot cache a kernel that takes
-    a jitclass, and each compile costs seconds). Made by the three constructors below."""
+    closed loop (§4.1), the partially closed loop (§4.2) and a constant level. Its state is
+    one array (`state`, see above) that the plant's cached kernel takes in its place. Made by
+    the three constructors below."""
 
     def __init__(self, mode: int, level: float, t_s: float) -> None:
-        self.mode = mode
-        self.level = level
-        self.t_s = t_s
-        self.t_switch = t_s if mode == _PARTIAL else math.inf
+        self.state = np.empty(4)
+        self.state[_MODE] = mode
+        self.state[_LEVEL] = level
+        self.state[_T_S] = t_s
+        self.state[_T_SWITCH] = t_s if mode == _PARTIAL else math.inf
 
     def drive(self, t: float) -> tuple[float, float, float, float]:
-        return self.level, 0.0, 0.0, 0.0
+        return reflex_drive(self.state, t)
 
     def next_scheduled(self) -> float:
-        return self.t_switch
+        return reflex_next_scheduled(self.state)
 
     def on_impact(self, t: float, speed_before: float, speed_after: float) -> None:
-        if self.mode != _CONSTANT:
-            self.level = POSTERIOR
-        if self.mode == _PARTIAL:
-            self.t_switch = t + self.t_s
+        reflex_on_impact(self.state, t, speed_before, speed_after)
 
     def on_reversal(self, t: float, x: float) -> None:
-        if self.mode == _IDEAL:  # the sphere was moving along the force; now the other way
-            self.level = -self.level
+        reflex_on_reversal(self.state, t, x)
 
     def on_scheduled(self, t: float) -> None:
-        if self.mode == _PARTIAL:
-            self.level = ANTERIOR
-            self.t_switch = math.inf
+        reflex_on_scheduled(self.state, t)
 
 
 @njit_generic

@@ -232,3 +232,59 @@ def test_invalid_parameters_name_the_field() -> None:
         HammerParams(mass=-1.0)
     with pytest.raises(ValueError, match=r"e = 1\.0"):
         HammerParams(e=1.0)
+
+
+@jitclass([("mode", float64), ("level", float64), ("t_s", float64), ("t_switch", float64)])
+class _JitclassReflex:
+    """The reflexes as a jitclass of four fields, as they were before the plant took their
+    state array through its cached kernel: the reference for that kernel."""
+
+    def __init__(self, mode: float, level: float, t_s: float) -> None:
+        self.mode = mode
+        self.level = level
+        self.t_s = t_s
+        self.t_switch = t_s if mode == 1.0 else math.inf
+
+    def drive(self, t: float) -> tuple[float, float, float, float]:
+        return self.level, 0.0, 0.0, 0.0
+
+    def next_scheduled(self) -> float:
+        return self.t_switch
+
+    def on_impact(self, t: float, speed_before: float, speed_after: float) -> None:
+        if self.mode != 0.0:
+            self.level = -1.0
+        if self.mode == 1.0:
+            self.t_switch = t + self.t_s
+
+    def on_reversal(self, t: float, x: float) -> None:
+        if self.mode == 2.0:
+            self.level = -self.level
+
+    def on_scheduled(self, t: float) -> None:
+        if self.mode == 1.0:
+            self.level = 1.0
+            self.t_switch = math.inf
+
+
+@pytest.mark.parametrize("friction", ["none", "coulomb", "rolling"])
+def test_the_reflexes_cached_kernel_runs_as_the_generic_one(friction: str) -> None:
+    from firmware_sim.policies import ConstantLevel
+
+    p = HammerParams()
+    if friction == "coulomb":
+        p = dataclasses.replace(p, friction=0.1 * p.force)
+    elif friction == "rolling":
+        p = dataclasses.replace(p, friction_model="rolling", mu_k=0.02)
+    beam = 0.5 * p.length
+    for cached, reference in (
+        (IdealClosedLoop(), _JitclassReflex(2.0, -1.0, 0.0)),
+        (PartiallyClosedLoop(0.027), _JitclassReflex(1.0, -1.0, 0.027)),
+        (ConstantLevel(0.6), _JitclassReflex(0.0, 0.6, 0.0)),
+    ):
+        a = simulate_exact(p, cached, 40, beams=(beam,), t_max=3.0)
+        b = simulate_exact(p, reference, 40, beams=(beam,), t_max=3.0)
+        assert a.end_reason == b.end_reason and a.segments == b.segments
+        for field in ("impact_times", "impact_speeds", "event_times", "event_kinds", "event_x"):
+            assert np.array_equal(getattr(a, field), getattr(b, field)), (friction, field)
+        assert (a.final_time, a.final_x, a.final_v) == (b.final_time, b.final_x, b.final_v)
