@@ -56,22 +56,32 @@ def sim_ideal_1000() -> None:
 
 
 def sweep_fig43() -> None:
+    """The three Fig. 4.3 sweeps on the pool (both cores), beside the same sweeps in one
+    thread (`kernel_s`: the bare kernel's time for the same impacts); the results must be
+    bit-identical."""
     p = HammerParams()
     freqs = linspace(1.0, 20.0, 40)
+    results: dict[int, list[Any]] = {}
 
-    def run() -> None:
-        for strategy in ("partial", "open-square", "open-sine"):
-            sweep(p, strategy, freqs, 100, 1100)
+    def run(workers: int) -> None:
+        results[workers] = [
+            sweep(p, strategy, freqs, 100, 1100, workers=workers)
+            for strategy in ("partial", "open-square", "open-sine")
+        ]
 
-    wall = _median_time(run, repeats=3)
+    wall = _median_time(lambda: run(2), repeats=3)
+    kernel_s = _median_time(lambda: run(1), repeats=3)
     _emit(
         name="sweep_fig43",
         value=wall,
         unit="s",
-        baseline=2.0,
-        ratio=wall / 2.0,
-        detail="40 frequencies x 3 strategies x 1100 impacts (+ the ideal reference per sweep)",
-        goal="value <= 2 s",
+        baseline=kernel_s,
+        ratio=wall / kernel_s,
+        kernel_s=kernel_s,
+        identical=results[1] == results[2],
+        detail="40 frequencies x 3 strategies x 1100 impacts (+ the ideal reference per sweep); "
+        "baseline: the same in one thread",
+        goal="value <= 2 s and ratio <= 0.6 (2 cores), identical",
     )
 
 

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 from controller.hil import Process, free_port, loopback
@@ -53,15 +54,19 @@ def client_start_s(repeats: int = 7) -> dict[str, Any]:
     }
 
 
-def _to_ready(env: dict[str, str] | None = None) -> float:
-    """Process start → the daemon's `ready` record (sim backend, real clock, telemetry on)."""
-    argv = [*HAMMER, "run", "--clock", "real", "--strategy", "auto", "--duration", "0.5"]
+def _to_ready(env: dict[str, str] | None = None) -> tuple[float, float]:
+    """Process start → the daemon's `ready` record (sim backend, real clock, telemetry on),
+    and its peak RSS (MB) a second after, running."""
+    argv = [*HAMMER, "run", "--clock", "real", "--strategy", "auto", "--duration", "3"]
     argv += ["--zenoh-listen", loopback(free_port()), "--bench-id", f"start{os.getpid()}"]
     t0 = time.monotonic_ns()
     daemon = Process("daemon", argv, json_from="stderr", env=env)
     try:
         ready = daemon.wait_for(lambda d: d.get("event") == "ready", 120.0, "'ready'")
-        return (int(ready["_host_ns"]) - t0) / 1e9
+        time.sleep(1.0)
+        status = Path(f"/proc/{daemon.pid}/status").read_text().splitlines()
+        peak_kB = int(next(x for x in status if x.startswith("VmHWM")).split()[1])
+        return (int(ready["_host_ns"]) - t0) / 1e9, peak_kB / 1024
     finally:
         daemon.stop()
 
@@ -69,9 +74,11 @@ def _to_ready(env: dict[str, str] | None = None) -> float:
 def daemon_start_s(repeats: int = 3) -> dict[str, Any]:
     """Warm (numba's cache filled) and cold (an empty cache directory) starts to `ready`."""
     _to_ready()  # fill the cache
-    warm = statistics.median(_to_ready() for _ in range(repeats))
+    runs = [_to_ready() for _ in range(repeats)]
+    warm = statistics.median(t for t, _ in runs)
+    rss_mb = statistics.median(mb for _, mb in runs)
     with tempfile.TemporaryDirectory(prefix="hammer-cold-") as cache:
-        cold = _to_ready({"NUMBA_CACHE_DIR": cache})
+        cold, _ = _to_ready({"NUMBA_CACHE_DIR": cache})
     floor = _wall([sys.executable, "-c", "pass"], repeats)
     return {
         "name": "daemon_start_s",
@@ -81,6 +88,8 @@ def daemon_start_s(repeats: int = 3) -> dict[str, Any]:
         "ratio": warm / floor,
         "warm_s": warm,
         "cold_s": cold,
-        "detail": "baseline: the bare interpreter's start; cold: an empty NUMBA_CACHE_DIR",
-        "goal": "warm_s <= 1.0 and cold_s <= 10",
+        "daemon_rss_mb": rss_mb,
+        "detail": "baseline: the bare interpreter's start; cold: an empty NUMBA_CACHE_DIR; "
+        "daemon_rss_mb: peak RSS (VmHWM) a second after ready",
+        "goal": "warm_s <= 1.0, cold_s <= 10, daemon_rss_mb <= 200",
     }
