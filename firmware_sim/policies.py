@@ -20,14 +20,14 @@ from firmware_sim._exact_kernel import (
     _PARTIAL,
     _T_S,
     _T_SWITCH,
-    ANTERIOR,
-    POSTERIOR,
     reflex_drive,
     reflex_next_scheduled,
     reflex_on_impact,
     reflex_on_reversal,
     reflex_on_scheduled,
 )
+from firmware_sim._exact_kernel import ANTERIOR as ANTERIOR  # (the levels, re-exported)
+from firmware_sim._exact_kernel import POSTERIOR as POSTERIOR
 
 
 # A reflex's state is one float64 array, [mode, level, t_s, t_switch]; the functions on it
