@@ -31,6 +31,7 @@ from controller.telemetry import open_client, open_session, query, recent_record
 
 USERS = {"olga": "op-secret-1", "viktor": "view-secret-2"}  # an operator, a viewer
 NO_REPLY_S = 1.5  # a denied query is dropped: the client hears nothing
+REPLY_S = 10.0  # how long an allowed one may take on a loaded machine
 
 
 def _users_file(directory: Path, mode: int = 0o600) -> Path:
@@ -76,7 +77,20 @@ def _session(endpoint: str, stop_after: list[Any], **creds: Any) -> zenoh.Sessio
 
 
 def _ask(session: zenoh.Session, bench: str, name: str, value: Any = None) -> Any:
-    return query(session, bench, name, value, timeout_s=NO_REPLY_S)
+    """The reply to a query that should get one, asked again until it comes (up to REPLY_S:
+    a session just opened may not know the daemon's queryables yet, and then a query ends at
+    once); only idempotent commands are asked this way."""
+    deadline = time.monotonic() + REPLY_S
+    while True:
+        reply = query(session, bench, name, value, timeout_s=NO_REPLY_S)
+        if reply is not None or time.monotonic() >= deadline:
+            return reply
+        time.sleep(0.1)
+
+
+def _unanswered(session: zenoh.Session, bench: str, name: str, value: Any = None) -> bool:
+    """A query that must get nothing: no reply within NO_REPLY_S."""
+    return query(session, bench, name, value, timeout_s=NO_REPLY_S) is None
 
 
 # --- the roles, over user/password authentication ------------------------------------------
@@ -109,7 +123,7 @@ def test_a_viewer_watches_an_operator_commands_and_strangers_get_nothing(
     # … but its commands never reach the daemon: no reply, nothing changes
     t_s_before = status["t_s"]
     for name, value in (("start", None), ("estop", None), ("t_s", 0.02), ("mode", "ideal")):
-        assert _ask(viewer, bench, name, value) is None, name
+        assert _unanswered(viewer, bench, name, value), name
     after = _ask(operator, bench, "status")
     assert after["mode"] == "partial" and after["t_s"] == t_s_before
     assert after["driving"] and after["stopped_reason"] is None, after
@@ -150,8 +164,8 @@ def test_a_viewer_watches_an_operator_commands_and_strangers_get_nothing(
     # a wrong password, no password, an unknown user: no session to the daemon at all
     for creds in ({"user": "olga", "password": "guess"}, {}, {"user": "eve", "password": "x"}):
         stranger = _session(endpoint, stop_after, **creds)
-        assert _ask(stranger, bench, "status") is None, creds
-        assert _ask(stranger, bench, "estop") is None, creds
+        assert _unanswered(stranger, bench, "status"), creds
+        assert _unanswered(stranger, bench, "estop"), creds
     assert _ask(operator, bench, "status")["driving"]
     log = "\n".join(daemon.lines("stderr"))
     assert "olga" not in log and USERS["olga"] not in log  # no secrets in the log
@@ -255,9 +269,9 @@ def test_tls_lets_in_the_clients_of_its_ca_only(
     good = _session(tls_ep, stop_after, tls=Tls(ca=pki["ca"]), **olga)
     assert _ask(good, bench, "status")["ok"]
     plain = _session(f"tcp/127.0.0.1:{port}", stop_after, **olga)
-    assert _ask(plain, bench, "status") is None
+    assert _unanswered(plain, bench, "status")
     unknown_ca = _session(tls_ep, stop_after, tls=Tls(ca=pki["stranger_ca"]), **olga)
-    assert _ask(unknown_ca, bench, "status") is None
+    assert _unanswered(unknown_ca, bench, "status")
     assert _ask(good, bench, "t_s", 0.0292)["ok"]  # and still the operator
 
 
@@ -280,11 +294,11 @@ def test_mutual_tls_takes_the_role_from_the_certificates_common_name(
 
     olga, viktor = as_("olga"), as_("viktor")
     assert _ask(viktor, bench, "status")["ok"]
-    assert _ask(viktor, bench, "estop") is None
+    assert _unanswered(viktor, bench, "estop")
     assert _ask(olga, bench, "t_s", 0.0293)["ok"]
     assert _ask(viktor, bench, "status")["t_s"] == 0.0293
     no_cert = _session(tls_ep, stop_after, tls=Tls(ca=pki["ca"]))
-    assert _ask(no_cert, bench, "status") is None
+    assert _unanswered(no_cert, bench, "status")
 
 
 # --- a router in front: the lab set-up ------------------------------------------------------
@@ -342,7 +356,7 @@ def test_a_router_carries_the_access_control_of_its_benches(
     seen: list[dict[str, Any]] = []
     viewer.declare_subscriber("hammer/*/impact", lambda s: seen.append(_doc(s)))
     for name, value in (("start", None), ("estop", None), ("t_s", 0.02)):
-        assert _ask(viewer, "ra", name, value) is None, name
+        assert _unanswered(viewer, "ra", name, value), name
     after = _ask(operator, "ra", "status")
     assert after["driving"] and after["t_s"] == status["t_s"], after
     assert _wait(lambda: len(seen) >= 3, 10.0), "the viewer saw no impact records"
@@ -383,9 +397,9 @@ def test_a_router_carries_the_access_control_of_its_benches(
         {"tls": tls},
         {"tls": Tls(ca=pki["stranger_ca"]), "password": USERS["olga"], **olga},
     ):
-        assert _ask(_session(endpoint, stop_after, **creds), "ra", "status") is None, creds
+        assert _unanswered(_session(endpoint, stop_after, **creds), "ra", "status"), creds
     plain = _session(f"tcp/127.0.0.1:{port}", stop_after, password=USERS["olga"], **olga)
-    assert _ask(plain, "ra", "status") is None
+    assert _unanswered(plain, "ra", "status")
 
 
 def test_the_routers_config_is_checked_before_it_routes(
