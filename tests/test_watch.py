@@ -192,6 +192,7 @@ def test_record_and_run_record_keep_every_impact_and_report_gives_the_daemons_su
     rc, summary = daemon.finish(timeout=120)
     assert rc == 0 and summary["exit_reason"] == "duration"
     assert recorder.wait(timeout=30) == 0, recorder.tail()
+    assert not [x for x in recorder.lines() if "missing" in x], recorder.tail()
     for path in (inside, outside):
         recording = read(path)
         assert recording.complete, path
@@ -208,6 +209,33 @@ def test_record_and_run_record_keep_every_impact_and_report_gives_the_daemons_su
     _same_summary(written, summary)
     for name in ("impacts.png", "currents.png", "lateness.png"):
         assert (tmp_path / "report" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+class _Sample:
+    """What the recorder reads of a Zenoh sample: its payload's bytes."""
+
+    def __init__(self, doc: dict[str, Any]) -> None:
+        self.payload = self
+        self._bytes = json.dumps(doc).encode()
+
+    def to_bytes(self) -> bytes:
+        return self._bytes
+
+
+def test_a_recording_with_missing_impacts_says_how_many(tmp_path: Path) -> None:
+    from controller.watch.record import RemoteRecorder, missing_impacts
+
+    assert missing_impacts(set()) == 0 and missing_impacts({1, 2, 3}) == 0
+    assert missing_impacts({4, 5, 6}) == 3 and missing_impacts({1, 3, 7}) == 4
+    # the recorder's own count, from the records as they come (no daemon: fed by hand)
+    remote = RemoteRecorder(tmp_path / "r.mcap", "holes", [loopback(free_port())])
+    take = remote._taker("impact")
+    for seq in (79, 80, 81, 83):
+        take(_Sample({"schema": 1, "seq": seq, "t": seq * 0.05}))
+    take(_Sample({"schema": 1, "seq": "x"}))  # (a seq that is not a number: not counted)
+    remote.close("test")
+    assert remote.impact_seqs == {79, 80, 81, 83} and missing_impacts(remote.impact_seqs) == 79
+    assert [d["seq"] for d in read(tmp_path / "r.mcap").docs("impact")][:4] == [79, 80, 81, 83]
 
 
 def test_a_recorder_killed_loses_at_most_its_last_second(

@@ -372,6 +372,13 @@ def cmd_record(args: argparse.Namespace) -> int:
         f"{sum(written.values())} messages ({result['ended_by']})",
         file=sys.stderr,
     )
+    if result["impacts_missing"]:
+        print(
+            f"hammer record: warning: {result['impacts_missing']} impact(s) missing from "
+            f"{args.out} (it starts at impact {result['first_impact_seq']}): the daemon's "
+            "history did not reach this recorder, or had dropped them",
+            file=sys.stderr,
+        )
     return EXIT_OK
 
 

@@ -5,6 +5,9 @@ so a recorder started mid-run still records from the daemon's first impact. The 
 validated config (`cmd/config`) goes into the file's metadata as soon as it answers. The
 recording ends after `duration_s`, on a stop request, or when the daemon says its run is over
 (its summary record, or its liveliness token withdrawn).
+
+The impacts are numbered from 1: a recording whose numbers have holes (its start among them,
+when the history did not arrive) says how many are missing, never silently.
 """
 
 from __future__ import annotations
@@ -26,6 +29,11 @@ from controller.telemetry import open_session, query
 GONE_GRACE_S = 1.0  # after the summary or the token's withdrawal: the last records in flight
 
 
+def missing_impacts(seqs: set[int]) -> int:
+    """How many impact numbers up to the highest recorded (they count from 1) are absent."""
+    return max(seqs) - len(seqs) if seqs else 0
+
+
 class RemoteRecorder:
     """Subscribers on `hammer/<bench_id>/…` feeding a Recorder."""
 
@@ -42,6 +50,7 @@ class RemoteRecorder:
         self.malformed = 0
         self.ended_at: float | None = None  # monotonic: the daemon said its run is over
         self.exit_reason = ""
+        self.impact_seqs: set[int] = set()
         self._config_asked = threading.Event()
         prefix = f"hammer/{bench_id}/"
         self._subs: list[Any] = [
@@ -73,6 +82,9 @@ class RemoteRecorder:
                 self.malformed += 1
                 return
             self.recorder.record(kind, payload, device_time_ns(kind, doc))
+            seq = doc.get("seq")
+            if kind == "impact" and isinstance(seq, int) and seq >= 1:
+                self.impact_seqs.add(seq)
             if kind == "summary":
                 self.exit_reason = str(doc.get("exit_reason", ""))
                 self.ended_at = time.monotonic()
@@ -132,4 +144,11 @@ def record(
             time.sleep(0.1)
     finally:
         written = remote.close(why)
-    return {"written": written, "ended_by": why, "exit_reason": remote.exit_reason}
+    seqs = remote.impact_seqs
+    return {
+        "written": written,
+        "ended_by": why,
+        "exit_reason": remote.exit_reason,
+        "first_impact_seq": min(seqs) if seqs else None,
+        "impacts_missing": missing_impacts(seqs),
+    }
