@@ -69,7 +69,12 @@ def _dash_access(args: argparse.Namespace) -> tuple[Any, str | None]:
     (a page that sends commands with this client's credentials); errors name the flag."""
     import ssl
 
-    from controller.network import NetworkConfigError, is_loopback_host, read_password
+    from controller.network import (
+        NetworkConfigError,
+        is_loopback_host,
+        private_file,
+        read_password,
+    )
 
     if (args.tls_cert is None) != (args.tls_key is None):
         fail(args, "--tls-cert and --tls-key: both or neither")
@@ -91,7 +96,7 @@ def _dash_access(args: argparse.Namespace) -> tuple[Any, str | None]:
                 fail(args, f"--token-file {args.token_file}: a token of 16 characters or more")
         context = None
         if args.tls_cert is not None:
-            read_password("--tls-key", args.tls_key)  # private, and there
+            private_file("--tls-key", args.tls_key)
             context = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
             context.load_cert_chain(args.tls_cert, args.tls_key)
     except NetworkConfigError as exc:
