@@ -304,24 +304,37 @@ def reflex_on_scheduled(state: np.ndarray, t: float) -> None:
         state[_T_SWITCH] = math.inf
 
 
+# The policy's five calls, on a jitclass (its methods) or a reflex's state array (the
+# functions above). In Python they dispatch by type; in compiled code the overloads below do.
 def _drive(policy: Any, t: float) -> tuple[float, float, float, float]:
-    raise NotImplementedError  # compiled only: the overloads below
+    return reflex_drive(policy, t) if isinstance(policy, np.ndarray) else policy.drive(t)
 
 
 def _next_scheduled(policy: Any) -> float:
-    raise NotImplementedError
+    return (
+        reflex_next_scheduled(policy) if isinstance(policy, np.ndarray) else policy.next_scheduled()
+    )
 
 
 def _on_impact(policy: Any, t: float, speed_before: float, speed_after: float) -> None:
-    raise NotImplementedError
+    if isinstance(policy, np.ndarray):
+        reflex_on_impact(policy, t, speed_before, speed_after)
+    else:
+        policy.on_impact(t, speed_before, speed_after)
 
 
 def _on_reversal(policy: Any, t: float, x: float) -> None:
-    raise NotImplementedError
+    if isinstance(policy, np.ndarray):
+        reflex_on_reversal(policy, t, x)
+    else:
+        policy.on_reversal(t, x)
 
 
 def _on_scheduled(policy: Any, t: float) -> None:
-    raise NotImplementedError
+    if isinstance(policy, np.ndarray):
+        reflex_on_scheduled(policy, t)
+    else:
+        policy.on_scheduled(t)
 
 
 # The plant calls its policy through these: a jitclass's methods, or a reflex's state array
