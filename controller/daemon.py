@@ -27,9 +27,11 @@ from controller.network import (
     Credentials,
     NetworkConfigError,
     Tls,
+    check_tls_listeners,
     daemon_settings,
     open_doors,
     read_password,
+    refuse_open_doors,
 )
 from controller.recording import Recorder, RecorderSink
 from controller.sdnotify import Notifier
@@ -118,29 +120,19 @@ def network_settings(tcfg: TelemetryConfig) -> tuple[dict[str, Any], list[str]]:
         connect_auth=auth is not None and (auth.user is not None or mutual),
         tls=tls is not None,
     )
-    if doors and not tcfg.insecure_network:
-        raise NetworkConfigError(
-            "refused: an endpoint off this machine needs auth and TLS (or [telemetry] "
-            "insecure_network = true): " + "; ".join(doors)
-        )
+    refuse_open_doors(doors, tcfg.insecure_network, "[telemetry] insecure_network")
     if tls is not None and auth is None:
         raise NetworkConfigError(
             "telemetry.tls without telemetry.auth: who may command? (add [telemetry.auth])"
         )
-    if tls is not None and tls.cert is None:
-        for ep in tcfg.listen:
-            if ep.startswith(("tls/", "quic/")):
-                raise NetworkConfigError(
-                    f"telemetry.listen: {ep} needs the daemon's certificate (telemetry.tls "
-                    "cert and key)"
-                )
+    files = Tls(tls.ca, tls.cert, tls.key, tls.mutual) if tls is not None else None
+    check_tls_listeners(tcfg.listen, files, "telemetry.")
     if auth is None:
         return {}, doors
     own = None
     if auth.user is not None and auth.password_file is not None:
         password = read_password("telemetry.auth.password_file", auth.password_file)
         own = Credentials(auth.user, password)
-    files = Tls(tls.ca, tls.cert, tls.key, tls.mutual) if tls is not None else None
     settings = daemon_settings(tcfg.bench_id, auth.users_file, auth.operators, files, own)
     return settings, doors
 

@@ -136,6 +136,26 @@ def open_doors(
     return doors
 
 
+def refuse_open_doors(doors: Sequence[str], insecure: bool, setting: str) -> None:
+    """Refuse the endpoints `open_doors` found, unless `setting` (insecure_network) says so."""
+    if doors and not insecure:
+        raise NetworkConfigError(
+            f"refused: an endpoint off this machine needs auth and TLS (or {setting} = true): "
+            + "; ".join(doors)
+        )
+
+
+def check_tls_listeners(listen: Sequence[str], tls: Tls | None, section: str) -> None:
+    """A `tls/` (or `quic/`) listener needs this side's certificate and key."""
+    if tls is None or tls.cert is not None:
+        return
+    for ep in listen:
+        if ep.startswith(("tls/", "quic/")):
+            raise NetworkConfigError(
+                f"{section}listen: {ep} needs this side's certificate ({section}tls cert and key)"
+            )
+
+
 # --- the daemon's side -------------------------------------------------------------------------
 
 

@@ -25,8 +25,10 @@ from controller.network import (
     Tls,
     access_control,
     check_tls_files,
+    check_tls_listeners,
     open_doors,
     read_users,
+    refuse_open_doors,
     tls_settings,
 )
 from controller.sdnotify import Notifier
@@ -42,11 +44,7 @@ def router_settings(cfg: RouterConfig) -> tuple[dict[str, Any], list[str]]:
     doors = open_doors(
         cfg.listen, [], auth=users_file is not None or mutual, tls=tls is not None, section=""
     )
-    if doors and not cfg.insecure_network:
-        raise NetworkConfigError(
-            "refused: an endpoint off this machine needs auth and TLS (or insecure_network "
-            "= true): " + "; ".join(doors)
-        )
+    refuse_open_doors(doors, cfg.insecure_network, "insecure_network")
     users = tuple(read_users(users_file, "auth.users_file")) if users_file is not None else ()
     if not users and not mutual:
         raise NetworkConfigError("auth: who are the users? (users_file, or tls.mutual = true)")
@@ -65,8 +63,7 @@ def router_settings(cfg: RouterConfig) -> tuple[dict[str, Any], list[str]]:
     if tls is not None:
         files = Tls(tls.ca, tls.cert, tls.key, tls.mutual)
         check_tls_files(files, "tls")
-        if tls.cert is None and any(ep.startswith(("tls/", "quic/")) for ep in cfg.listen):
-            raise NetworkConfigError("tls: a tls/ listener needs the router's cert and key")
+        check_tls_listeners(cfg.listen, files, "")
         out |= tls_settings(files, listening=True)
     roles = Roles(users, tuple(cfg.auth.operators), mutual)
     out["access_control"] = access_control(list(cfg.benches), roles, daemons=cfg.benches)
