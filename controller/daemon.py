@@ -15,7 +15,7 @@ import sys
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import structlog
 
@@ -35,6 +35,7 @@ from controller.network import (
 )
 from controller.recording import Recorder, RecorderSink
 from controller.sdnotify import Notifier
+from controller.service import STOP_SIGNALS, StatusLine, configure_logging
 from controller.strategies.online import DaemonStrategies
 from controller.supervisor import SafetyLatch, SafetyLimits, Supervisor
 from controller.telemetry import CommandServer, Telemetry, bench_id_taken, open_session
@@ -42,69 +43,6 @@ from firmware_sim.device import DeviceSettings
 from firmware_sim.realtime import enter_realtime, leave_realtime, probe_realtime
 from hal.base import open_backend
 from hal.clock import RealClock, VirtualClock
-
-# a clean stop (coils off, summary) on each: SIGHUP too, since the terminal or the ssh session
-# that started a daemon going away must not kill it without a word (the default action)
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
-
-
-class StatusLine:
-    """The live status line (`--status`) and the log lines on one stream: a log line first
-    wipes the status line, then the status line is drawn again under it, so neither
-    overwrites the other on a terminal."""
-
-    WIPE = "\r\x1b[K"  # to the start of the line, and clear it
-
-    def __init__(self, stream: TextIO) -> None:
-        self.stream = stream
-        self.text = ""
-
-    def show(self, text: str) -> None:
-        self.text = text
-        self.stream.write(self.WIPE + text)
-        self.stream.flush()
-
-    def log(self, line: str) -> None:
-        self.stream.write((self.WIPE if self.text else "") + line + "\n" + self.text)
-        self.stream.flush()
-
-    def end(self) -> None:
-        """The status line stays as it was last drawn; what follows goes below it."""
-        if self.text:
-            self.stream.write("\n")
-            self.stream.flush()
-        self.text = ""
-
-
-class _LineLogger:
-    """structlog's logger for one rendered line per event, written through the status line."""
-
-    def __init__(self, status: StatusLine) -> None:
-        self._status = status
-
-    def msg(self, message: str) -> None:
-        self._status.log(message)
-
-    debug = info = warning = warn = error = critical = exception = fatal = failure = msg
-
-
-def configure_logging(status: StatusLine) -> structlog.stdlib.BoundLogger:
-    renderer: Any = (
-        structlog.dev.ConsoleRenderer(colors=False)
-        if status.stream.isatty()
-        else structlog.processors.JSONRenderer()
-    )
-    structlog.configure(
-        processors=[
-            structlog.processors.add_log_level,
-            structlog.processors.TimeStamper(fmt="iso"),
-            renderer,
-        ],
-        logger_factory=lambda *_args: _LineLogger(status),
-        cache_logger_on_first_use=False,
-    )
-    log: structlog.stdlib.BoundLogger = structlog.get_logger("hammerd")
-    return log
 
 
 def network_settings(tcfg: TelemetryConfig) -> tuple[dict[str, Any], list[str]]:

@@ -18,7 +18,6 @@ from types import FrameType
 from typing import Any
 
 from controller.config import RouterConfig
-from controller.daemon import STOP_SIGNALS, StatusLine, configure_logging
 from controller.network import (
     NetworkConfigError,
     Roles,
@@ -32,6 +31,7 @@ from controller.network import (
     tls_settings,
 )
 from controller.sdnotify import Notifier
+from controller.service import STOP_SIGNALS, StatusLine, configure_logging
 from controller.telemetry import open_session
 
 

@@ -480,7 +480,7 @@ def _terminal(text: str) -> list[str]:
 def test_the_status_line_and_the_log_lines_do_not_overwrite_each_other() -> None:
     import io
 
-    from controller.daemon import StatusLine
+    from controller.service import StatusLine
 
     stream = io.StringIO()
     status = StatusLine(stream)
