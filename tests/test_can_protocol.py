@@ -176,7 +176,7 @@ def test_a_run_captured_by_python_can_replays_through_the_decoder(
     impacts and samples the host received, and to the host's own commands."""
     capture = tmp_path / f"run{suffix}"
 
-    async def session(board: CanBoard) -> list[Event]:
+    async def session(board: CanBoard) -> tuple[list[Event], int]:
         # the board is a thread of this busy test process: a generous link timeout (and
         # watchdog, below), so that the capture under test is of one driven session
         link = LinkSettings(link_timeout_s=2.0)
@@ -190,12 +190,13 @@ def test_a_run_captured_by_python_can_replays_through_the_decoder(
                 await hal.heartbeat()
             events += hal.drain()
         await hal.close()
-        assert hal.counters()["reconnects"] == 0, events
-        return events + hal.drain()  # what came in before the close
+        counts = hal.counters()
+        assert counts["reconnects"] == 0, events
+        return events + hal.drain(), counts["retransmits"]  # with what came before the close
 
     patient = DeviceSettings(watchdog_ns=500_000_000)
     with can_board_thread(HammerParams(), "virtual", f"capture-{suffix}", patient) as board:
-        events = asyncio.run(session(board))
+        events, retransmits = asyncio.run(session(board))
     replayed = c.replay((m.arbitration_id, m.data) for m in can.LogReader(str(capture)))
     live = [(e.seq, e.t_ns, e.dt_ns) for e in events if isinstance(e, ImpactEvent)]
     again = [(m.impact_seq, m.t_ns, m.dt_ns) for m in replayed if isinstance(m, p.Impact)]
@@ -203,7 +204,10 @@ def test_a_run_captured_by_python_can_replays_through_the_decoder(
     n_samples = sum(e.times_ns.size for e in events if isinstance(e, CurrentSamples))
     assert sum(isinstance(m, p.Samples) for m in replayed) == n_samples
     commands = [m for m in replayed if isinstance(m, p.SetReflex)]
-    assert [m.mode for m in commands] == [1, 0]  # partial, then off at close
+    # a retransmit is the same frame again (same seq: CI's busy host once sent partial twice)
+    sent = {m.seq: m.mode for m in commands}
+    assert list(sent.values()) == [1, 0]  # partial, then off at close
+    assert len(commands) - len(sent) <= retransmits
     first_command = next(k for k, m in enumerate(replayed) if isinstance(m, p.SetReflex))
     assert any(isinstance(m, p.Hello) for m in replayed[:first_command])  # (retransmitted
     assert any(isinstance(m, p.HelloReply) for m in replayed[:first_command])  # when late)
