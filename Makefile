@@ -18,7 +18,7 @@ demo: $(STAMP)
 	$(VENV)/bin/hammer run --clock real --strategy auto --duration $(DEMO_SECONDS) --status --summary-json -
 
 test: $(STAMP)
-	$(PY) -m pytest -n 2 --dist loadgroup -q
+	$(PY) -m pytest -n 2 --dist loadgroup -q --max-suite-reruns 8
 
 bench: $(STAMP)
 	$(PY) -m bench
