@@ -29,7 +29,14 @@ from estimator.velocity import estimate_v0
 from hal.base import Hal
 from hal.clock import Clock
 from hal.threads import in_daemon_thread
-from hal.types import CurrentSamples, DeviceInfo, FaultEvent, ImpactEvent, ReflexPolicy
+from hal.types import (
+    ArmedTiming,
+    CurrentSamples,
+    DeviceInfo,
+    FaultEvent,
+    ImpactEvent,
+    ReflexPolicy,
+)
 
 NS = 1_000_000_000
 SPEEDS_KEPT = 1000  # impact speeds kept for the summary's last 100 and for tests
@@ -100,6 +107,7 @@ class RunSummary:
     coils_off_at_exit: bool
     exit_reason: str
     link: dict[str, int] = field(default_factory=dict)
+    impact_to_armed: list[ArmedTiming] = field(default_factory=list)
 
     def as_json(self) -> dict[str, Any]:
         last = self.speeds[-100:]
@@ -117,7 +125,29 @@ class RunSummary:
             "coils_off_at_exit": self.coils_off_at_exit,
             "exit_reason": self.exit_reason,
             "link": self.link,
+            "impact_to_armed": _armed_summary(self.impact_to_armed, self.link),
         }
+
+
+def _armed_summary(timings: list[ArmedTiming], link: dict[str, int]) -> dict[str, Any]:
+    """Impact edge → the device's ack of the t_s computed from it, ms (device time), and the
+    medians of its parts; none in process or for a strategy that arms no t_s per impact."""
+    if not timings:
+        return {"n": 0, "p50_ms": None, "p99_ms": None, "max_ms": None, "stale_t_s_cycles": 0}
+    ns = np.array([(t.total_ns, t.report_ns, t.host_ns, t.to_device_ns) for t in timings])
+    ms = ns.astype(np.float64) / 1e6
+    p50, p99 = np.percentile(ms[:, 0], [50, 99])
+    return {
+        "n": len(timings),
+        "p50_ms": float(p50),
+        "p99_ms": float(p99),
+        "max_ms": float(ms[:, 0].max()),
+        "stale_t_s_cycles": link.get("stale_t_s_cycles", 0),
+        # where the median goes: the impact's report to the host, the host, the way back
+        "parts_p50_ms": dict(
+            zip(("report", "host", "to_device"), np.median(ms[:, 1:], axis=0).tolist(), strict=True)
+        ),
+    }
 
 
 class Sink(Protocol):
@@ -606,6 +636,7 @@ class BenchLoop:
             self.hal.coils_off,
             self.stop_reason or "done",
             self.hal.counters(),
+            self.hal.impact_to_armed(),
         )
 
 

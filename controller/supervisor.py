@@ -10,6 +10,7 @@ the strategies ask for and lets only `off` through while a stop holds.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import math
 import time
@@ -23,6 +24,7 @@ import numpy as np
 from estimator.thermal import i2t_heat
 from hal.base import Hal
 from hal.types import (
+    ArmedTiming,
     CoilCommand,
     Command,
     CurrentSamples,
@@ -210,12 +212,12 @@ class GuardedHal:
         if self.supervisor.stopped_reason is not None:
             self.refused += 1
             return
+        # (replace: a field the clamp does not touch goes through as it came)
         if isinstance(command, CoilCommand):
-            command = CoilCommand(
-                self._clamp(command.i_ant_A), self._clamp(command.i_post_A), command.at_ns
-            )
+            i_ant, i_post = self._clamp(command.i_ant_A), self._clamp(command.i_post_A)
+            command = dataclasses.replace(command, i_ant_A=i_ant, i_post_A=i_post)
         else:
-            command = ReflexPolicy(command.mode, command.t_s, self._clamp(command.current_A))
+            command = dataclasses.replace(command, current_A=self._clamp(command.current_A))
         await self.hal.command(command)
 
     def restart(self, since_seq: int) -> asyncio.Future[bool]:
@@ -241,3 +243,6 @@ class GuardedHal:
 
     def counters(self) -> dict[str, int]:
         return self.hal.counters()
+
+    def impact_to_armed(self) -> list[ArmedTiming]:
+        return self.hal.impact_to_armed()

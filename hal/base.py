@@ -7,7 +7,7 @@ import importlib
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from hal.types import Command, DeviceInfo, Event
+from hal.types import ArmedTiming, Command, DeviceInfo, Event
 
 
 class Hal(Protocol):
@@ -51,6 +51,11 @@ class Hal(Protocol):
 
     def counters(self) -> dict[str, int]:
         """The link's counters (frames, CRC errors, retransmits, reconnects, …; none in-process)."""
+        ...
+
+    def impact_to_armed(self) -> list[ArmedTiming]:
+        """Impact edges to the device's ack of the t_s computed from each (a `ReflexPolicy`
+        naming `after_impact`), with the parts; none in process, where it is armed at once."""
         ...
 
 

@@ -32,6 +32,7 @@ import numpy as np
 
 from firmware_sim import protocol as p
 from hal.types import (
+    ArmedTiming,
     CoilCommand,
     Command,
     CurrentSamples,
@@ -44,6 +45,8 @@ from hal.types import (
 
 WATCHDOG_S = 0.05  # the board zeroes its coils this long after the last heartbeat
 _MISSING_KEPT = 256  # the recent gaps remembered, to tell a late frame from a lost one
+_IMPACTS_KEPT = 64  # recent impacts, for the t_s computed from them (auto: the last one)
+_ARMED_KEPT = 100_000  # impact → armed latencies kept for the summary (~1 h at 30 Hz)
 
 
 class LinkError(ConnectionError):
@@ -105,6 +108,17 @@ class _Pending:
     tries: int = 1
     timer: asyncio.TimerHandle | None = None
     sent_ns: int = 0  # host monotonic time of the first try
+    after_impact: _Impact | None = None  # a t_s computed from this impact
+
+
+@dataclass(frozen=True)
+class _Impact:
+    """What the link keeps of a recent impact to time the t_s computed from it."""
+
+    t_ns: int  # device time of its edge
+    t_s_ns: int  # the t_s in force for the cycle it started (0: not the partial reflex)
+    rx_ns: int  # host monotonic time it came in
+    rx_device_ns: int  # …as device time (the link's offset then)
 
 
 def _supersedes(msg: p.Message) -> bool:
@@ -140,6 +154,10 @@ class LinkHal:
         self._last_rx_ns = self._last_heartbeat_ns = time.monotonic_ns()
         self._coils_off = True
         self._reconnect: asyncio.Task[None] | None = None
+        self._impacts: OrderedDict[int, _Impact] = OrderedDict()  # the last few, by seq
+        # an impact edge to the ack of the t_s computed from it (the last ones)
+        self._armed: deque[ArmedTiming] = deque(maxlen=_ARMED_KEPT)
+        self.stale_t_s_cycles = 0  # a t_s armed after its cycle had switched (on the old one)
 
     # --- the HAL contract -------------------------------------------------------------------
 
@@ -172,7 +190,15 @@ class LinkHal:
 
     async def command(self, command: Command) -> None:
         """Sent now; acknowledged (or retried, or reported unacked) by the link later."""
-        self._send(self._command_message(command))
+        after = None
+        if isinstance(command, ReflexPolicy) and command.after_impact is not None:
+            after = self._impacts.get(command.after_impact)
+        self._send(self._command_message(command), after_impact=after)
+
+    def impact_to_armed(self) -> list[ArmedTiming]:
+        """Each impact edge to the device's ack of the t_s computed from it, and its parts
+        (the last ones; oldest first)."""
+        return list(self._armed)
 
     def _command_message(self, command: Command) -> p.Message:
         if isinstance(command, CoilCommand):
@@ -241,6 +267,7 @@ class LinkHal:
             "reconnects": self.reconnects,
             "nacks": self.nacks,
             "unsent": self.unsent,
+            "stale_t_s_cycles": self.stale_t_s_cycles,
         }
 
     # --- the link ---------------------------------------------------------------------------
@@ -321,7 +348,9 @@ class LinkHal:
         except OSError as err:
             self._lose_link(f"send failed: {err}")
 
-    def _send(self, msg: p.Message, report: bool = True) -> asyncio.Future[p.Message | None]:
+    def _send(
+        self, msg: p.Message, report: bool = True, after_impact: _Impact | None = None
+    ) -> asyncio.Future[p.Message | None]:
         """Write now and track the ack; the future holds the reply (None: none came)."""
         future: asyncio.Future[p.Message | None] = asyncio.get_running_loop().create_future()
         if not self._up:
@@ -334,7 +363,8 @@ class LinkHal:
                     self.superseded += 1
                     del self._pending[seq]
                     self._settle(older, None)
-        entry = _Pending(msg, future, report, sent_ns=time.monotonic_ns())
+        sent_ns = time.monotonic_ns()
+        entry = _Pending(msg, future, report, sent_ns=sent_ns, after_impact=after_impact)
         self._pending[msg.seq] = entry
         self._write(msg)
         self._arm(entry)
@@ -431,12 +461,17 @@ class LinkHal:
             entry = self._pending.pop(msg.ref, None)
             if entry is not None:
                 self._measured(entry, t_rx)
+                if entry.after_impact is not None and isinstance(msg, p.Ack):
+                    self._on_armed(entry, msg.device_ns)
                 if isinstance(msg, p.Nack):
                     self.nacks += 1
                     what = f"{type(entry.msg).__name__} refused: {p.NACK_CODES[msg.code]}"
                     self._events.append(FaultEvent(self.now(), "nack", f"{what}: {msg.detail}"))
                 self._settle(entry, msg)
         elif isinstance(msg, p.Impact):
+            self._impacts[msg.impact_seq] = _Impact(msg.t_ns, msg.t_s_ns, t_rx, t_rx + self._offset)
+            while len(self._impacts) > _IMPACTS_KEPT:
+                self._impacts.popitem(last=False)
             self._events.append(
                 ImpactEvent(
                     msg.t_ns,
@@ -451,6 +486,20 @@ class LinkHal:
             self._samples.append(msg)
         elif isinstance(msg, p.Fault):
             self._events.append(FaultEvent(msg.t_ns, p.FAULT_CODES[msg.code], msg.detail))
+
+    def _on_armed(self, entry: _Pending, acked_ns: int) -> None:
+        """A t_s computed from an impact is on the device since `acked_ns` (device time): too
+        late for the cycle the impact started if that cycle's switch was due by then, on the
+        old t_s or the new one (the device re-plans a switch ahead of both: device.py)."""
+        impact, msg = entry.after_impact, entry.msg
+        assert impact is not None
+        latency_ns = acked_ns - impact.t_ns
+        report_ns = impact.rx_device_ns - impact.t_ns
+        self._armed.append(ArmedTiming(latency_ns, report_ns, entry.sent_ns - impact.rx_ns))
+        t_s_new = msg.t_s_ns if isinstance(msg, p.SetReflex) else 0
+        due_ns = [t for t in (impact.t_s_ns, t_s_new) if t > 0]
+        if due_ns and latency_ns >= min(due_ns):
+            self.stale_t_s_cycles += 1
 
 
 def _batch(frames: list[p.Samples]) -> CurrentSamples:

@@ -10,6 +10,7 @@ from hal.base import register
 from hal.clock import Clock
 from hal.threads import in_daemon_thread
 from hal.types import (
+    ArmedTiming,
     CoilCommand,
     Command,
     CurrentSamples,
@@ -87,3 +88,6 @@ class SimHal:
 
     def counters(self) -> dict[str, int]:
         return {}
+
+    def impact_to_armed(self) -> list[ArmedTiming]:
+        return []  # in process a command is on the device when the call returns

@@ -62,6 +62,22 @@ Event = ImpactEvent | CurrentSamples | FaultEvent
 
 
 @dataclass(frozen=True)
+class ArmedTiming:
+    """An impact edge to the device's ack of the t_s computed from it (the t_s armed), ns,
+    and the first two of its three parts: the edge to the host's receipt of the impact (the
+    device's report and the link), the receipt to the command's send (the host: its tick and
+    the tuner); the rest is the command's way to the device and its execution there."""
+
+    total_ns: int
+    report_ns: int
+    host_ns: int
+
+    @property
+    def to_device_ns(self) -> int:
+        return self.total_ns - self.report_ns - self.host_ns
+
+
+@dataclass(frozen=True)
 class ReflexPolicy:
     """The device's own switching at its sensor edges: `partial` (posterior at the impact
     edge, anterior t_s later), `ideal` (posterior at the impact edge, anterior at the velocity
@@ -70,6 +86,9 @@ class ReflexPolicy:
     mode: ReflexMode
     t_s: float = 0.0
     current_A: float = 15.0
+    # the impact (its seq) whose record this t_s was computed from: a link times the impact
+    # edge to the device's ack of it (the t_s armed), and counts cycles it came too late for
+    after_impact: int | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("off", "partial", "ideal"):

@@ -626,3 +626,44 @@ def test_a_virtual_run_is_the_same_run_for_the_same_seed() -> None:
     a, b, c = once(3), once(3), once(4)
     assert a == b
     assert a != c
+
+
+def test_an_offloaded_fit_is_sent_at_the_first_tick_that_finds_it_done() -> None:
+    """In real time the tuner's fit runs in a worker while the loop's thread sleeps in
+    clock_nanosleep (the "sleep" wake: no event-loop pass before the next tick). An asyncio
+    future of that fit was marked done only by such a pass, after that tick: each t_s went
+    out a tick late (2.0 ms from the fit's start). A concurrent future is done when the fit
+    is, and the next tick sends its t_s, naming the impact it came from."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from firmware_sim.plant import laser_beam_x
+
+    class Hal:  # as much of the contract as the strategy's tick uses
+        def __init__(self) -> None:
+            self.commands: list[ReflexPolicy] = []
+
+        async def command(self, command: ReflexPolicy) -> None:
+            self.commands.append(command)
+
+        def now(self) -> int:
+            return 0
+
+    p = HammerParams()
+    tuner = Tuner(p, default_t_s(p), TunerSettings(laser_x=laser_beam_x(p)))
+    fits = ThreadPoolExecutor(1)
+    strategy = AutoStrategy(tuner, offload=fits)
+    hal = Hal()
+
+    async def ticks() -> list[ReflexPolicy]:
+        await strategy.start(hal)  # type: ignore[arg-type]
+        event = ImpactEvent(1_000_000_000, 1, None, strategy.t_s, 1.2, None)
+        await strategy.on_impact(hal, event)  # type: ignore[arg-type]
+        fits.submit(lambda: None).result(timeout=10)  # one worker: the fit is done before it
+        time.sleep(0.005)  # the thread blocked as in the sleep wake: no pass of the loop
+        await strategy.on_tick(hal, 1_001_000_000)  # type: ignore[arg-type]
+        return hal.commands
+
+    commands = asyncio.run(ticks())
+    fits.shutdown()
+    assert [c.after_impact for c in commands] == [None, 1], commands
+    assert commands[1].t_s == strategy.t_s

@@ -67,7 +67,61 @@ def test_auto_over_the_link_reaches_the_in_process_run_over_300_impacts(
     assert ratio >= 0.97, (remote["v_avg_last100"], sim["v_avg_last100"])
     link = remote["link"]
     assert link["bad_frames"] == link["frames_lost"] == 0 and link["frames"] > 3000
+    # each impact's t_s timed from its edge to the board's ack (the last may be in flight)
+    armed = remote["impact_to_armed"]
+    assert remote["impacts"] - 2 <= armed["n"] <= remote["impacts"], armed
+    assert set(armed["parts_p50_ms"]) == {"report", "host", "to_device"}
     board.wait_for(lambda d: d.get("event") == "mode" and d["mode"] == "off", 5.0, after=mark)
+
+
+def test_the_t_s_armed_after_an_impact_is_timed_and_a_late_one_counted_stale() -> None:
+    """The link times each impact edge to the device's ack of the t_s computed from it (both
+    device times), and counts the cycles it came too late for: those whose switch was due by
+    then on the old t_s or the new one, the device's own rule for re-planning (device.py)."""
+    from firmware_sim import protocol as p
+    from hal.link import LinkHal
+
+    class Wire:  # the transport as far as sending goes
+        name, seq_mask, counts_frames = "serial port test", 0xFFFF, False
+
+        def __init__(self) -> None:
+            self.sent: list[p.Message] = []
+
+        def send(self, msg: p.Message) -> None:
+            self.sent.append(msg)
+
+        def counters(self) -> dict[str, int]:
+            return {}
+
+    t_s_old_ns = 28_000_000
+    cases = [  # impact seq, ack after the edge (ms), the new t_s (s), stale?
+        (1, 3.0, 0.029, False),
+        (2, 29.0, 0.030, True),  # switched on the old t_s (28 ms) before the new one came
+        (3, 28.5, 0.027, True),  # the new t_s had passed when it came: a late switch
+        (4, 27.9, 0.029, False),  # just in time for both
+    ]
+
+    async def scenario() -> LinkHal:
+        wire = Wire()
+        hal = LinkHal(wire)  # type: ignore[arg-type]
+        hal._up = True
+        for seq, ack_ms, t_s_new, _ in cases:
+            edge_ns = seq * 1_000_000_000
+            hal._on_message(p.Impact(100 + seq, edge_ns, seq, -1, t_s_old_ns), edge_ns)
+            await hal.command(ReflexPolicy("partial", t_s_new, after_impact=seq))
+            ack = p.Ack(200 + seq, wire.sent[-1].seq, edge_ns + round(ack_ms * 1e6), 0)
+            hal._on_message(ack, edge_ns + 10_000_000)
+        await hal.command(ReflexPolicy("partial", 0.03))  # from no impact: not timed
+        hal._on_message(p.Ack(300, wire.sent[-1].seq, 9_000_000_000, 0), 9_000_000_000)
+        await hal.command(ReflexPolicy("partial", 0.03, after_impact=99))  # unknown: neither
+        hal._on_message(p.Ack(301, wire.sent[-1].seq, 9_500_000_000, 0), 9_500_000_000)
+        return hal
+
+    hal = asyncio.run(scenario())
+    totals_ms = [t.total_ns / 1e6 for t in hal.impact_to_armed()]
+    assert totals_ms == [ack_ms for _, ack_ms, _, _ in cases]
+    stale = sum(is_stale for *_, is_stale in cases)
+    assert hal.counters()["stale_t_s_cycles"] == stale == 2
 
 
 def test_a_killed_daemon_leaves_the_board_to_its_watchdog_and_ready(

@@ -363,6 +363,11 @@ def test_3_commands_are_pipelined_over_a_slow_link(hammer_board: Any, hammer_dae
     # a tick that waited for one ack would be ≥ 30 ms late
     assert doc["loop"]["lateness_us"]["max"] < 25_000, doc["loop"]
     assert not [f for f in doc["faults"] if f["code"] == "unacked"]
+    # every impact reached the host 30 ms late: a new t_s came after its cycle's switch
+    # unless the tuner had that t_s above the latency (the rule itself: test_link_hil.py)
+    armed = doc["impact_to_armed"]
+    assert armed["n"] >= doc["impacts"] - 2 and armed["p50_ms"] >= 30.0, armed
+    assert armed["n"] // 2 < armed["stale_t_s_cycles"] <= armed["n"], armed
 
 
 def test_3_a_silent_board_is_lost_within_link_timeout_and_a_tick(

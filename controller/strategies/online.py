@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
@@ -21,6 +22,7 @@ from estimator.force_law import scaled_constant_force
 from estimator.params import HammerParams
 from estimator.partial_loop import Plant
 from firmware_sim.plant import laser_beam_x
+from firmware_sim.realtime import leave_realtime
 from hal.base import Hal
 from hal.types import CoilCommand, ImpactEvent, ReflexPolicy
 
@@ -145,19 +147,25 @@ class AutoStrategy:
     (the device re-plans a switch still ahead). If the device had seen the impact, the record
     was lost on the way: the device's cycle and t_s are left as they are.
 
-    offload: run the tuner (its identification is a least-squares fit) in a worker thread,
-    so that a slow fit never holds up a tick; the answer is sent when it is ready, well
-    before t_s. Off in virtual time, where the run must be deterministic."""
+    offload: an executor that runs the tuner (its identification is a least-squares fit) in
+    a worker thread, so that a slow fit never holds up a tick; the answer is sent at the first
+    tick that finds it ready, well before t_s. None in virtual time, where the run must be
+    deterministic. (A concurrent future, not asyncio's: that one is marked done only by a
+    pass of the event loop, which the "sleep" wake makes after the tick, so every t_s waited
+    one tick more: 2.0 ms from the fit's start to its send, now one tick.)"""
 
     name = "auto"
 
-    def __init__(self, tuner: Tuner, current_A: float = 15.0, offload: bool = False) -> None:
+    def __init__(
+        self, tuner: Tuner, current_A: float = 15.0, offload: Executor | None = None
+    ) -> None:
         self.tuner = tuner
         self.current_A = current_A
         self.offload = offload
         self._last_ns = 0
         self._last_seq = 0
-        self._pending: asyncio.Future[float] | None = None
+        self._pending: Future[float] | None = None
+        self._pending_seq = 0  # the impact whose record the pending fit is of
         self._queued: list[ImpactRecord] = []
         self._restart: asyncio.Future[bool] | None = None  # asked, answer not yet handled
         self.lost_records = 0  # overdue impacts the device had seen (their records lost)
@@ -182,26 +190,27 @@ class AutoStrategy:
             v_post_prev=event.v_post_prev,
         )
         self._last_ns, self._last_seq = event.t_ns, event.seq
-        if not self.offload:
-            await hal.command(ReflexPolicy("partial", self.tuner.on_impact(rec), self.current_A))
+        if self.offload is None:
+            t_s = self.tuner.on_impact(rec)
+            await hal.command(ReflexPolicy("partial", t_s, self.current_A, after_impact=rec.seq))
             return
         self._queued.append(rec)
-        await self._pump(hal)
+        await self._pump(hal, self.offload)
 
-    async def _pump(self, hal: Hal) -> None:
+    async def _pump(self, hal: Hal, fits: Executor) -> None:
         if self._pending is not None and self._pending.done():
             t_s = self._pending.result()
             self._pending = None
-            await hal.command(ReflexPolicy("partial", t_s, self.current_A))
+            after = self._pending_seq
+            await hal.command(ReflexPolicy("partial", t_s, self.current_A, after_impact=after))
         if self._pending is None and self._queued:
             rec = self._queued.pop(0)
-            self._pending = asyncio.get_running_loop().run_in_executor(
-                None, self.tuner.on_impact, rec
-            )
+            self._pending_seq = rec.seq
+            self._pending = fits.submit(self.tuner.on_impact, rec)
 
     async def on_tick(self, hal: Hal, now_ns: int) -> None:
-        if self.offload:
-            await self._pump(hal)
+        if self.offload is not None:
+            await self._pump(hal, self.offload)
         overdue = now_ns - self._last_ns > self.tuner.deadline_s() * NS
         if self._restart is None and self._pending is None and overdue:
             self._restart = hal.restart(self._last_seq)
@@ -261,9 +270,12 @@ class DaemonStrategies:
         if name == "auto":
             beam = laser_beam_x(params) if cfg.sensors.laser else None
             tuner = Tuner(params, t_s, TunerSettings(laser_x=beam))
-            # in real time a fit runs in a worker thread; in virtual time the run is
-            # deterministic
-            return AutoStrategy(tuner, drive.current_A, offload=cfg.loop.clock == "real")
+            # in real time a fit runs in a worker thread at the normal policy (the loop's may be
+            # SCHED_FIFO); in virtual time the run is deterministic
+            fits = None
+            if cfg.loop.clock == "real":
+                fits = ThreadPoolExecutor(1, "tuner-fit", initializer=leave_realtime)
+            return AutoStrategy(tuner, drive.current_A, offload=fits)
         if name in ("open-square", "open-sine"):
             return OpenLoop(
                 name.removeprefix("open-"),
