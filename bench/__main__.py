@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from bench import link, soak, start, watch
+from bench import armed, link, soak, start, watch
 from bench.thesis_method import ideal_impact_speeds
 from controller.simulation import linspace, run_strategy, sweep
 from controller.strategies import PartiallyClosedLoop
@@ -506,6 +506,7 @@ BENCHMARKS = {
     "soak_faults": lambda: _emit(**soak.soak_faults()),
     "client_start_s": lambda: _emit(**start.client_start_s()),
     "daemon_start_s": lambda: _emit(**start.daemon_start_s()),
+    "impact_to_armed": lambda: [_emit(**row) for row in armed.impact_to_armed()],
 }
 LONG = {"soak_faults"}  # 10 minutes: `make soak` (or `python -m bench soak_faults`)
 
