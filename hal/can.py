@@ -1,6 +1,9 @@
 """Backend `can`: the board on a CAN bus (python-can), frames of firmware_sim/can_protocol.py,
-described in firmware_sim/hammer.dbc. A python-can Notifier hands received frames to the event
-loop's thread; error frames and bus errors are counted; a failing bus is a lost link. With
+described in firmware_sim/hammer.dbc. A python-can Notifier's thread queues received frames
+(stamped as they arrive) and wakes the event loop's thread, which decodes them in its next pass
+or at the tick's drain, whichever comes first (in the "sleep" wake the pass comes after the
+tick: an impact waited a tick more); error frames and bus errors are counted; a failing bus is
+a lost link. With
 `log_path` every frame in both directions goes to a python-can logger (.blf, .asc, …, by
 suffix) for replay."""
 
@@ -9,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -39,6 +43,9 @@ class CanTransport:
         self._deliver: Deliver | None = None
         self._lost: Lost | None = None
         self._device_now: Callable[[], int] = time.monotonic_ns
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._inbox: deque[tuple[int, can.Message]] = deque()  # (t_rx, frame) from the thread
+        self._failing = False  # the thread has reported a bus error since the open
 
     def open(self, deliver: Deliver, lost: Lost, device_now: Callable[[], int]) -> None:
         self.close()
@@ -50,9 +57,12 @@ class CanTransport:
         self._deliver, self._lost, self._device_now = deliver, lost, device_now
         if self.log_path is not None and self._logger is None:  # one capture across reconnects
             self._logger = can.Logger(str(self.log_path))
-        listeners: list[Any] = [self._on_frame]  # (not the logger: a notifier stops those)
+        self._loop = asyncio.get_running_loop()
+        self._inbox.clear()
+        self._failing = False
+        listeners: list[Any] = [self._queue]  # (not the logger: a notifier stops those)
         self._bus = bus
-        self._notifier = can.Notifier(bus, listeners, timeout=0.05, loop=asyncio.get_running_loop())
+        self._notifier = can.Notifier(bus, listeners, timeout=0.05)  # its own thread
         self._notifier.add_listener(_ErrorListener(self))
 
     def send(self, msg: p.Message) -> None:
@@ -95,8 +105,21 @@ class CanTransport:
             "bus_errors": self.bus_errors,
         }
 
-    def _on_frame(self, frame: can.Message) -> None:
-        t_rx = time.monotonic_ns()
+    def _queue(self, frame: can.Message) -> None:
+        """(The notifier's thread.)"""
+        self._inbox.append((time.monotonic_ns(), frame))
+        loop = self._loop
+        if loop is not None and len(self._inbox) == 1:  # one wake-up for a burst
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                loop.call_soon_threadsafe(self.poll)
+
+    def poll(self) -> None:
+        inbox = self._inbox
+        while inbox:
+            t_rx, frame = inbox.popleft()
+            self._on_frame(frame, t_rx)
+
+    def _on_frame(self, frame: can.Message, t_rx: int) -> None:
         if self._logger is not None:
             self._logger(frame)
         if frame.is_error_frame:
@@ -107,6 +130,18 @@ class CanTransport:
             self._deliver(msg, t_rx)
 
     def on_bus_error(self, exc: Exception) -> None:
+        """(The notifier's thread, which goes on reading a failed bus until the link closes
+        it: the link learns of the first error on the loop's thread, the rest wait.)"""
+        loop = self._loop
+        if loop is not None and not self._failing:
+            self._failing = True
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._bus_failed, exc)
+        time.sleep(0.01)  # not a spin on a bus that raises at once
+
+    def _bus_failed(self, exc: Exception) -> None:
+        if self._bus is None:
+            return  # closed meanwhile (its reader's errors after a lost link: one is enough)
         self.bus_errors += 1
         if self._lost is not None:
             self._lost(f"bus failed: {exc}")

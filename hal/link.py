@@ -71,6 +71,11 @@ class Transport(Protocol):
         """Raises OSError if it cannot (errors need not name the link: the link does)."""
         ...
 
+    def poll(self) -> None:
+        """Deliver what has come in by now (the tick's drain calls it: the loop's "sleep" wake
+        runs the event loop, and so its readers, only after the tick)."""
+        ...
+
     def close(self) -> None: ...
 
     def counters(self) -> dict[str, int]:
@@ -177,6 +182,8 @@ class LinkHal:
             delay = min(2 * delay, self.link.backoff_s[1])
 
     def drain(self) -> list[Event]:
+        if self._up:
+            self.transport.poll()
         silent_ns = time.monotonic_ns() - self._last_rx_ns
         if self._up and not self._handshaking and silent_ns > self.link.link_timeout_s * 1e9:
             self._lose_link(f"nothing from the board for {silent_ns / 1e6:.0f} ms")

@@ -59,6 +59,15 @@ class SerialTransport:
             "bad_frames": sum(self.decoder.errors.values()),
         }
 
+    def poll(self) -> None:
+        ser = self._ser
+        try:
+            waiting = ser is not None and ser.in_waiting > 0
+        except (serial.SerialException, OSError):
+            waiting = True  # the read reports it
+        if waiting:
+            self._on_readable()
+
     def _on_readable(self) -> None:
         ser = self._ser
         if ser is None:

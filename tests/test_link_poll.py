@@ -1,0 +1,71 @@
+"""The tick reads the link itself: in the loop's "sleep" wake the event loop (and so a
+transport's reader) runs only after the tick, so what came while the loop's thread slept was
+delivered a tick late, and an impact's t_s went out a tick late with it. A transport's
+`poll()`, which the tick's drain calls, delivers it at once: shown here with no pass of the
+event loop between the arrival and the poll, over a pty and over a python-can bus."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import time
+import tty
+import uuid
+
+import can
+
+from firmware_sim import can_protocol as c
+from firmware_sim import protocol as p
+from hal.can import CanTransport
+from hal.serial import SerialTransport
+
+
+def _arrive_then_poll(transport: SerialTransport | CanTransport, send: object) -> tuple[list, list]:
+    """Open the transport, let `send()` put a frame on its wire, block this thread (no event
+    loop pass), then poll: (what was delivered before the poll, after it)."""
+    got: list[p.Message] = []
+
+    async def scenario() -> list[p.Message]:
+        transport.open(lambda msg, t_rx: got.append(msg), lambda why: None, time.monotonic_ns)
+        try:
+            send()  # type: ignore[operator]
+            time.sleep(0.2)  # as the loop's thread in clock_nanosleep
+            before = list(got)
+            transport.poll()
+        finally:
+            transport.close()
+        return before
+
+    before = asyncio.run(scenario())
+    return before, got
+
+
+def test_serial_bytes_that_came_while_the_loop_slept_are_read_at_the_tick() -> None:
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    impact = p.Impact(1, 5_000_000, 1, -1, 28_000_000, 1.25, 1.0)  # (speeds: f32 on the wire)
+    try:
+        transport = SerialTransport(os.ttyname(slave))
+        before, after = _arrive_then_poll(transport, lambda: os.write(master, p.encode(impact)))
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert before == [] and after == [impact]
+
+
+def test_can_frames_that_came_while_the_loop_slept_are_decoded_at_the_tick() -> None:
+    channel = f"poll-{uuid.uuid4().hex[:8]}"
+    ack = p.Ack(1, 2, 3_000_000, 0)
+    board = can.Bus(interface="virtual", channel=channel)
+
+    def send() -> None:
+        for can_id, data in c.to_frames(ack):
+            board.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+
+    try:
+        before, after = _arrive_then_poll(CanTransport("virtual", channel), send)
+    finally:
+        board.shutdown()
+    assert before == []
+    # (its device time unwraps near device_now, here the host clock: CAN carries it wrapped)
+    assert [(type(m), m.ref) for m in after] == [(p.Ack, 2)]
