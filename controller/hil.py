@@ -401,7 +401,7 @@ class Telemetry:
     def __init__(
         self, bench_id: str, *, listen: str | None = None, connect: Iterable[str] = ()
     ) -> None:
-        from controller.telemetry import open_session
+        from controller.telemetry import bench_id_taken, open_session
 
         self.bench_id = bench_id
         connect = list(connect)
@@ -415,8 +415,9 @@ class Telemetry:
         prefix = f"hammer/{bench_id}/"
         self._prefix = prefix
         self._miss_listeners: list[Any] = []
+        there = bool(connect) and bench_id_taken(self.session, bench_id)  # a late joiner
         self._subs: list[Any] = [
-            self._records_subscriber(prefix + kind) for kind in RECORD_KINDS
+            self._records_subscriber(prefix + kind, there) for kind in RECORD_KINDS
         ] + [
             self.session.declare_subscriber(prefix + kind, self._on_sample) for kind in STREAM_KINDS
         ]
@@ -424,16 +425,11 @@ class Telemetry:
             prefix + "alive", self._on_alive, history=True
         )
 
-    def _records_subscriber(self, key: str) -> Any:
-        import zenoh.ext as ze
+    def _records_subscriber(self, key: str, daemon_there: bool) -> Any:
+        from controller.telemetry import declare_records_subscriber
 
-        sub = ze.declare_advanced_subscriber(
-            self.session,
-            key,
-            self._on_sample,
-            history=ze.HistoryConfig(detect_late_publishers=True),
-            recovery=ze.RecoveryConfig(periodic_queries=None, heartbeat=True),
-            subscriber_detection=True,
+        sub = declare_records_subscriber(
+            self.session, key, self._on_sample, daemon_there=daemon_there
         )
         self._miss_listeners.append(sub.sample_miss_listener(self._on_miss))
         return sub

@@ -327,6 +327,41 @@ def record_of(sample: zenoh.Sample) -> dict[str, Any] | None:
     return doc if isinstance(doc, dict) else None
 
 
+def declare_records_subscriber(
+    session: zenoh.Session,
+    key: str,
+    callback: Callable[[zenoh.Sample], None],
+    *,
+    daemon_there: bool,
+    max_samples: int | None = None,
+) -> Any:
+    """zenoh-ext's advanced subscriber on a record key (impact, fault, summary) with the
+    daemon's history from its first record.
+
+    `daemon_there`: the publisher is on the network already (its liveliness token seen):
+    history alone. zenoh-ext 1.10.2 starts a second query beside the initial one for a
+    publisher it detects as late and, with recovery on, for the first live sample it buffers
+    meanwhile; a live sample that comes between the two queries' ends is delivered at once and
+    the history buffered before it is then dropped as old. Against a virtual-time daemon a late
+    joiner got seq 216… instead of 1…: 3–4 joins in 16 with either, 0 in 16 with history alone.
+    Otherwise (a daemon that may come later, or any bench of a wildcard): late-publisher
+    detection and heartbeat recovery, whose queries then race only what a new daemon publishes
+    before the routes to it exist."""
+    history = ze.HistoryConfig(detect_late_publishers=not daemon_there, max_samples=max_samples)
+    if daemon_there:
+        return ze.declare_advanced_subscriber(
+            session, key, callback, history=history, subscriber_detection=True
+        )
+    return ze.declare_advanced_subscriber(
+        session,
+        key,
+        callback,
+        history=history,
+        recovery=ze.RecoveryConfig(periodic_queries=None, heartbeat=True),
+        subscriber_detection=True,
+    )
+
+
 def recent_records(
     session: zenoh.Session, bench_id: str, kind: str, n: int, timeout_s: float = 0.5
 ) -> list[dict[str, Any]]:
@@ -342,16 +377,13 @@ def recent_records(
             if len(got) >= n:
                 done.set()
 
-    sub = ze.declare_advanced_subscriber(
-        session,
-        f"hammer/{bench_id}/{kind}",
-        take,
-        history=ze.HistoryConfig(detect_late_publishers=True, max_samples=n),
-    )
+    there = bench_id_taken(session, bench_id, timeout_s)
+    key = f"hammer/{bench_id}/{kind}"
+    sub = declare_records_subscriber(session, key, take, daemon_there=there, max_samples=n)
     try:
         done.wait(timeout_s)
     finally:
-        sub.undeclare()  # type: ignore[no-untyped-call]
+        sub.undeclare()
     return got[-n:]
 
 

@@ -261,6 +261,24 @@ def test_8_a_subscriber_started_after_200_impacts_receives_all_of_them(
     assert late.misses == 0 and early.misses == 0
 
 
+def test_8_five_late_joiners_each_get_the_history_from_the_first_impact(
+    hammer_daemon: Any, hammer_telemetry: Any
+) -> None:
+    """zenoh-ext 1.10.2 raced a second query (late-publisher detection, recovery) against a
+    late joiner's initial one, and a live record that came between their ends dropped the
+    history: 2 of 6 joins began at seq 634 or 887 (controller/telemetry.py,
+    declare_records_subscriber). Five joins into one fast virtual-time run: all from seq 1."""
+    daemon = hammer_daemon(clock="virtual", strategy="ideal", duration=400.0)
+    daemon.telemetry.wait_for(lambda t: len(t.impacts()) >= 200, 120.0, "200 impacts")
+    firsts = []
+    for _ in range(5):
+        late = hammer_telemetry(daemon)
+        late.wait_for(lambda t: len(t.impacts()) >= 200, 10.0, "200 impacts, late")
+        firsts.append([r["seq"] for r in late.impacts()[:3]])
+    assert firsts == [[1, 2, 3]] * 5, firsts
+    daemon.terminate()
+
+
 # --- 10. paths, params and flags, checked before the work -------------------------------------
 
 

@@ -35,12 +35,11 @@ from importlib import resources
 from typing import Any
 
 import zenoh
-import zenoh.ext as ze
 from aiohttp import WSMsgType, web
 from aiohttp.typedefs import Handler
 
 from controller.commands import COMMANDS, MAX_PAYLOAD_BYTES
-from controller.telemetry import open_session, query
+from controller.telemetry import declare_records_subscriber, open_session, query
 
 PUSH_S = 0.04  # 25 Hz
 STATUS_S = 1.0
@@ -114,13 +113,9 @@ class Watcher:
         self._lock = threading.Lock()
         self._closed = threading.Event()
         self._subs: list[Any] = [
-            ze.declare_advanced_subscriber(
-                self.session,
-                f"hammer/*/{kind}",
-                self._on_sample,
-                history=ze.HistoryConfig(detect_late_publishers=True),
-                recovery=ze.RecoveryConfig(periodic_queries=None, heartbeat=True),
-                subscriber_detection=True,
+            # any bench, some of them started later: late-publisher detection on
+            declare_records_subscriber(
+                self.session, f"hammer/*/{kind}", self._on_sample, daemon_there=False
             )
             for kind in ("impact", "fault", "summary")
         ]

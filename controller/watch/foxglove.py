@@ -18,12 +18,11 @@ from typing import Any
 
 import foxglove
 import zenoh
-import zenoh.ext as ze
 from foxglove.websocket import Capability
 
 from controller.commands import COMMANDS
 from controller.recording import SCHEMAS
-from controller.telemetry import open_session, query
+from controller.telemetry import bench_id_taken, declare_records_subscriber, open_session, query
 
 SAMPLE_SCHEMA = {
     "title": "hammer.CurrentSample",
@@ -59,6 +58,7 @@ class Bridge:
         self.forwarded = 0
         self._lock = threading.Lock()
         prefix = f"hammer/{bench_id}/"
+        there = bench_id_taken(self.session, bench_id)  # joining a run, or waiting for one
         self.channels = {
             kind: foxglove.Channel(
                 prefix + kind,
@@ -79,12 +79,8 @@ class Bridge:
             context=self.context,
         )
         self._subs: list[Any] = [
-            ze.declare_advanced_subscriber(
-                self.session,
-                prefix + kind,
-                self._taker(kind),
-                history=ze.HistoryConfig(detect_late_publishers=True),
-                recovery=ze.RecoveryConfig(periodic_queries=None, heartbeat=True),
+            declare_records_subscriber(
+                self.session, prefix + kind, self._taker(kind), daemon_there=there
             )
             for kind in ("impact", "fault", "summary")
         ]

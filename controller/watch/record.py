@@ -20,11 +20,15 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-import zenoh.ext as ze
 
 from controller import package_version
 from controller.recording import RECORDS, STREAMS, Recorder, device_time_ns
-from controller.telemetry import open_session, query
+from controller.telemetry import (
+    bench_id_taken,
+    declare_records_subscriber,
+    open_session,
+    query,
+)
 
 GONE_GRACE_S = 1.0  # after the summary or the token's withdrawal: the last records in flight
 
@@ -53,14 +57,10 @@ class RemoteRecorder:
         self.impact_seqs: set[int] = set()
         self._config_asked = threading.Event()
         prefix = f"hammer/{bench_id}/"
+        there = bench_id_taken(self.session, bench_id)  # joining a run, or waiting for one
         self._subs: list[Any] = [
-            ze.declare_advanced_subscriber(
-                self.session,
-                prefix + kind,
-                self._taker(kind),
-                history=ze.HistoryConfig(detect_late_publishers=True),
-                recovery=ze.RecoveryConfig(periodic_queries=None, heartbeat=True),
-                subscriber_detection=True,
+            declare_records_subscriber(
+                self.session, prefix + kind, self._taker(kind), daemon_there=there
             )
             for kind in RECORDS
         ]
