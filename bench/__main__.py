@@ -506,6 +506,7 @@ BENCHMARKS = {
     "soak_faults": lambda: _emit(**soak.soak_faults()),
     "client_start_s": lambda: _emit(**start.client_start_s()),
     "daemon_start_s": lambda: _emit(**start.daemon_start_s()),
+    "cmd_calls_overruns": lambda: _emit(**start.cmd_calls_overruns()),
     "impact_to_armed": lambda: [_emit(**row) for row in armed.impact_to_armed()],
 }
 LONG = {"soak_faults"}  # 10 minutes: `make soak` (or `python -m bench soak_faults`)

@@ -93,3 +93,52 @@ def daemon_start_s(repeats: int = 3) -> dict[str, Any]:
         "daemon_rss_mb: peak RSS (VmHWM) a second after ready",
         "goal": "warm_s <= 1.0, cold_s <= 10, daemon_rss_mb <= 200",
     }
+
+
+def _overruns_with_calls(calls: int, seconds: float) -> dict[str, Any]:
+    """A real-time daemon (sim backend, auto tuner, telemetry on) for `seconds`; from its
+    ready record on, `calls` `hammer cmd status` processes one after the other, as a shell
+    loop runs them (none with calls=0); its summary's overruns and lateness."""
+    from controller.hil import Daemon
+
+    daemon = Daemon(clock="real", strategy="auto", duration=seconds)
+    try:
+        daemon.ready()
+        t0 = time.monotonic()
+        answered = 0
+        for _ in range(calls):
+            argv = [*HAMMER, "cmd", "status", "--connect", daemon.endpoint]
+            argv += ["--bench-id", daemon.bench_id]
+            done = subprocess.run(argv, capture_output=True, timeout=60, check=False)
+            answered += done.returncode == 0
+        calls_s = time.monotonic() - t0
+        doc = daemon.summary(timeout=seconds + 60)
+    finally:
+        daemon.stop()
+    loop = doc["loop"]
+    return {
+        "overruns": loop["overruns"],
+        "lateness_us": loop["lateness_us"],
+        "answered": answered,
+        "calls_s": calls_s,
+        "exit_reason": doc["exit_reason"],
+    }
+
+
+def cmd_calls_overruns(calls: int = 40, seconds: float = 20.0) -> dict[str, Any]:
+    """40 `hammer cmd status` calls in a shell loop against a running daemon: its overruns,
+    beside the same daemon's run with no calls measured right before (the baseline)."""
+    quiet = _overruns_with_calls(0, seconds)
+    busy = _overruns_with_calls(calls, seconds)
+    return {
+        "name": "cmd_calls_overruns",
+        "value": busy["overruns"],
+        "unit": f"overruns in {seconds:g} s with {calls} hammer cmd calls",
+        "baseline": quiet["overruns"],
+        "ratio": None,
+        "with_calls": busy,
+        "without_calls": quiet,
+        "detail": "hammer run --clock real --strategy auto (sim backend, telemetry on); "
+        "baseline: the same run with no calls, right before",
+        "goal": "value == 0 (no more than the baseline)",
+    }

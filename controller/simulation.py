@@ -13,19 +13,13 @@ import numpy as np
 from controller.strategies import plant_policy
 from estimator import closed_form as cf
 from estimator.bench_coils import Bench
-from estimator.closed_form import ideal_switch_time
+from estimator.closed_form import default_t_s as default_t_s  # (re-exported)
 from estimator.force_law import BenchForceLaw
 from estimator.magnetics import MS_STEEL_A_PER_M
 from estimator.params import OPEN_LOOP_FREQ_HZ, HammerParams
 from firmware_sim.coils import BenchCoilForceLaw, CoilParams
 from firmware_sim.numeric import simulate_numeric
 from firmware_sim.plant import Trajectory, simulate_exact
-
-
-def default_t_s(params: HammerParams) -> float:
-    """t_s of the ideal closed loop at resonance (impact → maximum compression), s."""
-    friction = params.friction if params.friction < params.force else 0.0
-    return ideal_switch_time(params.k, params.e, params.force, params.length, params.mass, friction)
 
 
 def ideal_loop_summary(params: HammerParams) -> dict[str, float]:

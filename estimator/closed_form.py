@@ -13,6 +13,8 @@ from typing import Any, cast
 import numpy as np
 import numpy.typing as npt
 
+from estimator.params import HammerParams
+
 FloatOrArray = float | npt.NDArray[np.float64]
 
 
@@ -144,3 +146,9 @@ def ideal_switch_time(
     """t_s of the ideal loop at resonance: impact to maximum compression, s (t_pos1 + t_pos2)."""
     v = e * v_res(k, e, force, length, m, friction)
     return float(t_pos1(v, force, length, m, friction) + t_pos2(v, k, force, length, m, friction))
+
+
+def default_t_s(params: HammerParams) -> float:
+    """t_s of the ideal closed loop at resonance (impact → maximum compression), s."""
+    friction = params.friction if params.friction < params.force else 0.0
+    return ideal_switch_time(params.k, params.e, params.force, params.length, params.mass, friction)

@@ -18,7 +18,6 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 from numba.extending import register_jitable
-from scipy.optimize import brentq
 
 from estimator.bench_coils import I_MAX_A, Bench
 from estimator.magnetics import MS_STEEL_A_PER_M, MU0, ThickCoil, effective_susceptibility
@@ -158,6 +157,8 @@ class BenchForceLaw:
             # the coil cannot give this force here (or pushes the wrong way beyond its centre)
             return CurrentForForce(coil, self.i_max, at_limit, True)
         # |F| grows monotonically with |I|: ∝ I² induced, ∝ |I| once saturated
+        from scipy.optimize import brentq  # (here: the daemon's start does without scipy)
+
         current = brentq(lambda i: achieved(i) - force, 0.0, self.i_max, xtol=1e-13, rtol=1e-15)
         return CurrentForForce(coil, float(current), achieved(float(current)), False)
 

@@ -18,11 +18,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from fractions import Fraction
 
 import numpy as np
 import numpy.typing as npt
-from scipy.constants import mu_0
-from scipy.special import ellipe, ellipkm1, gammaln
 
 from estimator._jit import as_plane, njit
 from estimator.params import MS_STEEL_A_PER_M as MS_STEEL_A_PER_M  # (re-exported)
@@ -30,13 +29,24 @@ from estimator.params import MS_STEEL_A_PER_M as MS_STEEL_A_PER_M  # (re-exporte
 Array = npt.NDArray[np.float64]
 ArrayLike = npt.ArrayLike
 
-MU0 = float(mu_0)  # vacuum permeability, CODATA 2018 (scipy.constants), H/m
+# vacuum permeability, H/m: CODATA 2022, scipy.constants.mu_0's value (a test keeps them equal;
+# scipy.constants itself costs 0.15 s to import)
+MU0 = 1.25663706127e-06
+
+
+def _half_binomial(n: int) -> Fraction:
+    """(2n)! / (4ⁿ (n!)²) = Π_{j=1..n} (2j − 1)/(2j), exactly."""
+    out = Fraction(1)
+    for j in range(1, n + 1):
+        out *= Fraction(2 * j - 1, 2 * j)
+    return out
 
 
 def _series_coefficients(n_terms: int) -> tuple[Array, Array]:
     """Taylor coefficients of g(m) and of f1(m) = (K − E)/m, from those of K and E."""
     n = np.arange(n_terms + 2)
-    c2 = np.exp(2.0 * (gammaln(2 * n + 1) - 2 * n * np.log(2.0) - 2 * gammaln(n + 1)))
+    # ((2n)! / (4ⁿ (n!)²))², each factor (2j − 1)/(2j) exact: a product of rationals
+    c2 = np.array([float(_half_binomial(int(j))) ** 2 for j in n])
     k_n = c2  # K = π/2·Σ k_n mⁿ
     e_n = c2 / (1.0 - 2.0 * n)  # E = π/2·Σ e_n mⁿ
     j = np.arange(2, n_terms + 2)
@@ -57,6 +67,8 @@ def _g_f1(m: Array) -> tuple[Array, Array]:
     ms = m[small]
     g[small] = np.polynomial.polynomial.polyval(ms, _G_SERIES)
     f1[small] = np.polynomial.polynomial.polyval(ms, _F1_SERIES)
+    from scipy.special import ellipe, ellipkm1  # (here: the daemon's start does without scipy)
+
     mb = m[~small]
     k = ellipkm1(1.0 - mb)
     e = ellipe(mb)

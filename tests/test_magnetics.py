@@ -203,3 +203,21 @@ def test_coil_cli_contract(capsys: pytest.CaptureFixture[str], tmp_path: object)
     assert "--gap" in capsys.readouterr().err
     assert main(["mri", "--b0", "1"]) == 2
     assert "--gradient" in capsys.readouterr().err
+
+
+def test_mu0_is_scipys_and_the_series_coefficients_are_the_gamma_function_ones() -> None:
+    """The field code takes μ0 as a literal (scipy.constants costs 0.15 s of the daemon's
+    start) and the squared central binomials of its small-m series of K and E as exact
+    rationals: μ0 stays scipy's CODATA value, and the coefficients are those from scipy's
+    log-gamma, ((2n)! / (4ⁿ (n!)²))², to rounding."""
+    from scipy.constants import mu_0
+    from scipy.special import gammaln
+
+    from estimator.magnetics import _half_binomial
+
+    assert mu_0 == MU0
+    n = np.arange(32)
+    ours = np.array([float(_half_binomial(int(j))) ** 2 for j in n])
+    theirs = np.exp(2.0 * (gammaln(2 * n + 1) - 2 * n * np.log(2.0) - 2 * gammaln(n + 1)))
+    assert ours == pytest.approx(theirs, rel=1e-13)
+    assert ours[:4].tolist() == [1.0, 0.25, 9 / 64, 25 / 256]  # 1, (1/2)², (3/8)², (5/16)²

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 from typing import Literal, Protocol
 
 from controller.config import DaemonConfig
-from controller.simulation import default_t_s
 from controller.tuner import ImpactRecord, Tuner, TunerSettings
 from estimator.bench_coils import I_MAX_A
+from estimator.closed_form import default_t_s
 from estimator.force_law import scaled_constant_force
 from estimator.params import HammerParams
 from estimator.partial_loop import Plant
