@@ -354,6 +354,7 @@ def loop_1khz() -> None:
     import subprocess
 
     from bench.wakeup import floor
+    from controller.stall_witness import steal_ms
     from firmware_sim.realtime import RealtimeError, probe_realtime
 
     seconds, rate_hz, rt_priority = 20.0, 1000.0, 50
@@ -367,6 +368,7 @@ def loop_1khz() -> None:
         argv = [sys.executable, "-m", "controller.cli", "run", "--clock", "real"]
         argv += ["--strategy", "auto", "--duration", str(seconds), "--summary-json", "-"]
         argv += ["--zenoh-listen", f"tcp/127.0.0.1:{_free_port()}", "--bench-id", "bench1k"]
+        stolen0 = steal_ms()
         out = subprocess.run(
             argv + (["--realtime"] if realtime else []),
             check=True,
@@ -375,6 +377,7 @@ def loop_1khz() -> None:
         )
         loop = json.loads(out.stdout)["loop"]
         c = floor(seconds, rt_priority=rt_priority if realtime else 0)
+        stolen = steal_ms() - stolen0
         lat = loop["lateness_us"]
         c_cpu = c.get("cpu_percent")
         goal = (
@@ -397,6 +400,7 @@ def loop_1khz() -> None:
             c_floor_us={k: c.get(k) for k in ("p50", "p99", "p999", "max")},
             c_floor_cpu_percent=c_cpu,
             c_floor_error=c.get("error"),
+            steal_ms=stolen,  # the hypervisor's share over both runs (both CPUs)
             goal=goal,
         )
 

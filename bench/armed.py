@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from controller.hil import REALTIME_ENV, Board, Daemon
+from controller.stall_witness import steal_ms
 from hal.can import CanHal
 from hal.link import LinkHal
 from hal.serial import SerialHal
@@ -89,6 +90,7 @@ def impact_to_armed(impacts: int = 1000, bare_impacts: int = 300) -> Iterator[di
 
 
 def _one(link: str, realtime: bool, impacts: int, bare_impacts: int) -> dict[str, Any]:
+    stolen0 = steal_ms()
     board = Board.start(link)
     try:
         daemon = Daemon(board=board, strategy="auto", impacts=impacts, telemetry=False)
@@ -119,6 +121,7 @@ def _one(link: str, realtime: bool, impacts: int, bare_impacts: int) -> dict[str
         "exit_reason": doc["exit_reason"],
         "loop_overruns": doc["loop"]["overruns"],
         "bare_host": bare,
+        "steal_ms": steal_ms() - stolen0,  # what the hypervisor took meanwhile (both CPUs)
         "detail": "hammer run --strategy auto over the link to a firmware_sim process; baseline: "
         "the same link's LinkHal alone answering each impact at once (p99)",
         "goal": GOAL,

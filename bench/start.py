@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.hil import Process, free_port, loopback
+from controller.stall_witness import steal_ms
 from controller.telemetry import open_session
 
 HAMMER = [sys.executable, "-m", "controller.cli"]
@@ -102,6 +103,7 @@ def _overruns_with_calls(calls: int, seconds: float) -> dict[str, Any]:
     from controller.hil import Daemon
 
     daemon = Daemon(clock="real", strategy="auto", duration=seconds)
+    stolen0 = steal_ms()
     try:
         daemon.ready()
         t0 = time.monotonic()
@@ -117,6 +119,7 @@ def _overruns_with_calls(calls: int, seconds: float) -> dict[str, Any]:
         daemon.stop()
     loop = doc["loop"]
     return {
+        "steal_ms": steal_ms() - stolen0,  # what the hypervisor took meanwhile (both CPUs)
         "overruns": loop["overruns"],
         "lateness_us": loop["lateness_us"],
         "answered": answered,
