@@ -3,9 +3,8 @@ described in firmware_sim/hammer.dbc. A python-can Notifier's thread queues rece
 (stamped as they arrive) and wakes the event loop's thread, which decodes them in its next pass
 or at the tick's drain, whichever comes first (in the "sleep" wake the pass comes after the
 tick: an impact waited a tick more); error frames and bus errors are counted; a failing bus is
-a lost link. With
-`log_path` every frame in both directions goes to a python-can logger (.blf, .asc, …, by
-suffix) for replay."""
+a lost link. With `log_path` every frame in both directions goes to a python-can logger (.blf,
+.asc, …, by suffix) for replay."""
 
 from __future__ import annotations
 
