@@ -221,3 +221,20 @@ def test_mu0_is_scipys_and_the_series_coefficients_are_the_gamma_function_ones()
     theirs = np.exp(2.0 * (gammaln(2 * n + 1) - 2 * n * np.log(2.0) - 2 * gammaln(n + 1)))
     assert ours == pytest.approx(theirs, rel=1e-13)
     assert ours[:4].tolist() == [1.0, 0.25, 9 / 64, 25 / 256]  # 1, (1/2)², (3/8)², (5/16)²
+
+
+def test_the_agm_elliptic_integrals_are_scipys() -> None:
+    """K and K − E by the arithmetic-geometric mean (the field code's, without scipy) against
+    scipy.special's ellipkm1 and ellipe, over m from 0 (K) or 0.3 (K − E) to 1 − 1e-15."""
+    from scipy.special import ellipe, ellipkm1
+
+    from estimator.magnetics import _M_SERIES, k_and_k_minus_e
+
+    m = np.concatenate([np.linspace(0.0, 0.999, 20_000), 1.0 - np.logspace(-3, -15, 2_000)])
+    k, k_minus_e = k_and_k_minus_e(m)
+    k_ref = ellipkm1(1.0 - m)
+    assert k == pytest.approx(k_ref, rel=2e-15, abs=0)
+    # K − E where the field code takes it (below, its series: scipy's difference cancels there)
+    used = m >= _M_SERIES
+    e_ref = ellipe(m[used])
+    assert k_minus_e[used] == pytest.approx(k_ref[used] - e_ref, rel=4e-15, abs=0)
