@@ -227,10 +227,16 @@ async def _measure(
     if started is not None:
         started.clear()
     round_trips = []
+    unanswered = 0
     for _ in range(commands):
+        # hal.command returns once sent (commands are pipelined): the round trip is the ack's
+        msg = hal._command_message(ReflexPolicy("partial", 0.0305))
         t = time.monotonic_ns()
-        await hal.command(ReflexPolicy("partial", 0.0305))
-        round_trips.append(time.monotonic_ns() - t)
+        reply = await hal._transact(msg)
+        if reply is None:
+            unanswered += 1
+        else:
+            round_trips.append(time.monotonic_ns() - t)
         await hal.heartbeat()
     await hal.close()
     late: dict[str, list[int]] = {"impact": [], "samples": []}
@@ -238,7 +244,7 @@ async def _measure(
         late[kind].append(t_rx - (t0_board_ns + t_dev))
     return {
         "event_to_host": {k: _pcts(v) for k, v in late.items()},
-        "command_to_ack": _pcts(round_trips),
+        "command_to_ack": {**_pcts(round_trips), "unanswered": unanswered},
         "link": hal.counters(),
     }
 
