@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from controller.cli import main
 from controller.config import LoopConfig
@@ -139,6 +140,7 @@ time.sleep(120)
 """
 
 
+@pytest.mark.realtime  # two real-clock runs' lateness compared: judged against host stalls
 def test_a_stalled_subscriber_does_not_hold_up_the_loop(hammer_daemon: Any) -> None:
     def run(connect: list[str]) -> dict[str, Any]:
         daemon = hammer_daemon(

@@ -40,6 +40,7 @@ def _raw_query(endpoint: str, key: str, payload: bytes, timeout: float = 5.0) ->
 # --- 1, 2, 9. commands: sized, parsed off the loop, one reply each; one daemon per bench id --
 
 
+@pytest.mark.realtime  # a real-clock loop that must not stall: judged against the host's stalls
 def test_1_2_9_hostile_commands_get_one_reply_and_never_reach_the_tick(
     hammer_daemon: Any,
 ) -> None:
