@@ -109,6 +109,7 @@ def test_fails_every_time_beside_a_stall():
     assert False, "broken whatever the host does"
 
 
+@pytest.mark.xdist_group("realtime")  # on the real-time tests' worker: its stall is not theirs
 def test_not_real_time_fails_once_beside_a_stall():
     if _attempt("plain") == 1:
         _stall_the_witness()
@@ -137,11 +138,17 @@ def test_only_a_real_time_failure_beside_a_host_stall_runs_again(tmp_path: Path)
     env |= {"ATTEMPTS_DIR": str(attempts), "PYTEST_DISABLE_PLUGIN_AUTOLOAD": "1"}
     junit = work / "report.xml"
     argv = [sys.executable, "-m", "pytest", "-p", "rerunfailures", "-p", "no:cacheprovider"]
-    argv += ["-p", "xdist", "-n", "2", "-q", f"--junitxml={junit}", str(work)]  # as make test
+    argv += ["-p", "xdist", "-n", "2", "--dist", "loadgroup", "-q", f"--junitxml={junit}"]
+    argv.append(str(work))  # as make test: the real-time group one after the other
     proc = subprocess.run(argv, cwd=work, env=env, capture_output=True, text=True, timeout=120)
     output = proc.stdout + proc.stderr
     ran = {p.name: int(p.read_text()) for p in attempts.iterdir()}
-    assert ran == {"beside": 2, "alone": 1, "always": 3, "plain": 1}, output
+    summary = output.split("real-time tests run again after a host stall")[1]
+    # the host itself may stall beside the failure with no stall of ours: then, and only with
+    # the witness's evidence in the summary, it ran again
+    alone = [line for line in summary.splitlines() if "test_fails_once_with_no_stall: " in line]
+    host_stalled = bool(alone) and "saw 0 stalls" not in alone[0]
+    assert ran == {"beside": 2, "alone": 2 if host_stalled else 1, "always": 3, "plain": 1}, output
     outcomes = {}
     for case in ET.parse(junit).getroot().iter("testcase"):
         failed = case.find("failure") is not None or case.find("error") is not None
@@ -152,10 +159,9 @@ def test_only_a_real_time_failure_beside_a_host_stall_runs_again(tmp_path: Path)
         "test_fails_every_time_beside_a_stall": "failed",
         "test_not_real_time_fails_once_beside_a_stall": "failed",
     }, output
-    summary = output.split("real-time tests run again after a host stall")[1]
     line = r"test_rule.py::(\w+): the witness \(SCHED_FIFO\) saw \d+ stalls .*?longest ([\d.]+) ms"
     reruns = re.findall(line, summary)
-    assert sorted(name for name, _ in reruns) == [
+    assert sorted(name for name, _ in reruns if name != "test_fails_once_with_no_stall") == [
         "test_fails_every_time_beside_a_stall",
         "test_fails_every_time_beside_a_stall",
         "test_fails_once_beside_a_stall",

@@ -22,7 +22,7 @@ from foxglove.websocket import Capability
 
 from controller.commands import COMMANDS
 from controller.recording import SCHEMAS
-from controller.telemetry import bench_id_taken, declare_records_subscriber, open_session, query
+from controller.telemetry import declare_records_subscriber, open_session, query
 
 SAMPLE_SCHEMA = {
     "title": "hammer.CurrentSample",
@@ -58,7 +58,6 @@ class Bridge:
         self.forwarded = 0
         self._lock = threading.Lock()
         prefix = f"hammer/{bench_id}/"
-        there = bench_id_taken(self.session, bench_id)  # joining a run, or waiting for one
         self.channels = {
             kind: foxglove.Channel(
                 prefix + kind,
@@ -79,8 +78,9 @@ class Bridge:
             context=self.context,
         )
         self._subs: list[Any] = [
+            # as the recorder: detection and recovery, so that what it forwards has no hole
             declare_records_subscriber(
-                self.session, prefix + kind, self._taker(kind), daemon_there=there
+                self.session, prefix + kind, self._taker(kind), daemon_there=False
             )
             for kind in ("impact", "fault", "summary")
         ]

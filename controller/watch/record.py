@@ -24,7 +24,6 @@ import zenoh
 from controller import package_version
 from controller.recording import RECORDS, STREAMS, Recorder, device_time_ns
 from controller.telemetry import (
-    bench_id_taken,
     declare_records_subscriber,
     open_session,
     query,
@@ -57,10 +56,12 @@ class RemoteRecorder:
         self.impact_seqs: set[int] = set()
         self._config_asked = threading.Event()
         prefix = f"hammer/{bench_id}/"
-        there = bench_id_taken(self.session, bench_id)  # joining a run, or waiting for one
+        # detection and recovery even when joining a run (daemon_there=False): a recording
+        # must not have a hole, and history alone left one (seq 30 of a real-time run, joined
+        # right after `ready`, under heavy steal); the late-join race is warned of at the end
         self._subs: list[Any] = [
             declare_records_subscriber(
-                self.session, prefix + kind, self._taker(kind), daemon_there=there
+                self.session, prefix + kind, self._taker(kind), daemon_there=False
             )
             for kind in RECORDS
         ]
