@@ -7,7 +7,6 @@ needs root."""
 from __future__ import annotations
 
 import ctypes
-import os
 import resource
 import subprocess
 import sys
@@ -16,19 +15,14 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from marks import ROOT, needs_root
 
 from controller.hil import Process, free_port, loopback
 
 CAP_IPC_LOCK, CAP_SYS_NICE = 14, 23
 PR_CAPBSET_DROP = 24
 
-ROOT = os.geteuid() == 0
 # CI runs as root: there these run, and fail if they cannot
-needs_root = pytest.mark.skipif(
-    not ROOT and os.environ.get("CI") != "true",
-    reason="SCHED_FIFO and memory locking need CAP_SYS_NICE and CAP_IPC_LOCK (root): the "
-    "success path uses them, and the scheduler's refusal is reached only with memory locked",
-)
 
 
 def _without(*caps: int, rtprio: int = 0, memlock: int | None = 65536) -> Any:

@@ -14,14 +14,11 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-import pytest
+from marks import needs_root
 
 from controller.stall_witness import StallWitness
 
 REPO = Path(__file__).resolve().parents[1]
-ROOT_ONLY = pytest.mark.skipif(
-    os.geteuid() != 0, reason="SCHED_FIFO for the witness needs root (CI runs as root)"
-)
 
 
 def _stop_for(proc: subprocess.Popen[bytes], seconds: float) -> tuple[int, int]:
@@ -51,7 +48,7 @@ def test_a_stall_the_witness_was_given_is_written_down(tmp_path: Path) -> None:
     assert all(s.t_ns >= cont_ns for s in stalls if s.late_ns / 1e6 >= given - 2.0)
 
 
-@ROOT_ONLY
+@needs_root  # the witness under SCHED_FIFO
 def test_the_witness_runs_under_fifo_above_the_boards(tmp_path: Path) -> None:
     witness = StallWitness(tmp_path / "stalls.log").start()
     try:
@@ -125,7 +122,7 @@ def _stall_the_witness():  # as a host that takes the CPU for 30 ms
 """
 
 
-@ROOT_ONLY
+@needs_root  # the witness under SCHED_FIFO
 def test_only_a_real_time_failure_beside_a_host_stall_runs_again(tmp_path: Path) -> None:
     """The project's conftest in an inner session of its own (its own witness)."""
     work = tmp_path / "inner"
