@@ -13,9 +13,8 @@ import os
 from collections.abc import Iterator
 from typing import Any
 
-import numpy as np
-
 from controller.hil import REALTIME_ENV, Board, Daemon
+from controller.loop import armed_summary
 from controller.stall_witness import steal_ms
 from hal.can import CanHal
 from hal.link import LinkHal
@@ -32,7 +31,7 @@ def _bare_host(board: Board, impacts: int) -> dict[str, Any]:
         SerialHal(board.port) if board.link == "serial" else CanHal("hammer_tcp", board.can_channel)
     )
 
-    async def run() -> list[float]:
+    async def run() -> dict[str, Any]:
         await hal.open()
         await hal.command(ReflexPolicy("partial", T_S))
         seen = 0
@@ -48,16 +47,9 @@ def _bare_host(board: Board, impacts: int) -> dict[str, Any]:
                 break
         await asyncio.sleep(0.05)  # the last acks
         await hal.close()
-        return [t.total_ns / 1e6 for t in hal.impact_to_armed()]
+        return armed_summary(hal.impact_to_armed(), hal.counters())  # as the daemon's summary
 
-    ms = np.array(asyncio.run(run()))
-    p50, p99 = np.percentile(ms, [50, 99]) if ms.size else (np.nan, np.nan)
-    return {
-        "n": int(ms.size),
-        "p50_ms": float(p50),
-        "p99_ms": float(p99),
-        "max_ms": float(ms.max()),
-    }
+    return asyncio.run(run())
 
 
 def impact_to_armed(impacts: int = 1000, bare_impacts: int = 300) -> Iterator[dict[str, Any]]:

@@ -125,11 +125,11 @@ class RunSummary:
             "coils_off_at_exit": self.coils_off_at_exit,
             "exit_reason": self.exit_reason,
             "link": self.link,
-            "impact_to_armed": _armed_summary(self.impact_to_armed, self.link),
+            "impact_to_armed": armed_summary(self.impact_to_armed, self.link),
         }
 
 
-def _armed_summary(timings: list[ArmedTiming], link: dict[str, int]) -> dict[str, Any]:
+def armed_summary(timings: list[ArmedTiming], link: dict[str, int]) -> dict[str, Any]:
     """Impact edge → the device's ack of the t_s computed from it, ms (device time), and the
     medians of its parts; none in process or for a strategy that arms no t_s per impact."""
     if not timings:

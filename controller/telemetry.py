@@ -348,17 +348,9 @@ def declare_records_subscriber(
     detection and heartbeat recovery, whose queries then race only what a new daemon publishes
     before the routes to it exist."""
     history = ze.HistoryConfig(detect_late_publishers=not daemon_there, max_samples=max_samples)
-    if daemon_there:
-        return ze.declare_advanced_subscriber(
-            session, key, callback, history=history, subscriber_detection=True
-        )
+    recovery = None if daemon_there else ze.RecoveryConfig(periodic_queries=None, heartbeat=True)
     return ze.declare_advanced_subscriber(
-        session,
-        key,
-        callback,
-        history=history,
-        recovery=ze.RecoveryConfig(periodic_queries=None, heartbeat=True),
-        subscriber_detection=True,
+        session, key, callback, history=history, recovery=recovery, subscriber_detection=True
     )
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, settings
 
-from controller.stall_witness import StallWitness, steal_ms
+from controller.stall_witness import Stall, StallWitness, steal_ms
 
 settings.register_profile(
     "ci",
@@ -88,11 +88,16 @@ _ATTEMPT_STEAL = pytest.StashKey[float]()
 _RERUNS: list[str] = []  # this process's reruns, for its summary
 
 
+def _attempt_stalls(item: pytest.Item) -> tuple[StallWitness, list[Stall]]:
+    """The session's witness and the stalls it saw in this attempt of `item` so far."""
+    witness = StallWitness(Path(os.environ[STALL_LOG_ENV]))
+    return witness, witness.stalls(item.stash.get(_ATTEMPT_T0, 0), time.monotonic_ns())
+
+
 def _host_stalled(item: pytest.Item) -> bool:
     """Did the witness, under SCHED_FIFO, see a stall of STALL_BUDGET_MS or more in this
     attempt of `item` (setup to teardown)?"""
-    witness = StallWitness(Path(os.environ[STALL_LOG_ENV]))
-    stalls = witness.stalls(item.stash.get(_ATTEMPT_T0, 0), time.monotonic_ns())
+    witness, stalls = _attempt_stalls(item)
     return witness.realtime and any(s.late_ns >= STALL_BUDGET_MS * 1e6 for s in stalls)
 
 
@@ -106,8 +111,7 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> pytest.TestReport:
     report: pytest.TestReport = yield
     if report.failed and item.get_closest_marker("flaky"):
-        witness = StallWitness(Path(os.environ[STALL_LOG_ENV]))
-        stalls = witness.stalls(item.stash.get(_ATTEMPT_T0, 0), time.monotonic_ns())
+        witness, stalls = _attempt_stalls(item)
         late_ms = [s.late_ns / 1e6 for s in stalls]
         rank = "SCHED_FIFO" if witness.realtime else "not real-time: no rerun"
         stolen = steal_ms() - item.stash.get(_ATTEMPT_STEAL, 0.0)
