@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from bench import armed, link, soak, start, watch
+from bench import armed, link, sensing, soak, start, watch
 from bench.thesis_method import ideal_impact_speeds
 from controller.simulation import linspace, run_strategy, sweep
 from controller.strategies import PartiallyClosedLoop
@@ -512,6 +512,7 @@ BENCHMARKS = {
     "daemon_start_s": lambda: _emit(**start.daemon_start_s()),
     "cmd_calls_overruns": lambda: _emit(**start.cmd_calls_overruns()),
     "impact_to_armed": lambda: [_emit(**row) for row in armed.impact_to_armed()],
+    "detector_table": lambda: [_emit(**row) for row in sensing.detector_table()],
 }
 LONG = {"soak_faults"}  # 10 minutes: `make soak` (or `python -m bench soak_faults`)
 

@@ -33,6 +33,7 @@ from controller.network import (
 )
 from estimator.params import OPEN_LOOP_FREQ_HZ, HammerParams, ParamsError
 from firmware_sim.config_file import ConfigError, read_toml
+from firmware_sim.sensors import SensorSettings, beam_positions
 
 __all__ = [
     "ConfigError",
@@ -70,11 +71,32 @@ class CoilsConfig(BaseModel):
 
 
 class SensorsConfig(BaseModel):
+    """The sensors and the impact detector (firmware_sim.sensors.SensorSettings has each
+    key's meaning); timing_noise_s applies to the `exact` detector only."""
+
     model_config = _Strict
     laser: bool = True
     timing_noise_s: Annotated[float, Field(ge=0, le=0.01)] = 0.0
     lost_rate: Annotated[float, Field(ge=0, lt=1)] = 0.0
     miss_rate: Annotated[float, Field(ge=0, lt=1)] = 0.0
+    impact_detector: Literal["microphone", "laser", "both", "exact"] = "microphone"
+    mic_rate_hz: Annotated[float, Field(ge=8_000, le=384_000)] = 48_000.0
+    ring_per_m_s: Annotated[float, Field(ge=0, le=10)] = 0.3
+    click_per_m_s: Annotated[float, Field(ge=0, le=10)] = 0.008
+    switch_noise: Annotated[float, Field(ge=0, le=10)] = 0.01
+    noise_rms: Annotated[float, Field(ge=0, le=10)] = 0.004
+    hum: Annotated[float, Field(ge=0, le=10)] = 0.02
+    hum_hz: Annotated[float, Field(gt=0, le=1000)] = 50.0
+    l_s_m: Annotated[float, Field(gt=0, le=1)] = 5.5e-3
+    l_b_m: Annotated[float, Field(gt=0, le=1)] = 5.5e-3
+    laser_jitter_s: Annotated[float, Field(ge=0, le=1e-3)] = 2e-6
+    laser_rise_s: Annotated[float, Field(ge=0, le=1e-3)] = 1e-6
+    agree_window_s: Annotated[float, Field(gt=0, le=0.1)] = 0.01
+
+    def settings(self, seed: int) -> SensorSettings:
+        """The board's view of this section."""
+        keys = SensorSettings.__dataclass_fields__.keys() - {"seed"}
+        return SensorSettings(**{k: getattr(self, k) for k in keys}, seed=seed)
 
 
 class LoopConfig(BaseModel):
@@ -251,6 +273,8 @@ class DaemonConfig(BaseModel):
                 f"coils.current_A = {self.coils.current_A!r}: above safety.i_max_A = "
                 f"{self.safety.i_max_A!r} A"
             )
+        if self.sensors.impact_detector != "exact":
+            beam_positions(self.robot, self.sensors.settings(0))  # the §5.3.1 beam geometry
         if not self.loop.autostart and not self.telemetry.enabled:
             raise ValueError(
                 "loop.autostart = false with telemetry.enabled = false: nothing could send "

@@ -307,6 +307,7 @@ def _backend_args(cfg: DaemonConfig, clock: VirtualClock | RealClock) -> dict[st
         watchdog_ns=int(cfg.safety.watchdog_ms * 1e6),
         seed=cfg.loop.seed,
         force_scaling=cfg.coils.force_scaling,
+        sensors=cfg.sensors.settings(cfg.loop.seed),
     )
     return {"params": cfg.robot, "clock": clock, "settings": device}
 

@@ -36,6 +36,7 @@ BOARD_FAULTS = {  # firmware_sim's fault flags, by keyword
     "delay_ms": float,
     "miss_rate": float,
     "stuck_laser": bool,
+    "impact_detector": str,  # not a fault: which detector reports impacts (exact, microphone, …)
 }
 T = TypeVar("T")
 RECORD_KINDS = ("impact", "fault")  # never dropped, with history for late joiners
@@ -303,6 +304,8 @@ class Board(Process):
             flag = "--" + key.replace("_", "-")
             if BOARD_FAULTS[key] is bool:
                 argv += [flag] if value else []
+            elif BOARD_FAULTS[key] is str:
+                argv += [flag, str(value)]
             else:
                 argv += [flag, str(float(value))]
         argv += realtime_flags()

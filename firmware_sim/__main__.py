@@ -59,6 +59,12 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--lost-rate", type=_rate, default=0.0)
     ap.add_argument("--watchdog-ms", type=_nonneg, default=50.0)
     ap.add_argument(
+        "--impact-detector",
+        choices=("microphone", "laser", "both", "exact"),
+        help="what reports an impact (default: the --params file's [sensors], else microphone;"
+        " exact: the plant's own times, with --timing-noise-s)",
+    )
+    ap.add_argument(
         "--force-scaling",
         choices=("induced", "saturated"),
         default="induced",
@@ -86,11 +92,13 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--can-interface needs --can-channel")
     ensure_writable_cache()  # before the board loads numba
     from firmware_sim.board import Board, Injection
-    from firmware_sim.config_file import ConfigError, robot_from_file
+    from firmware_sim.config_file import ConfigError, robot_from_file, sensors_from_file
     from firmware_sim.device import DeviceSettings
 
     try:
         params = robot_from_file(args.params) if args.params else HammerParams()
+        chosen = {"impact_detector": args.impact_detector} if args.impact_detector else {}
+        sensors = sensors_from_file(args.params, params, seed=args.seed, **chosen)
     except ConfigError as err:
         print(f"firmware_sim: {err}", file=sys.stderr)
         return 2
@@ -106,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         watchdog_ns=round(args.watchdog_ms * 1e6),
         seed=args.seed,
         force_scaling=args.force_scaling,
+        sensors=sensors,
     )
     injection = Injection(
         corrupt_rate=args.corrupt_rate,

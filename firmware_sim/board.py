@@ -73,6 +73,8 @@ class Board:
         self.injection.set(name, value)
         if name == "miss_rate":
             self.device.settings = dataclasses.replace(self.device.settings, miss_rate=value)
+        if name == "knock":
+            self.device.knock(value)
         self.log({"event": "inject", "kind": name, "value": value, "t": t_ns / 1e9})
 
     def next_seq(self) -> int:
@@ -204,6 +206,9 @@ class Board:
                     round(i.t_s * 1e9),
                     v_pre,
                     v_post,
+                    p.DETECTORS.index(i.detector),
+                    0 if stuck or i.t_i_pre is None else round(i.t_i_pre * 1e9),
+                    0 if stuck or i.t_i_post is None else round(i.t_i_post * 1e9),
                 )
             )
         for k in range(0, times.size, p.SAMPLES_PER_FRAME):

@@ -12,6 +12,7 @@ are u8 (impact counts too: the receiver keeps the full count); an impact takes t
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 from collections.abc import Iterable
@@ -23,12 +24,14 @@ US = 1000  # ns
 WRAP_US = 1 << 32
 NONE_U32 = 0xFFFFFFFF
 NONE_U16 = 0xFFFF
+NONE_U24 = 0xFFFFFF
 
 # id: (name, struct format); lower ids win the bus: faults first, then impacts
 FRAMES: dict[int, tuple[str, struct.Struct]] = {
     0x080: ("Fault", struct.Struct("<IB")),
     0x0A0: ("ImpactTime", struct.Struct("<II")),
     0x0A1: ("ImpactInfo", struct.Struct("<BHBHH")),  # seq, t_s_us low 16, high 8, v_pre, v_post
+    0x0A2: ("ImpactSense", struct.Struct("<BHBHB")),  # detector, t_i_pre_us, t_i_post_us (24-bit)
     0x0C0: ("Ack", struct.Struct("<BBI")),
     0x0C1: ("Nack", struct.Struct("<BB")),
     0x0C2: ("HelloReply", struct.Struct("<BBHH")),
@@ -50,6 +53,13 @@ def _us(t_ns: int) -> int:
 
 def _mm_s(v: float) -> int:
     return NONE_U16 if math.isnan(v) else max(0, min(NONE_U16 - 1, round(v * 1e3)))
+
+
+def _u24(t_ns: int) -> tuple[int, int]:
+    """A t_i as 24-bit µs (low 16, high 8); none (0) or too long: 0xFFFFFF."""
+    us = t_ns // US if t_ns > 0 else NONE_U24
+    us = min(us, NONE_U24)
+    return us & 0xFFFF, us >> 16
 
 
 def _pack(name: str, *values: object) -> Frame:
@@ -102,6 +112,7 @@ def to_frames(msg: p.Message) -> list[Frame]:
                 _mm_s(msg.v_pre),
                 _mm_s(msg.v_post_prev),
             ),
+            _pack("ImpactSense", msg.detector, *_u24(msg.t_i_pre_ns), *_u24(msg.t_i_post_ns)),
         ]
     if isinstance(msg, p.Samples):
         return [
@@ -152,11 +163,12 @@ class CanDecoder:
     errors: dict[str, int] = field(default_factory=dict)
     frames: int = 0
     _impact_time: tuple[int, int] | None = None  # (t_ns, dt_ns) waiting for its ImpactInfo
+    _impact_info: p.Impact | None = None  # …and then for its ImpactSense
     _impact_seq: int = 0  # the last impact's full count (the frame carries its low byte)
 
     def new_session(self) -> None:
         """The board's impact count starts again (after a hello); the frame counts stay."""
-        self._impact_time, self._impact_seq = None, 0
+        self._impact_time, self._impact_info, self._impact_seq = None, None, 0
 
     def decode(self, can_id: int, data: bytes | bytearray, now_ns: int) -> p.Message | None:
         try:
@@ -185,8 +197,21 @@ class CanDecoder:
             (t_ns, dt_ns), self._impact_time = self._impact_time, None
             low, t_lo, t_hi, v_pre, v_post = v
             seq = self._impact_seq = self._impact_seq + ((low - self._impact_seq) & 0xFF)
-            speeds = [math.nan if x == NONE_U16 else x / 1e3 for x in (v_pre, v_post)]
-            return p.Impact(low, t_ns, seq, dt_ns, (t_lo | t_hi << 16) * US, *speeds)
+            pre, post = (math.nan if x == NONE_U16 else x / 1e3 for x in (v_pre, v_post))
+            self._impact_info = p.Impact(low, t_ns, seq, dt_ns, (t_lo | t_hi << 16) * US, pre, post)
+            return None
+        if name == "ImpactSense":
+            if self._impact_info is None:
+                raise p.ProtocolError("length", "ImpactSense without its ImpactInfo")
+            info, self._impact_info = self._impact_info, None
+            detector, pre_lo, pre_hi, post_lo, post_hi = v
+            t_i = [
+                0 if x == NONE_U24 else x * US
+                for x in (pre_lo | pre_hi << 16, post_lo | post_hi << 16)
+            ]
+            return dataclasses.replace(
+                info, detector=detector, t_i_pre_ns=t_i[0], t_i_post_ns=t_i[1]
+            ).checked()
         return self._message(name, v, now_ns)
 
     def _message(self, name: str, v: tuple[int, ...], now_ns: int) -> p.Message:

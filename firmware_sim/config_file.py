@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from estimator.params import HammerParams, ParamsError
+from firmware_sim.sensors import SensorSettings, beam_positions
 
 
 class ConfigError(ValueError):
@@ -29,6 +30,34 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+# the daemon's [sensors] keys the board does not read (the host's, or the exact path's noise)
+_HOST_SENSOR_KEYS = {"laser", "timing_noise_s", "lost_rate", "miss_rate"}
+
+
+def sensors_from_file(path: Path | None, params: HammerParams, **overrides: Any) -> SensorSettings:
+    """The `[sensors]` keys the board reads (firmware_sim.sensors.SensorSettings) from a TOML
+    file, with `overrides` on top, the beam geometry checked against `params`."""
+    section = read_toml(path).get("sensors", {}) if path is not None else {}
+    known = SensorSettings.__dataclass_fields__.keys() - {"seed"}
+    values: dict[str, Any] = {}
+    for key, value in section.items():
+        if key in _HOST_SENSOR_KEYS:
+            continue
+        if key not in known:
+            raise ConfigError(f"{path}: sensors.{key}: unknown key")
+        values[key] = (
+            float(value) if isinstance(value, int) and not isinstance(value, bool) else value
+        )
+    values.update(overrides)
+    try:
+        sensors = SensorSettings(**values)
+        if sensors.impact_detector != "exact":
+            beam_positions(params, sensors)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{path or 'flags'}: sensors: {err}") from None
+    return sensors
 
 
 def robot_from_file(path: Path) -> HammerParams:

@@ -41,6 +41,8 @@ from firmware_sim.plant import (
     simulate_exact,
 )
 from firmware_sim.policies import ConstantLevel, IdealClosedLoop, PartiallyClosedLoop
+from firmware_sim.senses import Senses
+from firmware_sim.sensors import SensorSettings, beam_positions
 
 Ints = npt.NDArray[np.int64]
 Floats = npt.NDArray[np.float64]
@@ -52,9 +54,21 @@ _BATCH_NS = 10_000_000  # sent ten at a time
 _NEVER = 2**62
 _NO_SAMPLES = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
 # the event kinds as plain ints: an IntEnum member costs an enum lookup at every comparison
-_REVERSAL, _BLOCK, _CLEAR = (
-    int(k) for k in (EventKind.REVERSAL, EventKind.BEAM_BLOCK, EventKind.BEAM_CLEAR)
+_REVERSAL, _BLOCK, _CLEAR, _CONTACT = (
+    int(k)
+    for k in (
+        EventKind.REVERSAL,
+        EventKind.BEAM_BLOCK,
+        EventKind.BEAM_CLEAR,
+        EventKind.SPRING_CONTACT,
+    )
 )
+# what a plan logs as device time passes: a beam edge (value 1 block, 0 clear), a spring
+# contact (value its speed), a coil switch, a bounce under a held force (value its speed)
+_LOG_EDGE, _LOG_CLICK, _LOG_SWITCH, _LOG_RING = range(4)
+_LISTEN_STEP_NS = 100_000  # after an impact not yet heard, the board listens this often
+_LISTEN_SPAN_NS = 20_000_000  # …for this long
+_MATCH_NS = 5_000_000  # a detection this soon after an impact is that impact's
 
 
 @dataclass(frozen=True)
@@ -65,7 +79,11 @@ class DeviceImpact:
     t_s: float
     v_pre: float | None
     v_post_prev: float | None
-    true_speed: float  # what the plant did (for tests and the simulation's own records)
+    true_speed: float  # what the plant did (for tests and the simulation's own records; NaN:
+    # a detection with no impact)
+    detector: str = "exact"  # what fired: "exact" (the plant's own time), "microphone", "laser"
+    t_i_pre: float | None = None  # the anterior beam's interruption before the impact, s
+    t_i_post: float | None = None  # …after the previous impact, s
 
 
 @dataclass(frozen=True)
@@ -91,6 +109,11 @@ class DeviceSettings:
     watchdog_ns: int = WATCHDOG_NS
     seed: int = 0
     force_scaling: Literal["induced", "saturated"] = "induced"
+    # the sensors and the detector that reports impacts (exact: the plant's impact times, with
+    # timing_noise_s; the others detect from the simulated signals, firmware_sim.sensors)
+    sensors: SensorSettings = dataclasses.field(
+        default_factory=lambda: SensorSettings(impact_detector="exact")
+    )
 
     def __post_init__(self) -> None:
         if self.force_scaling not in FORCE_SCALINGS:
@@ -105,7 +128,15 @@ class SimDevice:
         self.params = params
         self.settings = settings
         self.rng = np.random.default_rng(settings.seed)
-        self.beam_x = laser_beam_x(params)
+        self._senses: Senses | None = None
+        if settings.sensors.impact_detector == "exact":
+            self.beam_x = laser_beam_x(params)
+            self._beams: tuple[float, ...] = (self.beam_x,)
+        else:
+            self.beam_x, x_post = beam_positions(params, settings.sensors)
+            self._beams = (self.beam_x, x_post)
+            self._senses = Senses(settings.sensors, settings.seed)
+        self._undetected_ns: int | None = None  # a listening board's impact not yet heard
         self.now_ns = 0
         self.mode = "off"
         self.t_s = 0.0
@@ -119,7 +150,8 @@ class SimDevice:
         self._cycle_state = Start.rest_on_plate(params)
         self._plan: Trajectory | None = None
         self._beam_log: list[tuple[float, bool]] = []  # laser edges since the last impact
-        self._edges: list[tuple[float, bool]] = []  # (time s, blocked) of the plan in force
+        # what the plan in force logs as time passes: (time s, _LOG_*, value)
+        self._edges: list[tuple[float, int, float]] = []
         self._edges_next = 0
         self._edges_logged_s = -math.inf
         self._reversal_s = math.inf  # the plan's first velocity reversal, s into the cycle
@@ -152,8 +184,16 @@ class SimDevice:
         stall the loop."""
         start = Start.rest_on_plate(self.params)
         for policy in (PartiallyClosedLoop(0.03), IdealClosedLoop(), ConstantLevel(0.0)):
-            simulate_exact(self.params, policy, 1, start=start, beams=(self.beam_x,), t_max=0.2)
+            simulate_exact(self.params, policy, 1, start=start, beams=self._beams, t_max=0.2)
         saturated_samples(0, 1, _SAMPLE_NS, 0, math.inf, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5, 1.0)
+        if self._senses is not None:
+            self._senses.warm_up()
+
+    def knock(self, amplitude: float) -> None:
+        """A knock on the table now: what the microphone hears of it (nothing else moves)."""
+        self._commit()
+        if self._senses is not None:
+            self._senses.knock(self.now_ns / NS, amplitude)
 
     def power_on(self, t_ns: int) -> None:
         """The board comes up at device time t_ns: at rest, coils off, watchdog fed."""
@@ -186,6 +226,7 @@ class SimDevice:
         if state is not None:  # armed: the cycle starts now, as after an impact, and Δt
             self._start_cycle(self.now_ns, state)  # counts from here
             self._last_detected_ns = self.now_ns
+            self._switch_sound()
         elif replan:
             self._plan = None
 
@@ -204,6 +245,7 @@ class SimDevice:
         self.mode, self._hold = "direct", False
         self._direct = (float(min(i_ant_A, I_MAX_A)), float(min(i_post_A, I_MAX_A)))
         self._start_cycle(self.now_ns, state)
+        self._switch_sound()
 
     def coils_off(self) -> None:
         self._commit()
@@ -219,8 +261,10 @@ class SimDevice:
         self._commit()
         state = self._state_now()
         self._hold = False
+        self._undetected_ns = None
         self._start_cycle(self.now_ns, state)
         self._last_detected_ns = self.now_ns
+        self._switch_sound()
         return True
 
     # --- device time ------------------------------------------------------------------------
@@ -270,7 +314,18 @@ class SimDevice:
             _NEVER if self.tripped else self.last_heartbeat_ns + self.settings.watchdog_ns + 1,
             self._pending[0][0] if self._pending else _NEVER,
             self._next_batch_ns,
+            self._next_listen_ns(),
         )
+
+    def _next_listen_ns(self) -> int:
+        """A listening board's next look: soon after an impact it has not heard yet, or while
+        one detector waits for the other (the report goes out as soon as it fires)."""
+        if self._senses is None:
+            return _NEVER
+        since = self._undetected_ns if self._undetected_ns is not None else self._senses.waiting_ns
+        if since is None or self.now_ns - since > _LISTEN_SPAN_NS:
+            return _NEVER
+        return self.now_ns + _LISTEN_STEP_NS
 
     def drain(self) -> tuple[list[DeviceImpact], list[DeviceFault], tuple[Ints, Floats, Floats]]:
         """Impacts and faults so far; the current samples of the batches completed so far, as
@@ -299,22 +354,39 @@ class SimDevice:
         self._move_to(self.now_ns)
         self._quiet_until_ns = 0
 
-    def _beam_to(self, t_ns: int) -> None:
-        """Log the laser's edges of the plan in force up to t_ns (device time, s): the board
-        timestamps them as they happen, whatever drive or plan they came from."""
+    def _log_to(self, t_ns: int) -> None:
+        """Log what the plan in force did up to t_ns (device time): the laser's edges (the
+        board timestamps them as they happen, whatever drive or plan they came from) and, on a
+        listening board, its sounds."""
         if self._plan is None:
-            return
+            if self._senses is None or t_ns <= self._cycle_start_ns:
+                return
+            self._planned()
         upto_s = t_ns / NS
-        while self._edges_next < len(self._edges) and self._edges[self._edges_next][0] <= upto_s:
-            edge = self._edges[self._edges_next]
-            if edge[0] > self._edges_logged_s:  # a re-plan repeats the edges before it
-                self._beam_log.append(edge)
-                self._edges_logged_s = edge[0]
+        log = self._edges
+        senses = self._senses
+        while self._edges_next < len(log) and log[self._edges_next][0] <= upto_s:
+            t, what, value = log[self._edges_next]
             self._edges_next += 1
+            if t <= self._edges_logged_s:  # a re-plan repeats what came before it
+                continue
+            self._edges_logged_s = t
+            if senses is None:
+                self._beam_log.append((t, value > 0.0))
+            elif what == _LOG_EDGE:
+                senses.edge(t, value > 0.0)
+            elif what == _LOG_CLICK:
+                senses.spring_contact(t, value)
+            elif what == _LOG_SWITCH:
+                senses.coil_switch(t)
+            else:
+                senses.impact(t, value)
 
-    def _laser_speeds(self) -> tuple[float | None, float | None]:
-        """(outbound after the previous impact, inbound before this one): 2·r_s over the
-        first and the last blocked interval since the previous impact (None without two)."""
+    def _interruptions(self) -> tuple[float | None, float | None]:
+        """(outbound after the previous impact, inbound before this one) t_i, s: the first
+        and the last blocked interval since the previous impact (None without two)."""
+        if self._senses is not None:
+            return self._senses.interruptions()
         spans = []
         block: float | None = None
         for t, is_block in self._beam_log:
@@ -326,8 +398,10 @@ class SimDevice:
         self._beam_log.clear()
         if len(spans) < 2:
             return None, None
-        d = 2.0 * self.params.sphere_radius
-        return (d / spans[0] if spans[0] > 0 else None), (d / spans[-1] if spans[-1] > 0 else None)
+        return spans[0], spans[-1]
+
+    def _speed(self, t_i: float | None) -> float | None:
+        return 2.0 * self.params.sphere_radius / t_i if t_i else None
 
     def _next_plant_event_ns(self) -> int:
         plan = self._plan
@@ -376,10 +450,11 @@ class SimDevice:
                 self._policy(),  # type: ignore[arg-type]
                 10_000 if self._hold else 1,
                 start=self._cycle_state,
-                beams=(self.beam_x,),
+                beams=self._beams,
                 t_max=_PLAN_HORIZON_S,
                 log_events=True,
             )
+            bounces = (plan.impact_times, plan.impact_speeds)
             if self._hold:  # bounces at the plate under the held force: no hammer impacts
                 plan = dataclasses.replace(
                     plan, impact_times=np.zeros(0), impact_speeds=np.zeros(0)
@@ -388,14 +463,46 @@ class SimDevice:
             kinds = plan.event_kinds
             rev = plan.event_times[kinds == _REVERSAL]
             self._reversal_s = float(rev[0]) if rev.size else math.inf
-            beam = (kinds == _BLOCK) | (kinds == _CLEAR)
-            start_s = self._cycle_start_ns / NS
-            self._edges = [
-                (start_s + t, k == _BLOCK)
-                for t, k in zip(plan.event_times[beam].tolist(), kinds[beam].tolist(), strict=True)
-            ]
+            self._edges = self._plan_log(plan, bounces)
             self._edges_next = 0
         return self._plan
+
+    def _plan_log(
+        self, plan: Trajectory, bounces: tuple[Floats, Floats]
+    ) -> list[tuple[float, int, float]]:
+        """What the plan does that the sensors notice, in device time: the anterior beam's
+        edges; on a listening board also the spring contacts, the reflex's switch and the
+        bounces under a held force."""
+        start_s = self._cycle_start_ns / NS
+        kinds = plan.event_kinds
+        beam = (kinds == _BLOCK) | (kinds == _CLEAR)
+        if len(self._beams) > 1:  # the anterior beam's edges only (|x − x_b| = r_s at each)
+            beam &= np.abs(plan.event_x - self._beams[0]) < np.abs(plan.event_x - self._beams[1])
+        log = [
+            (start_s + t, _LOG_EDGE, 1.0 if k == _BLOCK else 0.0)
+            for t, k in zip(plan.event_times[beam].tolist(), kinds[beam].tolist(), strict=True)
+        ]
+        if self._senses is None:
+            return log
+        contact = kinds == _CONTACT
+        log += [
+            (start_s + t, _LOG_CLICK, abs(v))
+            for t, v in zip(
+                plan.event_times[contact].tolist(), plan.event_v[contact].tolist(), strict=True
+            )
+        ]
+        if self._hold:
+            log += [
+                (start_s + t, _LOG_RING, v)
+                for t, v in zip(bounces[0].tolist(), bounces[1].tolist(), strict=True)
+            ]
+        elif self.mode in ("partial", "ideal"):
+            switch = self.t_s if self.mode == "partial" else self._reversal_s
+            end = float(plan.impact_times[0]) if plan.impact_times.size else plan.final_time
+            if switch < end:
+                log.append((start_s + switch, _LOG_SWITCH, 0.0))
+        log.sort()
+        return log
 
     def _state_now(self) -> Start:
         """Where the sphere is now, within the current plan (re-run to now)."""
@@ -424,8 +531,14 @@ class SimDevice:
             self._run_plant_to(at_ns)
         self._commit()
         state = self._state_now()
+        if self.mode != "off":
+            self._switch_sound()
         self.mode = "off"
         self._start_cycle(self.now_ns, state)
+
+    def _switch_sound(self) -> None:
+        if self._senses is not None:
+            self._senses.coil_switch(self.now_ns / NS)
 
     def _run_plant_to(self, t_ns: int) -> None:
         while True:
@@ -439,22 +552,100 @@ class SimDevice:
                     return
                 # nothing happened for the whole horizon: continue from where it ended
                 self._move_to(end_ns)
-                self._start_cycle(end_ns, Start.where_ended(plan, self.params))
+                if self._plan is plan:  # (a detection on the way changed the drive)
+                    self._start_cycle(end_ns, Start.where_ended(plan, self.params))
                 continue
             t_imp_ns = self._cycle_start_ns + round(float(plan.impact_times[0]) * NS)
             if t_imp_ns > t_ns:
                 self._move_to(t_ns)
                 return
             self._move_to(t_imp_ns)
+            if self._plan is not plan:  # a detection before it changed the drive
+                continue
+            if self._senses is not None:
+                self._impact_heard_later(plan, t_imp_ns)
+                continue
             self._impact(plan, t_imp_ns)
             if t_imp_ns == t_ns:  # advanced to the impact itself: the next cycle's plan (the
                 return  # costly part) waits for the next call, so a real-time shell reports first
 
     def _move_to(self, t_ns: int) -> None:
-        """Device time to t_ns within the plan in force: its current samples and laser edges."""
-        self._coils_to(t_ns)
-        self._beam_to(t_ns)
-        self.now_ns = max(self.now_ns, t_ns)
+        """Device time to t_ns within the plan in force: its current samples and laser edges;
+        a listening board's detectors hear up to t_ns first, and a detection on the way
+        switches the reflex there (the plant then runs on to t_ns under the new drive)."""
+        senses = self._senses
+        if senses is None:
+            self._coils_to(t_ns)
+            self._log_to(t_ns)
+            self.now_ns = max(self.now_ns, t_ns)
+            return
+        self._log_to(t_ns)
+        found = senses.listen(t_ns / NS)
+        for alone in senses.disagreements:
+            other = "laser" if alone.detector == "microphone" else "microphone"
+            self._faults.append(
+                DeviceFault(
+                    min(t_ns, math.ceil(alone.t_s * NS)),
+                    "detectors_disagree",
+                    f"the {alone.detector} fired at {alone.t_s:.6f} s, the {other} did not",
+                )
+            )
+        senses.disagreements.clear()
+        if found is None:
+            self._coils_to(t_ns)
+            self.now_ns = max(self.now_ns, t_ns)
+            return
+        t_on = max(self.now_ns, min(t_ns, math.ceil(found.t_s * NS)))
+        senses.forget_after(found.t_s)
+        self._edges_logged_s = min(self._edges_logged_s, found.t_s)
+        self._coils_to(t_on)
+        self.now_ns = max(self.now_ns, t_on)
+        self._detected(t_on, found.detector)
+        self._run_plant_to(t_ns)
+
+    def _impact_heard_later(self, plan: Trajectory, t_imp_ns: int) -> None:
+        """An impact on a listening board: it rings the rod, and the drive in force (the
+        anterior pull of a reflex) holds until a detector reports it."""
+        assert self._senses is not None
+        v = float(plan.impact_speeds[0])
+        self.true_speeds.append(v)
+        self.true_impact_ns.append(t_imp_ns)
+        after = Start.after_impact(self.params, self.params.e * v, plan.final_slip)
+        if self.rng.random() >= self.settings.miss_rate:  # (miss_rate: a muted impact)
+            self._senses.impact(t_imp_ns / NS, v)
+        self._undetected_ns = t_imp_ns
+        self._hold = self.mode in ("partial", "ideal")
+        self._start_cycle(t_imp_ns, after)
+
+    def _detected(self, t_ns: int, detector: str) -> None:
+        """A detector fired at t_ns: the impact record, and the reflex (posterior now)."""
+        t_i_post, t_i_pre = self._interruptions()
+        near = self._undetected_ns is not None and t_ns - self._undetected_ns <= _MATCH_NS
+        true_speed = self.true_speeds[-1] if near else math.nan
+        self._undetected_ns = None
+        dt = None if self._last_detected_ns is None else t_ns - self._last_detected_ns
+        self.seq += 1
+        if self.rng.random() >= self.settings.lost_rate:
+            self._impacts.append(
+                DeviceImpact(
+                    t_ns,
+                    self.seq,
+                    dt,
+                    self.t_s if self.mode == "partial" else 0.0,
+                    self._speed(t_i_pre),
+                    self._speed(t_i_post),
+                    true_speed,
+                    detector,
+                    t_i_pre,
+                    t_i_post,
+                )
+            )
+        self._last_detected_ns = t_ns
+        if self.mode in ("partial", "ideal"):
+            state = self._state_now()
+            self._hold = False
+            self._start_cycle(t_ns, state)
+            self._switch_sound()
 
     def _impact(self, plan: Trajectory, t_imp_ns: int) -> None:
         v = float(plan.impact_speeds[0])
@@ -469,7 +660,7 @@ class SimDevice:
             self._hold = self.mode != "direct"
             self._start_cycle(t_imp_ns, after)
             return
-        v_out, v_in = self._laser_speeds()
+        t_i_post, t_i_pre = self._interruptions()
         noise = self.settings.timing_noise_s
         t_rep = t_imp_ns + (round(self.rng.normal(0.0, noise) * NS) if noise else 0)
         dt = None if self._last_detected_ns is None else t_rep - self._last_detected_ns
@@ -477,7 +668,16 @@ class SimDevice:
         if self.rng.random() >= self.settings.lost_rate:
             self._impacts.append(
                 DeviceImpact(
-                    t_rep, self.seq, dt, self.t_s if self.mode == "partial" else 0.0, v_in, v_out, v
+                    t_rep,
+                    self.seq,
+                    dt,
+                    self.t_s if self.mode == "partial" else 0.0,
+                    self._speed(t_i_pre),
+                    self._speed(t_i_post),
+                    v,
+                    "exact",
+                    t_i_pre,
+                    t_i_post,
                 )
             )
         self._last_detected_ns = t_rep

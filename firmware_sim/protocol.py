@@ -22,7 +22,7 @@ from typing import ClassVar
 
 from cobs import cobs
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: the impact says which detector fired and its t_i
 MAX_FRAME = 256  # decoded bytes; anything longer is noise between delimiters
 SAMPLES_PER_FRAME = 32
 MODES = ("off", "partial", "ideal")
@@ -42,7 +42,9 @@ FAULT_CODES = (
     "power_stage_trip",
     "laser_stuck",
     "tx_overflow",
+    "detectors_disagree",  # both detectors: one fired alone (not a stop)
 )
+DETECTORS = ("exact", "microphone", "laser")  # what fired for an impact
 NACK_CODES = ("other", "bad_value", "tripped", "unknown_command")
 INJECTIONS = (
     "corrupt_rate",
@@ -52,6 +54,7 @@ INJECTIONS = (
     "stuck_laser",
     "miss_rate",
     "power_trip",
+    "knock",  # a knock on the table the microphone hears (value: amplitude)
 )
 _HEADER = struct.Struct("<BH")
 _CRC = struct.Struct(">H")
@@ -265,22 +268,39 @@ class Nack(_CodeAndText):
 
 @dataclass(frozen=True)
 class Impact(Message):
-    """A detected impact at t_ns; dt_ns −1: first after a start; speeds NaN: no laser reading."""
+    """A detected impact at t_ns; dt_ns −1: first after a start; speeds NaN: no laser reading;
+    detector: DETECTORS; t_i_pre_ns / t_i_post_ns: the anterior beam's interruption before
+    it and after the previous one (0: none)."""
 
     TYPE = 0x84
-    FORMAT = struct.Struct("<QIqIff")
+    FORMAT = struct.Struct("<QIqIffBII")
     t_ns: int = 0
     impact_seq: int = 0
     dt_ns: int = -1
     t_s_ns: int = 0
     v_pre: float = math.nan
     v_post_prev: float = math.nan
+    detector: int = 0
+    t_i_pre_ns: int = 0
+    t_i_post_ns: int = 0
 
     def _fields(self) -> tuple[object, ...]:
-        return (self.t_ns, self.impact_seq, self.dt_ns, self.t_s_ns, self.v_pre, self.v_post_prev)
+        return (
+            self.t_ns,
+            self.impact_seq,
+            self.dt_ns,
+            self.t_s_ns,
+            self.v_pre,
+            self.v_post_prev,
+            self.detector,
+            self.t_i_pre_ns,
+            self.t_i_post_ns,
+        )
 
     def invalid(self) -> str | None:
-        return f"dt_ns {self.dt_ns}" if self.dt_ns < -1 else None
+        if self.dt_ns < -1:
+            return f"dt_ns {self.dt_ns}"
+        return None if 0 <= self.detector < len(DETECTORS) else f"detector {self.detector}"
 
 
 @dataclass(frozen=True)

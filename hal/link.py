@@ -487,6 +487,9 @@ class LinkHal:
                     msg.t_s_ns / 1e9,
                     _speed(msg.v_pre),
                     _speed(msg.v_post_prev),
+                    p.DETECTORS[msg.detector],
+                    msg.t_i_pre_ns / 1e9 if msg.t_i_pre_ns else None,
+                    msg.t_i_post_ns / 1e9 if msg.t_i_post_ns else None,
                 )
             )
         elif isinstance(msg, p.Samples):

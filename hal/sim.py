@@ -50,7 +50,18 @@ class SimHal:
         if not (impacts or faults or t.size):
             return []
         events: list[Event] = [
-            ImpactEvent(i.t_ns, i.seq, i.dt_ns, i.t_s, i.v_pre, i.v_post_prev) for i in impacts
+            ImpactEvent(
+                i.t_ns,
+                i.seq,
+                i.dt_ns,
+                i.t_s,
+                i.v_pre,
+                i.v_post_prev,
+                i.detector,
+                i.t_i_pre,
+                i.t_i_post,
+            )
+            for i in impacts
         ]
         events += [FaultEvent(f.t_ns, f.code, f.detail) for f in faults]
         if t.size:

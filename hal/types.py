@@ -35,6 +35,9 @@ class ImpactEvent:
     t_s: float
     v_pre: float | None  # laser speed at the beam before the impact
     v_post_prev: float | None  # laser speed at the beam after the previous impact
+    detector: str = "exact"  # what fired: "exact", "microphone", "laser"
+    t_i_pre: float | None = None  # the anterior beam's interruption before the impact, s
+    t_i_post: float | None = None  # …after the previous impact, s (v = 2·r_s / t_i)
 
 
 @dataclass(frozen=True, eq=False)

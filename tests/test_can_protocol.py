@@ -29,6 +29,7 @@ u8 = st.integers(0, 0xFF)
 u16 = st.integers(0, 0xFFFF)
 near_ns = st.integers(NOW_NS - 10**9, NOW_NS + 10**9).map(lambda t: t - t % 1000)
 speed = st.one_of(st.just(math.nan), st.integers(0, 65_534).map(lambda x: x / 1e3))
+t_i = st.one_of(st.just(0), st.integers(1, 2**24 - 2).map(lambda u: u * 1000))  # 0: none
 
 MESSAGES = st.one_of(
     st.builds(p.Hello, u8, u8),
@@ -50,6 +51,9 @@ MESSAGES = st.one_of(
         st.integers(0, 2**24 - 1).map(lambda u: u * 1000),
         speed,
         speed,
+        st.integers(0, len(p.DETECTORS) - 1),
+        t_i,
+        t_i,
     ),
 )
 
@@ -96,6 +100,7 @@ def _ours(name: str, v: dict[str, int | float]) -> tuple[int | float, ...]:
         "Fault": lambda: (v["t_us"], v["code"]),
         "ImpactTime": lambda: (v["t_us"], v["dt_us"]),
         "ImpactInfo": lambda: (v["impact_seq"], *split(v["t_s_us"]), v["v_pre"], v["v_post_prev"]),
+        "ImpactSense": lambda: (v["detector"], *split(v["t_i_pre_us"]), *split(v["t_i_post_us"])),
         "Ack": lambda: (v["ref"], v["flags"], v["device_us"]),
         "Nack": lambda: (v["ref"], v["code"]),
         "HelloReply": lambda: (v["ref"], v["version"], v["capabilities"], v["i_max"]),
@@ -111,8 +116,13 @@ def _ours(name: str, v: dict[str, int | float]) -> tuple[int | float, ...]:
 
 
 def test_physical_values_in_the_dbc_are_the_messages_units() -> None:
-    impact = p.Impact(3, NOW_NS + 123_456_000, 77, 250_000_000, 30_500_000, 1.234, 0.987)
-    time_frame, info_frame = c.to_frames(impact)
+    impact = p.Impact(
+        3, NOW_NS + 123_456_000, 77, 250_000_000, 30_500_000, 1.234, 0.987, 1, 3_601_000, 0
+    )
+    time_frame, info_frame, sense_frame = c.to_frames(impact)
+    sense = DBC.decode_message(*sense_frame)
+    assert sense["detector"] == "microphone" and sense["t_i_pre_us"] == 3_601
+    assert sense["t_i_post_us"] == 0xFFFFFF  # none
     info = DBC.decode_message(*info_frame)
     assert info["v_pre"] == pytest.approx(1.234) and info["v_post_prev"] == pytest.approx(0.987)
     assert info["t_s_us"] == 30_500 and info["impact_seq"] == 77
@@ -146,11 +156,13 @@ def test_random_frames_never_escape_the_decoder(can_id: int, data: bytes) -> Non
         assert msg is None or isinstance(msg, p.Message)
 
 
-def test_an_impact_info_without_its_time_is_counted_not_guessed() -> None:
+def test_an_impact_part_without_the_one_before_is_counted_not_guessed() -> None:
     decoder = c.CanDecoder()
-    _, info = c.to_frames(p.Impact(1, NOW_NS, 1, -1, 0, math.nan, math.nan))
+    _, info, sense = c.to_frames(p.Impact(1, NOW_NS, 1, -1, 0, math.nan, math.nan))
     assert decoder.decode(*info, NOW_NS) is None
     assert decoder.errors == {"length": 1}
+    assert decoder.decode(*sense, NOW_NS) is None  # nor the sense frame without its info
+    assert decoder.errors == {"length": 2}
 
 
 def test_impact_counts_past_255_come_out_whole() -> None:
@@ -162,8 +174,8 @@ def test_impact_counts_past_255_come_out_whole() -> None:
             decoder.decode(i, d, NOW_NS)
             for i, d in c.to_frames(p.Impact(0, NOW_NS, k, 1_000_000, 0, math.nan, math.nan))
         ]
-        assert isinstance(out[1], p.Impact)
-        seen.append(out[1].impact_seq)
+        assert out[:2] == [None, None] and isinstance(out[2], p.Impact)
+        seen.append(out[2].impact_seq)
     assert seen == list(range(1, 900, 7))
 
 

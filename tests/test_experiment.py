@@ -176,7 +176,8 @@ def test_freq_sweep_and_ts_scan_in_process_against_the_exact_plant(tmp_path: Pat
     assert best["t_s_set"] == pytest.approx(0.03)
     # an open loop: the square drive at the frequency the plan set (its state records say)
     out = tmp_path / "open"
-    argv = ["--freq-min", "7.8", "--freq-max", "7.8", "--points", "1", "--settle-timeout", "5"]
+    # (15 s: ~2.5 impacts/s, and the microphone hears a chatter of quick rebounds as one)
+    argv = ["--freq-min", "7.8", "--freq-max", "7.8", "--points", "1", "--settle-timeout", "15"]
     argv += ["--no-model", "--out", str(out)]
     assert main(["experiment", "freq-sweep", "--sim", "--strategy", "open-square", *argv]) == 0
     (step,) = json.loads((out / "freq-sweep.json").read_text())["steps"]

@@ -21,6 +21,7 @@ from controller.simulation import default_t_s
 from estimator.params import HammerParams
 from firmware_sim.can_board import can_board_thread
 from firmware_sim.device import DeviceSettings, SimDevice
+from firmware_sim.sensors import SensorSettings
 from firmware_sim.serial_board import board_thread
 from hal.base import open_backend
 from hal.can import CanHal
@@ -65,8 +66,9 @@ class Bench:
 
 
 @contextmanager
-def bench(backend: str) -> Iterator[Bench]:
-    settings = DeviceSettings(watchdog_ns=WATCHDOG_NS)
+def bench(backend: str, detector: str = "exact") -> Iterator[Bench]:
+    sensors = SensorSettings(impact_detector=detector)  # type: ignore[arg-type]
+    settings = DeviceSettings(watchdog_ns=WATCHDOG_NS, sensors=sensors)
     if backend == "sim":
         virtual = VirtualClock()
         hal: Any = open_backend("sim", params=PARAMS, clock=virtual, settings=settings)
@@ -92,7 +94,7 @@ def bench(backend: str) -> Iterator[Bench]:
         clock.close()
 
 
-def run(backend: str, test: Callable[[Bench], Any]) -> None:
+def run(backend: str, test: Callable[[Bench], Any], detector: str = "exact") -> None:
     """`test` against the backend, which is closed whatever happens."""
 
     async def closing(b: Bench) -> None:
@@ -101,7 +103,7 @@ def run(backend: str, test: Callable[[Bench], Any]) -> None:
         finally:
             await b.hal.close()  # again, or for the first time if an assertion failed
 
-    with bench(backend) as b:
+    with bench(backend, detector) as b:
         asyncio.run(closing(b))
 
 
@@ -134,6 +136,30 @@ def test_the_partial_reflex_reports_impacts_and_samples_in_device_time(backend: 
         assert abs(hal.now() - b.device_now()) <= 2_000_000  # the host knows device time
 
     run(backend, go)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_the_board_reports_what_its_microphone_heard_with_the_lasers_t_i(backend: str) -> None:
+    """The detectors run on the board behind every backend: each impact the host gets is the
+    microphone's onset, a few tens of µs after the plant's impact, with the anterior beam's
+    interruption times behind its speeds."""
+
+    async def go(b: Bench) -> None:
+        await b.hal.open()
+        await b.hal.command(ReflexPolicy("partial", default_t_s(PARAMS)))
+        events = await b.run_for(2.0)
+        impacts = [e for e in events if isinstance(e, ImpactEvent)]
+        assert len(impacts) >= 5 and {e.detector for e in impacts} == {"microphone"}
+        true_ns = np.array(b.device.true_impact_ns[: len(impacts)])
+        late_ns = np.array([e.t_ns for e in impacts]) - true_ns
+        # (the first, slow from rest, rings quietly and crosses the threshold later)
+        assert 0 < late_ns[0] < 1_000_000 and np.all((late_ns[1:] > 0) & (late_ns[1:] < 200_000))
+        timed = [e for e in impacts if e.t_i_pre is not None]
+        assert len(timed) >= len(impacts) - 2
+        for e in timed:  # CAN carries t_i in µs and speeds in mm/s
+            assert e.v_pre == pytest.approx(2 * PARAMS.sphere_radius / e.t_i_pre, abs=2e-3)
+
+    run(backend, go, detector="microphone")
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

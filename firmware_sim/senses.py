@@ -1,0 +1,168 @@
+"""What the simulated board hears and sees between its sensors and its detectors: the
+microphone stream and the beams' measured edges, fed to the detectors up to a device time.
+
+The device tells it what the sphere did (`impact`, and the sounds and beam edges of the
+plan in force, `log_plan`) up to a time, then asks `listen(t)` for the first detection up to
+then. A detection changes the drive, so what was logged after it from the old plan is taken
+back (`forget_after`) before the device logs the new plan. Time in s of device time.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_sim.detectors import BeamImpactDetector, OnsetDetector
+from firmware_sim.microphone import SWITCH, Microphone
+from firmware_sim.sensors import SensorSettings, measured_edge
+
+_RING_SPAN_S = 0.07  # how long a sound is kept after its time (the ring's decay)
+
+
+@dataclass(frozen=True)
+class Detection:
+    t_s: float
+    detector: str  # "microphone" or "laser"
+
+
+class Senses:
+    def __init__(self, sensors: SensorSettings, seed: int) -> None:
+        self.sensors = sensors
+        kind = sensors.impact_detector
+        self.hears = kind in ("microphone", "both")
+        self.sees = kind in ("laser", "both")
+        self.mic = Microphone(sensors) if self.hears else None
+        self.onset = OnsetDetector(sensors.mic_rate_hz) if self.hears else None
+        self.beam = BeamImpactDetector()
+        self._rng = np.random.default_rng((seed, 0x5E))
+        # measured anterior edges not yet processed: (measured t, true t, blocked)
+        self._edges: list[tuple[float, float, bool]] = []
+        self.beam_log: list[tuple[float, bool]] = []  # measured edges since the last impact
+        self._last: Detection | None = None  # both: waiting for the other to confirm it
+        self.disagreements: list[Detection] = []
+        self._knocks: list[tuple[float, float]] = []  # (time, amplitude) of knocks to come
+
+    def warm_up(self) -> None:
+        """Compile the onset kernel before the loop runs."""
+        if self.hears:  # (a first call inside a running board would stall it for seconds)
+            OnsetDetector(self.sensors.mic_rate_hz).feed(np.zeros(64))
+            Microphone(self.sensors).samples(0, 64)
+
+    @property
+    def waiting_ns(self) -> int | None:
+        """Both detectors: since when one waits for the other to confirm it (device ns)."""
+        return None if self._last is None else round(self._last.t_s * 1e9)
+
+    def impact(self, t_s: float, speed: float) -> None:
+        if self.mic is not None:
+            self.mic.impact(t_s, speed)
+
+    def spring_contact(self, t_s: float, speed: float) -> None:
+        if self.mic is not None:
+            self.mic.spring_contact(t_s, speed)
+
+    def coil_switch(self, t_s: float) -> None:
+        if self.mic is not None:
+            self.mic.coil_switch(t_s)
+
+    def knock(self, t_s: float, amplitude: float, n: int = 5, span_s: float = 0.1) -> None:
+        """A knock on the table: n loud broadband bursts over span_s from t_s."""
+        if self.mic is not None:
+            for k in range(n):
+                self.mic.add(t_s + k * span_s / n, amplitude, SWITCH)
+                self._knocks.append((t_s + k * span_s / n, amplitude))
+
+    def edge(self, true_t_s: float, blocked: bool) -> None:
+        """An edge of the anterior beam (true time): its receiver reports it late."""
+        measured = measured_edge(true_t_s, self.sensors, self._rng)
+        bisect.insort(self._edges, (measured, true_t_s, blocked))
+
+    def forget_after(self, t_s: float) -> None:
+        """What was logged after t_s from a plan that no longer holds."""
+        if self.mic is not None:
+            self.mic.forget_after(t_s)
+            self._knocks = [k for k in self._knocks if k[0] > t_s]
+            for t, amplitude in self._knocks:  # not the plan's: they still come
+                self.mic.add(t, amplitude, SWITCH)
+        self._edges = [e for e in self._edges if e[1] <= t_s]
+
+    def listen(self, t_s: float) -> Detection | None:
+        """The first detection up to device time t_s that is not the other detector
+        confirming the last one; the detectors are left just after it (or at t_s). With both
+        detectors, one that fires alone goes to `disagreements` (its time, its name) once
+        the window has passed."""
+        window = self.sensors.agree_window_s
+        while True:
+            found = self._first(t_s)
+            last = self._last
+            if last is not None:
+                other = found is not None and found.detector != last.detector
+                if other and found is not None and found.t_s - last.t_s <= window:
+                    self._last = None  # the other detector confirms it
+                    continue
+                if found is not None or t_s - last.t_s > window:
+                    self.disagreements.append(last)
+                    self._last = None
+            if found is None:
+                return None
+            if self.hears and self.sees:
+                self._last = found
+            return found
+
+    def _first(self, t_s: float) -> Detection | None:
+        heard: Detection | None = None
+        snap = None
+        if self.onset is not None and self.mic is not None:
+            n0 = self.onset.next_n
+            n1 = math.floor(t_s * self.onset.rate) + 1
+            if n1 > n0:
+                snap = self.onset.snapshot()
+                x = self.mic.samples(n0, n1)
+                onsets = self.onset.feed(x)
+                if onsets.size:
+                    heard = Detection(float(onsets[0]) / self.onset.rate, "microphone")
+                self.mic.forget_before(t_s - _RING_SPAN_S)
+        seen: Detection | None = None
+        upto = t_s if heard is None else heard.t_s
+        while self._edges and self._edges[0][0] <= upto:
+            measured, _, blocked = self._edges.pop(0)
+            self.beam_log.append((measured, blocked))
+            if self.beam.edge(measured, blocked) and self.sees:
+                seen = Detection(measured, "laser")
+                break
+        if seen is not None and heard is not None and seen.t_s < heard.t_s:
+            heard = None
+        if seen is not None and not self.hears:
+            return seen
+        if heard is None and seen is not None:  # the beam first: hear only up to it
+            if snap is not None and self.onset is not None and self.mic is not None:
+                self.onset.restore(snap)
+                n1 = math.floor(seen.t_s * self.onset.rate) + 1
+                self.onset.feed(self.mic.samples(self.onset.next_n, n1))
+            return seen
+        if heard is not None and snap is not None and self.onset is not None:
+            assert self.mic is not None
+            self.onset.restore(snap)  # up to the onset only: the drive changes there
+            n_on = round(heard.t_s * self.onset.rate)
+            self.onset.feed(self.mic.samples(self.onset.next_n, n_on + 1))
+        return heard if self.hears else None
+
+    def interruptions(self) -> tuple[float | None, float | None]:
+        """(t_i outbound after the previous impact, t_i inbound before this one), s: the
+        first and the last complete interruption of the anterior beam since the previous
+        impact (None without two)."""
+        spans = []
+        block: float | None = None
+        for t, is_block in self.beam_log:
+            if is_block:
+                block = t
+            elif block is not None:
+                spans.append(t - block)
+                block = None
+        self.beam_log = self.beam_log[-1:] if self.beam_log and self.beam_log[-1][1] else []
+        if len(spans) < 2:
+            return None, None
+        return spans[0], spans[-1]
