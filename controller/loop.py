@@ -464,6 +464,7 @@ class BenchLoop:
                 "detector": event.detector,
                 "t_i_pre": event.t_i_pre,
                 "t_i_post": event.t_i_post,
+                "t_spring": None if event.t_spring_ns is None else event.t_spring_ns / NS,
                 "v0_est": v0_est,
                 "branch": branch,
                 "mode": self.strategy.name,

@@ -209,6 +209,7 @@ class Board:
                     p.DETECTORS.index(i.detector),
                     0 if stuck or i.t_i_pre is None else round(i.t_i_pre * 1e9),
                     0 if stuck or i.t_i_post is None else round(i.t_i_post * 1e9),
+                    0 if i.t_spring is None else round(i.t_spring * 1e9),
                 )
             )
         for k in range(0, times.size, p.SAMPLES_PER_FRAME):

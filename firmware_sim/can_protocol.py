@@ -24,14 +24,17 @@ US = 1000  # ns
 WRAP_US = 1 << 32
 NONE_U32 = 0xFFFFFFFF
 NONE_U16 = 0xFFFF
-NONE_U24 = 0xFFFFFF
+NONE_U20 = 0xFFFFF
+SPRING_UNIT_NS = 10_000
 
 # id: (name, struct format); lower ids win the bus: faults first, then impacts
 FRAMES: dict[int, tuple[str, struct.Struct]] = {
     0x080: ("Fault", struct.Struct("<IB")),
     0x0A0: ("ImpactTime", struct.Struct("<II")),
     0x0A1: ("ImpactInfo", struct.Struct("<BHBHH")),  # seq, t_s_us low 16, high 8, v_pre, v_post
-    0x0A2: ("ImpactSense", struct.Struct("<BHBHB")),  # detector, t_i_pre_us, t_i_post_us (24-bit)
+    # detector u8, t_i_pre_us u20, t_i_post_us u20, the spring contact before the impact in
+    # 10 µs u16 (bit fields, in the DBC)
+    0x0A2: ("ImpactSense", struct.Struct("<Q")),
     0x0C0: ("Ack", struct.Struct("<BBI")),
     0x0C1: ("Nack", struct.Struct("<BB")),
     0x0C2: ("HelloReply", struct.Struct("<BBHH")),
@@ -55,11 +58,13 @@ def _mm_s(v: float) -> int:
     return NONE_U16 if math.isnan(v) else max(0, min(NONE_U16 - 1, round(v * 1e3)))
 
 
-def _u24(t_ns: int) -> tuple[int, int]:
-    """A t_i as 24-bit µs (low 16, high 8); none (0) or too long: 0xFFFFFF."""
-    us = t_ns // US if t_ns > 0 else NONE_U24
-    us = min(us, NONE_U24)
-    return us & 0xFFFF, us >> 16
+def _sense_bits(msg: p.Impact) -> int:
+    """ImpactSense's bit fields: a t_i as 20-bit µs (none, 0, or over a second: 0xFFFFF),
+    the spring contact as 16 bits of 10 µs before the impact (none or over 655 ms: 0xFFFF)."""
+    t_i = [min(t // US, NONE_U20) if t > 0 else NONE_U20 for t in (msg.t_i_pre_ns, msg.t_i_post_ns)]
+    before = (msg.t_ns - msg.t_spring_ns) // SPRING_UNIT_NS if msg.t_spring_ns else NONE_U16
+    before = NONE_U16 if not 0 <= before < NONE_U16 else before
+    return msg.detector | t_i[0] << 8 | t_i[1] << 28 | before << 48
 
 
 def _pack(name: str, *values: object) -> Frame:
@@ -112,7 +117,7 @@ def to_frames(msg: p.Message) -> list[Frame]:
                 _mm_s(msg.v_pre),
                 _mm_s(msg.v_post_prev),
             ),
-            _pack("ImpactSense", msg.detector, *_u24(msg.t_i_pre_ns), *_u24(msg.t_i_post_ns)),
+            _pack("ImpactSense", _sense_bits(msg)),
         ]
     if isinstance(msg, p.Samples):
         return [
@@ -204,13 +209,15 @@ class CanDecoder:
             if self._impact_info is None:
                 raise p.ProtocolError("length", "ImpactSense without its ImpactInfo")
             info, self._impact_info = self._impact_info, None
-            detector, pre_lo, pre_hi, post_lo, post_hi = v
-            t_i = [
-                0 if x == NONE_U24 else x * US
-                for x in (pre_lo | pre_hi << 16, post_lo | post_hi << 16)
-            ]
+            (bits,) = v
+            pre, post = ((bits >> shift) & NONE_U20 for shift in (8, 28))
+            before = bits >> 48
             return dataclasses.replace(
-                info, detector=detector, t_i_pre_ns=t_i[0], t_i_post_ns=t_i[1]
+                info,
+                detector=bits & 0xFF,
+                t_i_pre_ns=0 if pre == NONE_U20 else pre * US,
+                t_i_post_ns=0 if post == NONE_U20 else post * US,
+                t_spring_ns=0 if before == NONE_U16 else info.t_ns - before * SPRING_UNIT_NS,
             ).checked()
         return self._message(name, v, now_ns)
 

@@ -65,7 +65,7 @@ _REVERSAL, _BLOCK, _CLEAR, _CONTACT = (
 )
 # what a plan logs as device time passes: a beam edge (value 1 block, 0 clear), a spring
 # contact (value its speed), a coil switch, a bounce under a held force (value its speed)
-_LOG_EDGE, _LOG_CLICK, _LOG_SWITCH, _LOG_RING = range(4)
+_LOG_EDGE, _LOG_CLICK, _LOG_SWITCH, _LOG_RING, _LOG_POST_EDGE = range(5)
 _LISTEN_STEP_NS = 100_000  # after an impact not yet heard, the board listens this often
 _LISTEN_SPAN_NS = 20_000_000  # …for this long
 _MATCH_NS = 5_000_000  # a detection this soon after an impact is that impact's
@@ -84,6 +84,8 @@ class DeviceImpact:
     detector: str = "exact"  # what fired: "exact" (the plant's own time), "microphone", "laser"
     t_i_pre: float | None = None  # the anterior beam's interruption before the impact, s
     t_i_post: float | None = None  # …after the previous impact, s
+    t_spring: float | None = None  # the spring contact since the previous impact, device s
+    # (from the posterior beam)
 
 
 @dataclass(frozen=True)
@@ -174,6 +176,7 @@ class SimDevice:
         self._hold = False  # an undetected impact: the force stays anterior, no reflex
         self.true_speeds: list[float] = []  # the truth, for tests: every impact's speed
         self.true_impact_ns: list[int] = []  # …and its device time
+        self.true_spring_s: list[float] = []  # a listening board's spring contacts, device s
         self._scaled = (math.nan, params)  # (reflex current, the params at its force)
 
     # --- host commands ----------------------------------------------------------------------
@@ -372,11 +375,13 @@ class SimDevice:
                 continue
             self._edges_logged_s = t
             if senses is None:
-                self._beam_log.append((t, value > 0.0))
-            elif what == _LOG_EDGE:
-                senses.edge(t, value > 0.0)
+                if what == _LOG_EDGE:
+                    self._beam_log.append((t, value > 0.0))
+            elif what in (_LOG_EDGE, _LOG_POST_EDGE):
+                senses.edge(t, value > 0.0, posterior=what == _LOG_POST_EDGE)
             elif what == _LOG_CLICK:
                 senses.spring_contact(t, value)
+                self.true_spring_s.append(t)
             elif what == _LOG_SWITCH:
                 senses.coil_switch(t)
             else:
@@ -476,11 +481,17 @@ class SimDevice:
         start_s = self._cycle_start_ns / NS
         kinds = plan.event_kinds
         beam = (kinds == _BLOCK) | (kinds == _CLEAR)
-        if len(self._beams) > 1:  # the anterior beam's edges only (|x − x_b| = r_s at each)
-            beam &= np.abs(plan.event_x - self._beams[0]) < np.abs(plan.event_x - self._beams[1])
+        which = np.zeros(kinds.size, bool)  # the posterior beam's (|x − x_b| = r_s at each)
+        if len(self._beams) > 1:
+            which = np.abs(plan.event_x - self._beams[1]) < np.abs(plan.event_x - self._beams[0])
         log = [
-            (start_s + t, _LOG_EDGE, 1.0 if k == _BLOCK else 0.0)
-            for t, k in zip(plan.event_times[beam].tolist(), kinds[beam].tolist(), strict=True)
+            (start_s + t, _LOG_POST_EDGE if post else _LOG_EDGE, 1.0 if k == _BLOCK else 0.0)
+            for t, k, post in zip(
+                plan.event_times[beam].tolist(),
+                kinds[beam].tolist(),
+                which[beam].tolist(),
+                strict=True,
+            )
         ]
         if self._senses is None:
             return log
@@ -620,6 +631,8 @@ class SimDevice:
     def _detected(self, t_ns: int, detector: str) -> None:
         """A detector fired at t_ns: the impact record, and the reflex (posterior now)."""
         t_i_post, t_i_pre = self._interruptions()
+        assert self._senses is not None
+        spring = self._senses.spring_contact_time(self.params.sphere_radius)
         near = self._undetected_ns is not None and t_ns - self._undetected_ns <= _MATCH_NS
         true_speed = self.true_speeds[-1] if near else math.nan
         self._undetected_ns = None
@@ -638,6 +651,7 @@ class SimDevice:
                     detector,
                     t_i_pre,
                     t_i_post,
+                    spring,
                 )
             )
         self._last_detected_ns = t_ns

@@ -270,10 +270,11 @@ class Nack(_CodeAndText):
 class Impact(Message):
     """A detected impact at t_ns; dt_ns −1: first after a start; speeds NaN: no laser reading;
     detector: DETECTORS; t_i_pre_ns / t_i_post_ns: the anterior beam's interruption before
-    it and after the previous one (0: none)."""
+    it and after the previous one (0: none); t_spring_ns: the spring contact since the
+    previous impact, from the posterior beam (0: none)."""
 
     TYPE = 0x84
-    FORMAT = struct.Struct("<QIqIffBII")
+    FORMAT = struct.Struct("<QIqIffBIIQ")
     t_ns: int = 0
     impact_seq: int = 0
     dt_ns: int = -1
@@ -283,6 +284,7 @@ class Impact(Message):
     detector: int = 0
     t_i_pre_ns: int = 0
     t_i_post_ns: int = 0
+    t_spring_ns: int = 0
 
     def _fields(self) -> tuple[object, ...]:
         return (
@@ -295,6 +297,7 @@ class Impact(Message):
             self.detector,
             self.t_i_pre_ns,
             self.t_i_post_ns,
+            self.t_spring_ns,
         )
 
     def invalid(self) -> str | None:

@@ -38,9 +38,10 @@ class Senses:
         self.onset = OnsetDetector(sensors.mic_rate_hz) if self.hears else None
         self.beam = BeamImpactDetector()
         self._rng = np.random.default_rng((seed, 0x5E))
-        # measured anterior edges not yet processed: (measured t, true t, blocked)
-        self._edges: list[tuple[float, float, bool]] = []
-        self.beam_log: list[tuple[float, bool]] = []  # measured edges since the last impact
+        # measured edges not yet processed: (measured t, true t, blocked, posterior beam)
+        self._edges: list[tuple[float, float, bool, bool]] = []
+        self.beam_log: list[tuple[float, bool]] = []  # anterior edges since the last impact
+        self.post_log: list[tuple[float, bool]] = []  # posterior edges since the last impact
         self._last: Detection | None = None  # both: waiting for the other to confirm it
         self.disagreements: list[Detection] = []
         self._knocks: list[tuple[float, float]] = []  # (time, amplitude) of knocks to come
@@ -75,10 +76,10 @@ class Senses:
                 self.mic.add(t_s + k * span_s / n, amplitude, SWITCH)
                 self._knocks.append((t_s + k * span_s / n, amplitude))
 
-    def edge(self, true_t_s: float, blocked: bool) -> None:
-        """An edge of the anterior beam (true time): its receiver reports it late."""
+    def edge(self, true_t_s: float, blocked: bool, posterior: bool = False) -> None:
+        """An edge of a beam (true time): its receiver reports it late."""
         measured = measured_edge(true_t_s, self.sensors, self._rng)
-        bisect.insort(self._edges, (measured, true_t_s, blocked))
+        bisect.insort(self._edges, (measured, true_t_s, blocked, posterior))
 
     def forget_after(self, t_s: float) -> None:
         """What was logged after t_s from a plan that no longer holds."""
@@ -128,7 +129,10 @@ class Senses:
         seen: Detection | None = None
         upto = t_s if heard is None else heard.t_s
         while self._edges and self._edges[0][0] <= upto:
-            measured, _, blocked = self._edges.pop(0)
+            measured, _, blocked, posterior = self._edges.pop(0)
+            if posterior:
+                self.post_log.append((measured, blocked))
+                continue
             self.beam_log.append((measured, blocked))
             if self.beam.edge(measured, blocked) and self.sees:
                 seen = Detection(measured, "laser")
@@ -149,6 +153,25 @@ class Senses:
             n_on = round(heard.t_s * self.onset.rate)
             self.onset.feed(self.mic.samples(self.onset.next_n, n_on + 1))
         return heard if self.hears else None
+
+    def spring_contact_time(self, radius: float) -> float | None:
+        """When the sphere touched the spring since the previous impact, s, from the posterior
+        beam: its first interruption is the way in, and the sphere carries on at that speed
+        (2 r_s/t_i) over the L_b − 2 r_s left to the spring. None without a complete
+        interruption before the spring (L_b ≤ 2 r_s: the sphere is still in the beam)."""
+        log, self.post_log = self.post_log, []
+        clearance = self.sensors.l_b_m - 2.0 * radius
+        if log and log[-1][1]:
+            self.post_log = log[-1:]  # a block still open: its clear comes later
+        block: float | None = None
+        for t, is_block in log:
+            if is_block:
+                block = t
+            elif block is not None:
+                if clearance <= 0.0:
+                    return None
+                return t + clearance * (t - block) / (2.0 * radius)
+        return None
 
     def interruptions(self) -> tuple[float | None, float | None]:
         """(t_i outbound after the previous impact, t_i inbound before this one), s: the

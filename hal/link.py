@@ -490,6 +490,7 @@ class LinkHal:
                     p.DETECTORS[msg.detector],
                     msg.t_i_pre_ns / 1e9 if msg.t_i_pre_ns else None,
                     msg.t_i_post_ns / 1e9 if msg.t_i_post_ns else None,
+                    msg.t_spring_ns or None,
                 )
             )
         elif isinstance(msg, p.Samples):

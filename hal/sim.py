@@ -60,6 +60,7 @@ class SimHal:
                 i.detector,
                 i.t_i_pre,
                 i.t_i_post,
+                None if i.t_spring is None else round(i.t_spring * 1e9),
             )
             for i in impacts
         ]

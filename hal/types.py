@@ -38,6 +38,8 @@ class ImpactEvent:
     detector: str = "exact"  # what fired: "exact", "microphone", "laser"
     t_i_pre: float | None = None  # the anterior beam's interruption before the impact, s
     t_i_post: float | None = None  # …after the previous impact, s (v = 2·r_s / t_i)
+    t_spring_ns: int | None = None  # the spring contact since the previous impact (device
+    # time, from the posterior beam; None: not seen)
 
 
 @dataclass(frozen=True, eq=False)

@@ -5,6 +5,7 @@ numbers), wrap-around of the µs counts, and fuzzed frames."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 from pathlib import Path
 
@@ -29,7 +30,7 @@ u8 = st.integers(0, 0xFF)
 u16 = st.integers(0, 0xFFFF)
 near_ns = st.integers(NOW_NS - 10**9, NOW_NS + 10**9).map(lambda t: t - t % 1000)
 speed = st.one_of(st.just(math.nan), st.integers(0, 65_534).map(lambda x: x / 1e3))
-t_i = st.one_of(st.just(0), st.integers(1, 2**24 - 2).map(lambda u: u * 1000))  # 0: none
+t_i = st.one_of(st.just(0), st.integers(1, 2**20 - 2).map(lambda u: u * 1000))  # 0: none
 
 MESSAGES = st.one_of(
     st.builds(p.Hello, u8, u8),
@@ -54,6 +55,10 @@ MESSAGES = st.one_of(
         st.integers(0, len(p.DETECTORS) - 1),
         t_i,
         t_i,
+    ).flatmap(  # the spring contact: none, or up to 655 ms before the impact, in 10 µs
+        lambda m: st.one_of(st.just(0), st.integers(1, 65_534)).map(
+            lambda k: dataclasses.replace(m, t_spring_ns=m.t_ns - k * 10_000 if k else 0)
+        )
     ),
 )
 
@@ -100,7 +105,12 @@ def _ours(name: str, v: dict[str, int | float]) -> tuple[int | float, ...]:
         "Fault": lambda: (v["t_us"], v["code"]),
         "ImpactTime": lambda: (v["t_us"], v["dt_us"]),
         "ImpactInfo": lambda: (v["impact_seq"], *split(v["t_s_us"]), v["v_pre"], v["v_post_prev"]),
-        "ImpactSense": lambda: (v["detector"], *split(v["t_i_pre_us"]), *split(v["t_i_post_us"])),
+        "ImpactSense": lambda: (
+            int(v["detector"])
+            | int(v["t_i_pre_us"]) << 8
+            | int(v["t_i_post_us"]) << 28
+            | int(v["spring_before_us"]) << 48,
+        ),
         "Ack": lambda: (v["ref"], v["flags"], v["device_us"]),
         "Nack": lambda: (v["ref"], v["code"]),
         "HelloReply": lambda: (v["ref"], v["version"], v["capabilities"], v["i_max"]),
@@ -116,13 +126,15 @@ def _ours(name: str, v: dict[str, int | float]) -> tuple[int | float, ...]:
 
 
 def test_physical_values_in_the_dbc_are_the_messages_units() -> None:
+    t_ns = NOW_NS + 123_456_000
     impact = p.Impact(
-        3, NOW_NS + 123_456_000, 77, 250_000_000, 30_500_000, 1.234, 0.987, 1, 3_601_000, 0
+        3, t_ns, 77, 250_000_000, 30_500_000, 1.234, 0.987, 1, 3_601_000, 0, t_ns - 31_250_000
     )
     time_frame, info_frame, sense_frame = c.to_frames(impact)
     sense = DBC.decode_message(*sense_frame)
     assert sense["detector"] == "microphone" and sense["t_i_pre_us"] == 3_601
-    assert sense["t_i_post_us"] == 0xFFFFFF  # none
+    assert sense["t_i_post_us"] == 0xFFFFF  # none
+    assert sense["spring_before_us"] == 31_250
     info = DBC.decode_message(*info_frame)
     assert info["v_pre"] == pytest.approx(1.234) and info["v_post_prev"] == pytest.approx(0.987)
     assert info["t_s_us"] == 30_500 and info["impact_seq"] == 77

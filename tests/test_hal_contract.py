@@ -158,6 +158,13 @@ def test_the_board_reports_what_its_microphone_heard_with_the_lasers_t_i(backend
         assert len(timed) >= len(impacts) - 2
         for e in timed:  # CAN carries t_i in µs and speeds in mm/s
             assert e.v_pre == pytest.approx(2 * PARAMS.sphere_radius / e.t_i_pre, abs=2e-3)
+        # the spring contact from the posterior beam, to the device's own (CAN: 10 µs)
+        springs = np.array(b.device.true_spring_s)
+        sprung = [e for e in impacts if e.t_spring_ns is not None]
+        assert len(sprung) >= len(impacts) - 3
+        for e in sprung:
+            assert e.t_ns - 200_000_000 < e.t_spring_ns < e.t_ns
+            assert np.min(np.abs(springs - e.t_spring_ns / 1e9)) < 1e-3
 
     run(backend, go, detector="microphone")
 

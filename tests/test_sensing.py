@@ -164,14 +164,37 @@ def test_laser_speeds_agree_with_the_true_speed_at_the_beam_within_the_jitters_b
     for i in impacts[5:]:
         assert i.v_pre is not None and i.t_i_pre is not None
         assert i.v_pre == pytest.approx(2 * PARAMS.sphere_radius / i.t_i_pre, rel=1e-12)
-        # the mean speed over the interruption: v at the beam's centre, which the impact
-        # speed gives back through the constant pull (the two differ by ~1e-5 m/s)
+        # the mean speed over the interruption against v at the beam's centre, which the
+        # impact speed gives back through the constant pull: under an acceleration a the two
+        # differ by at most (a·t_i)²/(8 v)
         v_beam = math.sqrt(i.true_speed**2 - 2 * a * (PARAMS.length - x_ant))
         errors.append(abs(i.v_pre - v_beam))
-        bounds.append(v_beam * 2 * jitter_s / (i.t_i_pre - 2 * jitter_s) + 2e-5)
+        kinematic = (a * i.t_i_pre) ** 2 / (8 * v_beam)
+        bounds.append(v_beam * 2 * jitter_s / (i.t_i_pre - 2 * jitter_s) + kinematic)
     assert all(e <= b for e, b in zip(errors, bounds, strict=True))
     # the bound is not loose: the errors use a good part of it
     assert max(e / b for e, b in zip(errors, bounds, strict=True)) > 0.3
+
+
+def test_the_posterior_beam_times_the_spring_contact() -> None:
+    """t_spring: the first posterior interruption after an impact is the way in; the sphere
+    goes on at 2 r_s/t_i over the L_b − 2 r_s left. Against the plant's own contact time, once
+    the hammer runs (> 1 m/s): off by the edges' jitter (2 µs, the clear edge's, and the t_i's
+    scaled by (L_b − 2 r_s)/2 r_s) and the receiver's delay (0.3 µs); the estimate is first
+    order in the pull's speeding-up, ~a·t_i·d/(2 v²) (< 1 µs there; 68 µs at 0.4 m/s)."""
+    device, impacts = _device_run("microphone", 5.0)
+    true = np.array(device.true_spring_s)
+    timed = [i for i in impacts if i.t_spring is not None]
+    assert len(timed) >= len(impacts) - 3 and true.size >= len(timed)
+    running = [i for i in timed if i.v_post_prev is not None and i.v_post_prev > 1.0]
+    assert len(running) > len(timed) // 2
+    errors = [float(np.min(np.abs(true - i.t_spring))) for i in running]
+    assert max(errors) < 5e-6, max(errors)
+    for i in timed:  # the contact is between the previous impact and this one
+        assert i.t_ns / NS - 0.2 < i.t_spring < i.t_ns / NS
+    # a beam over the spring's reach (L_b < 2 r_s) sees no interruption end before contact
+    _, over = _device_run("microphone", 2.0, l_b_m=2 * PARAMS.sphere_radius - 1e-4)
+    assert all(i.t_spring is None for i in over)
 
 
 def test_a_knock_on_the_table_is_heard_as_impacts() -> None:
