@@ -8,6 +8,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -499,3 +500,32 @@ def test_the_status_line_and_the_log_lines_do_not_overwrite_each_other() -> None
         "stop",
         "",
     ]
+
+
+def test_an_import_that_a_ctrl_c_broke_is_the_interrupt_not_a_traceback() -> None:
+    """A C extension's import can swallow the KeyboardInterrupt and fail with an ImportError
+    of its own (numpy's datetime capsule, seen once in CI): after a SIGINT that is exit 130;
+    an ImportError with no SIGINT before it stays an error."""
+    import os
+    import signal
+
+    from controller.cli import EXIT_INTERRUPTED, _guarded
+
+    def broken_by_ctrl_c() -> int:
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)  # (the handler runs here)
+        except KeyboardInterrupt:
+            raise ImportError("PyCapsule_Import could not import module 'datetime'") from None
+        return 0
+
+    def broken() -> int:
+        raise ImportError("no module named nothing")
+
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        assert _guarded("hammer", broken_by_ctrl_c) == EXIT_INTERRUPTED
+        with pytest.raises(ImportError, match="nothing"):
+            _guarded("hammer", broken)
+    finally:
+        signal.signal(signal.SIGINT, before)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import wave
 from pathlib import Path
 
@@ -242,6 +243,16 @@ def test_cor_finds_e_of_a_simulated_drop_within_1_percent(
     # the bounces it used are true bounces, to the detector's latency
     true = np.array(truth["bounce_times_s"])
     assert all(np.min(np.abs(true - t)) < 3e-4 for t in doc["used"])
+
+
+def test_cor_draws_the_bounces_it_used(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    wav, png = tmp_path / "drop.wav", tmp_path / "drop.png"
+    argv = ["cor", "--simulate", "--e", "0.85", "--height", "0.05", "--out", str(wav)]
+    assert _cli(argv, capsys)[0] == 0
+    code, out, err = _cli(["cor", str(wav), "--plot", str(png)], capsys)
+    assert code == 0, err
+    assert re.search(r"^e\s+0\.85\d\d  \(95 %: 0\.8\d+ – 0\.8\d+\)$", out, re.M), out
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
 
 
 def test_cor_reads_24_bit_float_and_a_chosen_channel(
