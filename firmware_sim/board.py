@@ -70,11 +70,12 @@ class Board:
 
     def inject(self, name: str, value: float, t_ns: int) -> None:
         """Fault injection: one of protocol.INJECTIONS from now on."""
-        self.injection.set(name, value)
+        if name == "knock":  # an event, not a setting
+            self.device.knock(value)
+        else:
+            self.injection.set(name, value)
         if name == "miss_rate":
             self.device.settings = dataclasses.replace(self.device.settings, miss_rate=value)
-        if name == "knock":
-            self.device.knock(value)
         self.log({"event": "inject", "kind": name, "value": value, "t": t_ns / 1e9})
 
     def next_seq(self) -> int:

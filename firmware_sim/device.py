@@ -608,6 +608,8 @@ class SimDevice:
             return
         t_on = max(self.now_ns, min(t_ns, math.ceil(found.t_s * NS)))
         senses.forget_after(found.t_s)
+        while self.true_spring_s and self.true_spring_s[-1] > found.t_s:
+            self.true_spring_s.pop()  # (logged ahead from the plan the detection ended)
         self._edges_logged_s = min(self._edges_logged_s, found.t_s)
         self._coils_to(t_on)
         self.now_ns = max(self.now_ns, t_on)

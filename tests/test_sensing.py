@@ -199,17 +199,26 @@ def test_the_posterior_beam_times_the_spring_contact() -> None:
 
 
 def test_a_knock_on_the_table_is_heard_as_impacts() -> None:
-    device = SimDevice(PARAMS, DeviceSettings(sensors=SensorSettings(impact_detector="microphone")))
+    """The host's `Inject knock` (protocol.INJECTIONS) reaches the board's microphone."""
+    from firmware_sim.board import Board, Injection
+    from firmware_sim.protocol import INJECTIONS
+
+    settings = DeviceSettings(sensors=SensorSettings(impact_detector="microphone"))
+    logged: list[dict[str, object]] = []
+    board = Board(PARAMS, settings, Injection(), logged.append)
+    device = board.device
     device.power_on(0)
+    assert "knock" in INJECTIONS
     for k in range(1, 201):
         if k == 100:
-            device.knock(0.5)
+            board.inject("knock", 0.5, device.now_ns)
         device.heartbeat()
         device.advance_to(k * 1_000_000)
     impacts, _, _ = device.drain()
     assert len(impacts) == 5 and all(math.isnan(i.true_speed) for i in impacts)
     times = np.array([i.t_ns for i in impacts]) / NS
     assert np.allclose(np.diff(times), 0.02, atol=2e-4) and 0.099 <= times[0] < 0.0992
+    assert logged == [{"event": "inject", "kind": "knock", "value": 0.5, "t": 0.099}]
 
 
 # --- hammer cor ----------------------------------------------------------------------------
