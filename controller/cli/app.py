@@ -6,7 +6,8 @@ next to its handlers (as python-can's `can/cli.py` plus one module per tool):
 - `run`: run (the daemon, also `hammerd`), install-unit · `client`: status, cmd (a daemon
   over Zenoh) · `watch`: dash, record, replay, report, foxglove (watching and keeping a run)
 - `experiment`: current-sweep, freq-sweep, ts-scan, fit-friction (plans a daemon runs)
-- `cor`: cor (the coefficient of restitution from a drop recording)
+- `cor`: cor (the coefficient of restitution from a drop recording) · `hall`: hall mc,
+  hall objective (the Hall-probe array of §5.4)
 - `common`: the shared number types, robot flags, JSON output and the one error path.
 
 JSON on stdout with --json; logs, warnings and progress on stderr. Bad input: one line
@@ -23,6 +24,7 @@ from controller.cli import (
     cor,
     experiment,
     figures,
+    hall,
     magnets,
     model,
     run,
@@ -33,7 +35,7 @@ from controller.cli import (
 from controller.cli.common import EXIT_OK, EXIT_USAGE, Parser, UsageError, version
 from firmware_sim.numba_cache import ensure_writable_cache
 
-FAMILIES = (simulate, model, tune, magnets, figures, run, client, watch, experiment, cor)
+FAMILIES = (simulate, model, tune, magnets, figures, run, client, watch, experiment, cor, hall)
 
 
 def build_parser() -> Parser:

@@ -1,0 +1,215 @@
+"""Locating the sphere from a row of Hall probes (thesis §5.4): the forward model, the
+thesis' solver and a robust one, and the Cramér–Rao bound. Pure: arrays in, arrays out.
+
+Geometry: the coils' common axis is z (the tube's), the sphere sits on it at Z_m; n probes
+at radius R_p and axial positions Z_pi read the radial flux density. The sphere's moment is
+induced by the coils' field **at its position** (axial on the axis), m(Z_m) = V·χ_eff·B_z/μ0
+up to saturation (eqs. 3.9–3.11 as corrected) — with the opposite currents of §5.4.4 it
+changes sign through the centre. Its radial field at a probe is the dipole's,
+
+    B_r = 3 μ0 m R_p (Z_pi − Z_m) / (4π ((Z_pi − Z_m)² + R_p²)^(5/2)),
+
+which is eq. 5.5 with (Z_pi − Z_m) for its (Z_m − Z_pi) and the signed m_z for its ‖m‖: as
+printed, 5.5 is the field of a moment along −z, and ‖m‖ loses the moment's sign change
+(docs/hall.md; `eq_5_5_as_printed` keeps the printed form for the comparison).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from estimator.magnetics import MU0, ThickCoil, sphere_moment
+from estimator.params import MS_STEEL_A_PER_M
+
+Floats = npt.NDArray[np.float64]
+TUBE_SPAN_M = 0.010  # §5.4.7: Z_m in [−10, 10] mm
+
+
+@dataclass(frozen=True)
+class HallSystem:
+    """Coils with their currents (A), the sphere, and the probe row (m)."""
+
+    coils: tuple[tuple[ThickCoil, float], ...]
+    probes_z: Floats = field(compare=False)
+    r_p: float = 0.005
+    sphere_radius: float = 1.59e-3
+    mu_r: float = 1000.0
+    ms: float = MS_STEEL_A_PER_M
+
+    def __post_init__(self) -> None:
+        if not self.r_p > 0:
+            raise ValueError(f"r_p = {self.r_p!r} m: must be > 0")
+        if np.asarray(self.probes_z).size < 2:
+            raise ValueError("probes: at least 2")
+
+    def moment(self, z_m: npt.ArrayLike) -> Floats:
+        """The sphere's induced moment along z (A·m², signed) at Z_m: the coils' axial field
+        there (closed form on the axis)."""
+        z = np.asarray(z_m, np.float64)
+        b = np.zeros_like(z)
+        for coil, current in self.coils:
+            b = b + coil.axis_field(current, z)[0]
+        m, _ = sphere_moment(b, self.sphere_radius, self.mu_r, self.ms)  # eqs. 3.9–3.11
+        return m
+
+    def sphere_field(self, z_m: npt.ArrayLike) -> Floats:
+        """B_r of the sphere at every probe (T): shape (*z_m.shape, n_probes)."""
+        z = np.asarray(z_m, np.float64)[..., None]
+        return dipole_radial_field(self.moment(z), z, self.probes_z, self.r_p)
+
+    def sphere_field_dz(self, z_m: npt.ArrayLike, h: float = 1e-7) -> Floats:
+        """∂B_r/∂Z_m at every probe (T/m), central differences (the moment's own change
+        along the axis included)."""
+        z = np.asarray(z_m, np.float64)
+        out: Floats = (self.sphere_field(z + h) - self.sphere_field(z - h)) / (2.0 * h)
+        return out
+
+    def coils_field(self) -> Floats:
+        """The coils' own B_r at the probes (T): what the per-probe calibration removes."""
+        br = np.zeros(np.asarray(self.probes_z).shape)
+        for coil, current in self.coils:
+            br = br + coil.field(current, self.r_p, self.probes_z)[0]
+        return br
+
+
+def dipole_radial_field(
+    m_z: npt.ArrayLike, z_m: npt.ArrayLike, z_p: npt.ArrayLike, r_p: float
+) -> Floats:
+    """B_ρ (T) at (ρ = r_p, z = z_p) of a point dipole m_z ẑ (A·m²) on the axis at z_m."""
+    dz = np.asarray(z_p, np.float64) - np.asarray(z_m, np.float64)
+    out: Floats = (
+        3.0 * MU0 * np.asarray(m_z) * r_p * dz / (4.0 * math.pi * (dz * dz + r_p * r_p) ** 2.5)
+    )
+    return out
+
+
+def eq_5_5_as_printed(
+    m_abs: npt.ArrayLike, z_m: npt.ArrayLike, z_p: npt.ArrayLike, r_p: float
+) -> Floats:
+    """Eq. 5.5 exactly as printed: ‖m‖ and (Z_m − Z_pi)."""
+    dz = np.asarray(z_m, np.float64) - np.asarray(z_p, np.float64)
+    out: Floats = (
+        3.0 * MU0 * np.asarray(m_abs) * r_p * dz / (4.0 * math.pi * (dz * dz + r_p * r_p) ** 2.5)
+    )
+    return out
+
+
+def section_5_4_4(
+    n_probes: int = 20, r_p: float = 0.005, span_m: float = 0.015, same_direction: bool = False
+) -> HallSystem:
+    """The §5.4.4 system: two coils (13–46 mm, 65 mm long, Table 5.1's 265 turns) with their
+    centres 119 mm apart, 15 A in opposite directions (same_direction: a uniform magnetising
+    field instead); a 1.59 mm sphere, μr 1000; n probes from −span to +span at R_p."""
+    half = 0.119 / 2
+    ant = ThickCoil(0.013, 0.046, 0.065, 265, half)
+    post = ThickCoil(0.013, 0.046, 0.065, 265, -half)
+    i_post = 15.0 if same_direction else -15.0
+    return HallSystem(((ant, 15.0), (post, i_post)), np.linspace(-span_m, span_m, n_probes), r_p)
+
+
+def bench_system(n_probes: int = 20, r_p: float = 0.005, span_m: float = 0.015) -> HallSystem:
+    """Our bench: Table 5.1's coils 50 mm face to face, the posterior coil at 15 A (the
+    reflex's pull toward the spring), the thesis robot's 2.5 mm sphere."""
+    from estimator.bench_coils import Bench
+
+    bench = Bench()
+    return HallSystem(
+        ((bench.anterior, 0.0), (bench.posterior, 15.0)),
+        np.linspace(-span_m, span_m, n_probes),
+        r_p,
+        sphere_radius=0.0025,
+    )
+
+
+@dataclass(frozen=True)
+class Fix:
+    """Positions found (m), with what tells a good fix from a local minimum: the residual's
+    RMS (T), the objective's curvature there (T²/m²), and whether it is a clear minimum
+    (the best grid minimum beats every other local one by `margin` of the noise's share)."""
+
+    z_m: Floats
+    residual_rms_T: Floats
+    curvature: Floats
+    good: npt.NDArray[np.bool_]
+
+
+def thesis_solve(system: HallSystem, measured: Floats, iterations: int = 3) -> Floats:
+    """§5.4.6: Z_m0 = (Z_Bmax + Z_Bmin)/2 (eq. 5.7), then `iterations` fixed-step gradient
+    descent steps on eq. 5.6. The step is 1/L, L the objective's largest curvature over the
+    tube's span without noise (the largest step that cannot diverge there); the thesis gives
+    none. measured: (n, n_probes) T."""
+    measured = np.atleast_2d(measured)
+    z_p = np.asarray(system.probes_z)
+    z: Floats = 0.5 * (z_p[np.argmax(measured, axis=1)] + z_p[np.argmin(measured, axis=1)])  # 5.7
+    step = 1.0 / _largest_curvature(system)
+    for _ in range(iterations):
+        residual = system.sphere_field(z) - measured
+        grad = 2.0 * np.sum(residual * system.sphere_field_dz(z), axis=1)  # d/dz of eq. 5.6
+        z = z - step * grad
+    return z
+
+
+def _largest_curvature(system: HallSystem) -> float:
+    grid = np.linspace(-TUBE_SPAN_M, TUBE_SPAN_M, 401)
+    d = system.sphere_field_dz(grid)
+    return float(np.max(2.0 * np.sum(d * d, axis=1)))  # Gauss–Newton curvature of eq. 5.6
+
+
+def robust_solve(
+    system: HallSystem,
+    measured: Floats,
+    *,
+    span_m: float = TUBE_SPAN_M,
+    grid_points: int = 801,
+    polish_steps: int = 6,
+    noise_T: float | None = None,
+) -> Fix:
+    """A global search over the tube's span (the objective on a grid, all measurements at
+    once), then bounded Gauss–Newton steps from the best grid point. `good`: the minimum is
+    the only one within reach of the noise (every other local minimum of the grid is worse
+    by more than the noise's expected share, n·σ²), and the curvature is positive."""
+    measured = np.atleast_2d(measured)
+    grid = np.linspace(-span_m, span_m, grid_points)
+    model = system.sphere_field(grid)  # (g, p)
+    # ‖model − measured‖² for every (measurement, grid point), without an (n, g, p) array
+    obj = (
+        np.sum(model * model, axis=1)[None, :]
+        - 2.0 * measured @ model.T
+        + np.sum(measured * measured, axis=1)[:, None]
+    )
+    best = np.argmin(obj, axis=1)
+    z = grid[best]
+    lo, hi = -span_m, span_m
+    for _ in range(polish_steps):
+        residual = system.sphere_field(z) - measured
+        d = system.sphere_field_dz(z)
+        jtj = np.sum(d * d, axis=1)
+        step = np.sum(residual * d, axis=1) / np.where(jtj > 0, jtj, np.inf)
+        z = np.clip(z - step, lo, hi)
+    residual = system.sphere_field(z) - measured
+    n_p = measured.shape[1]
+    rms = np.sqrt(np.mean(residual * residual, axis=1))
+    d = system.sphere_field_dz(z)
+    curvature = 2.0 * np.sum(d * d, axis=1)
+    # the other local minima of the grid objective
+    inner = (obj[:, 1:-1] <= obj[:, :-2]) & (obj[:, 1:-1] <= obj[:, 2:])
+    minima = np.where(inner, obj[:, 1:-1], np.inf)
+    rows = np.arange(measured.shape[0])
+    near = np.abs(np.arange(1, grid_points - 1)[None, :] - best[:, None]) <= 2
+    minima[near] = np.inf
+    second = np.min(minima, axis=1)
+    sigma2 = (noise_T**2) if noise_T is not None else np.mean(residual * residual, axis=1)
+    clear = second - obj[rows, best] > n_p * sigma2
+    return Fix(z, rms, curvature, clear & (curvature > 0))
+
+
+def crlb_sigma(system: HallSystem, z_m: npt.ArrayLike, sigma_T: float) -> Floats:
+    """The Cramér–Rao bound on Z_m's standard deviation (m) for independent Gaussian noise of
+    σ per probe: σ / ‖∂B/∂Z_m‖ (the Fisher information of one unknown)."""
+    d = system.sphere_field_dz(z_m)
+    out: Floats = sigma_T / np.sqrt(np.sum(d * d, axis=-1))
+    return out
