@@ -213,3 +213,51 @@ def crlb_sigma(system: HallSystem, z_m: npt.ArrayLike, sigma_T: float) -> Floats
     d = system.sphere_field_dz(z_m)
     out: Floats = sigma_T / np.sqrt(np.sum(d * d, axis=-1))
     return out
+
+
+@dataclass(frozen=True)
+class CoilCalibration:
+    """§5.4.5: each probe's reading of the coils alone, B = offset + Σ_j k_j·I_j, fitted per
+    probe from recordings with the sphere absent. coefficients: (n_probes, n_coils) T/A;
+    offsets: (n_probes,) T; covariance: (n_probes, 1 + n_coils, 1 + n_coils) of (offset, k…);
+    residual_T: each probe's residual RMS (its noise, as the fit saw it)."""
+
+    coefficients: Floats
+    offsets: Floats
+    covariance: Floats
+    residual_T: Floats
+
+    def coils_field(self, currents_A: npt.ArrayLike) -> tuple[Floats, Floats]:
+        """The coils' B_r at every probe for these currents, and its standard error (T):
+        √(xᵀ·C·x), x = (1, I…)."""
+        x = np.concatenate(([1.0], np.asarray(currents_A, np.float64)))
+        b: Floats = self.offsets + self.coefficients @ x[1:]
+        sigma: Floats = np.sqrt(np.einsum("i,pij,j->p", x, self.covariance, x))
+        return b, sigma
+
+
+def calibrate_coils(currents_A: npt.ArrayLike, readings_T: npt.ArrayLike) -> CoilCalibration:
+    """Fit the per-probe, per-coil coefficients from k recordings without the sphere:
+    currents (k, n_coils) A, readings (k, n_probes) T; least squares with an offset, the
+    covariance from each probe's own residual (k > 1 + n_coils recordings needed)."""
+    currents = np.atleast_2d(np.asarray(currents_A, np.float64))
+    readings = np.atleast_2d(np.asarray(readings_T, np.float64))
+    k, n_coils = currents.shape
+    if readings.shape[0] != k:
+        raise ValueError(f"{k} current rows but {readings.shape[0]} reading rows")
+    if k <= 1 + n_coils:
+        raise ValueError(f"{k} recordings: need more than {1 + n_coils} to fit and judge the fit")
+    design = np.hstack([np.ones((k, 1)), currents])
+    solution, _, rank, _ = np.linalg.lstsq(design, readings, rcond=None)
+    if rank < 1 + n_coils:
+        raise ValueError("the recordings' currents do not tell the coils apart (rank-deficient)")
+    residual = readings - design @ solution
+    dof = k - 1 - n_coils
+    var = np.sum(residual * residual, axis=0) / dof  # per probe
+    inverse = np.linalg.inv(design.T @ design)
+    return CoilCalibration(
+        coefficients=solution[1:].T.copy(),
+        offsets=solution[0].copy(),
+        covariance=var[:, None, None] * inverse[None, :, :],
+        residual_T=np.sqrt(var),
+    )

@@ -128,3 +128,38 @@ def test_hall_objective_has_its_minimum_at_the_sphere_without_noise(
     assert (tmp_path / "hall_objective.png").exists()
     assert dispatch(["hall", "objective"]) == 2
     assert "--out" in capsys.readouterr().err
+
+
+def test_the_coils_calibration_recovers_each_probes_coefficients_within_its_errors() -> None:
+    """§5.4.5 on synthetic recordings: each probe's true B_r per ampere of each coil (the
+    coil model), an offset, noise; the fit's coefficients within their stated errors (z
+    scores like a unit normal), and the propagated error of the coils' field at a new current
+    is the spread the calibration's own noise gives (over 300 calibrations, within 15 %)."""
+    from estimator.hall import calibrate_coils
+
+    per_amp = np.stack(
+        [coil.field(1.0, SYSTEM.r_p, SYSTEM.probes_z)[0] for coil, _ in SYSTEM.coils], axis=1
+    )  # (probes, coils) T/A
+    offsets = np.linspace(-2e-5, 3e-5, SYSTEM.probes_z.size)
+    rng = np.random.default_rng(11)
+    currents = rng.uniform(-15, 15, (40, 2))
+    sigma = 5e-6
+    at = np.array([12.0, -7.0])
+    truth_at = offsets + per_amp @ at
+    z_scores, fields, errors = [], [], []
+    for _ in range(300):
+        readings = offsets + currents @ per_amp.T + rng.normal(0, sigma, (40, per_amp.shape[0]))
+        cal = calibrate_coils(currents, readings)
+        se = np.sqrt(np.diagonal(cal.covariance, axis1=1, axis2=2))[:, 1:]
+        z_scores.append((cal.coefficients - per_amp) / se)
+        b, err = cal.coils_field(at)
+        fields.append(b)
+        errors.append(err)
+    z = np.concatenate([s.ravel() for s in z_scores])
+    assert abs(float(np.mean(z))) < 0.05 and float(np.std(z)) == pytest.approx(1.0, rel=0.05)
+    spread = np.std(np.array(fields) - truth_at, axis=0)
+    assert np.allclose(np.mean(errors, axis=0), spread, rtol=0.15)
+    with pytest.raises(ValueError, match="need more than 3"):
+        calibrate_coils(currents[:3], np.zeros((3, 20)))
+    with pytest.raises(ValueError, match="rank-deficient"):
+        calibrate_coils(np.ones((10, 2)), np.zeros((10, 20)))
