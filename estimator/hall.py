@@ -248,7 +248,9 @@ def calibrate_coils(currents_A: npt.ArrayLike, readings_T: npt.ArrayLike) -> Coi
     if k <= 1 + n_coils:
         raise ValueError(f"{k} recordings: need more than {1 + n_coils} to fit and judge the fit")
     design = np.hstack([np.ones((k, 1)), currents])
-    solution, _, rank, _ = np.linalg.lstsq(design, readings, rcond=None)
+    fitted = np.linalg.lstsq(design, readings, rcond=None)
+    solution: Floats = np.asarray(fitted[0], np.float64)
+    rank = fitted[2]
     if rank < 1 + n_coils:
         raise ValueError("the recordings' currents do not tell the coils apart (rank-deficient)")
     residual = readings - design @ solution
