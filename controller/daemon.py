@@ -215,6 +215,11 @@ async def run_daemon(
         elif recorder is not None:
             recorder.record_doc("summary", record)
     finally:
+        if cfg.loop.realtime:
+            # the loop has ended, coils off: the shutdown (Zenoh, the recording, the
+            # interpreter's exit) at FIFO would starve the real-time processes beside it on
+            # this CPU for as long as it takes
+            leave_realtime()
         notifier.stopping()
         if server is not None:
             server.close()

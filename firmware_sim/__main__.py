@@ -147,6 +147,12 @@ def main(argv: list[str] | None = None) -> int:
         control = None if sys.stdin.isatty() else sys.stdin.fileno()
         shell.run(lambda: bool(stopping), stdin_fd=control)
     finally:
+        if args.realtime:
+            # the coils are off: closing and exiting need no priority, and at FIFO they would
+            # starve the real-time processes beside it on this CPU
+            from firmware_sim.realtime import leave_realtime
+
+            leave_realtime()
         close()
     emit(
         {

@@ -6,8 +6,10 @@ needs root."""
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import resource
+import signal
 import subprocess
 import sys
 import time
@@ -95,9 +97,19 @@ def test_the_loop_thread_runs_fifo_with_locked_memory_and_the_rest_stays_normal(
         threads = _threads(daemon.proc.pid)
         status = Path(f"/proc/{daemon.proc.pid}/status").read_text()
         locked_kB = int(next(x for x in status.splitlines() if x.startswith("VmLck")).split()[1])
-        rc = daemon.wait(60.0)
+        daemon.signal(signal.SIGTERM)
+        # its shutdown (Zenoh, the interpreter's exit: 100 ms and more) leaves SCHED_FIFO, or
+        # it would starve the real-time processes beside it on its CPU meanwhile
+        policies = []
+        deadline = time.monotonic() + 30.0
+        while daemon.proc.poll() is None and time.monotonic() < deadline:
+            with contextlib.suppress(OSError, KeyError, ValueError):
+                policies.append(_threads(daemon.proc.pid)[daemon.proc.pid][1])
+            time.sleep(0.002)
+        rc = daemon.wait(30.0)
     finally:
         daemon.stop()
+    assert policies[0] == 1 and policies[-1] == 0, policies
     main = threads[daemon.proc.pid]
     assert main[1:] == (1, 50), threads  # the loop: SCHED_FIFO at 50
     others = [t for tid, t in threads.items() if tid != daemon.proc.pid]
