@@ -49,6 +49,10 @@ Floats = npt.NDArray[np.float64]
 NS = 1_000_000_000
 WATCHDOG_NS = 50_000_000
 _PLAN_HORIZON_S = 2.0
+# a held force's plan, shorter: a listening board holds every impact until it hears it (tens
+# of µs), and 2 s of bounces at the plate cost the board milliseconds it does not have
+_HOLD_HORIZON_S = 0.05
+_HOLD_BOUNCES = 100
 _SAMPLE_NS = 1_000_000  # one current sample per ms
 _BATCH_NS = 10_000_000  # sent ten at a time
 _NEVER = 2**62
@@ -453,10 +457,10 @@ class SimDevice:
             plan = simulate_exact(
                 self._params(),
                 self._policy(),  # type: ignore[arg-type]
-                10_000 if self._hold else 1,
+                _HOLD_BOUNCES if self._hold else 1,
                 start=self._cycle_state,
                 beams=self._beams,
-                t_max=_PLAN_HORIZON_S,
+                t_max=_HOLD_HORIZON_S if self._hold else _PLAN_HORIZON_S,
                 log_events=True,
             )
             bounces = (plan.impact_times, plan.impact_speeds)
