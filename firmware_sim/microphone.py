@@ -76,17 +76,27 @@ class Microphone:
             del self._blocks[b]
 
     def _noise(self, n0: int, n1: int) -> tuple[Floats, Floats]:
-        """Two independent unit white-noise streams over [n0, n1): background, bursts."""
-        out = np.empty((2, n1 - n0))
+        """Two independent unit white-noise streams over [n0, n1): background, bursts (views
+        of a block when the span lies in one: most of the board's chunks)."""
         b0, b1 = n0 // _BLOCK, (n1 - 1) // _BLOCK
+        if b0 == b1:
+            block = self._block(b0)
+            return block[0, n0 - b0 * _BLOCK : n1 - b0 * _BLOCK], block[
+                1, n0 - b0 * _BLOCK : n1 - b0 * _BLOCK
+            ]
+        out = np.empty((2, n1 - n0))
         for b in range(b0, b1 + 1):
-            block = self._blocks.get(b)
-            if block is None:
-                block = np.random.default_rng((self.sensors.seed, b)).standard_normal((2, _BLOCK))
-                self._blocks[b] = block
+            block = self._block(b)
             lo, hi = max(n0, b * _BLOCK), min(n1, (b + 1) * _BLOCK)
             out[:, lo - n0 : hi - n0] = block[:, lo - b * _BLOCK : hi - b * _BLOCK]
         return out[0], out[1]
+
+    def _block(self, b: int) -> Floats:
+        block = self._blocks.get(b)
+        if block is None:
+            block = np.random.default_rng((self.sensors.seed, b)).standard_normal((2, _BLOCK))
+            self._blocks[b] = block
+        return block
 
     def samples(self, n0: int, n1: int) -> Floats:
         if n1 <= n0:
