@@ -244,6 +244,7 @@ def test_the_annotated_example_config_loads() -> None:
     cfg = load_config(REPO / "deploy" / "hammerd.toml", {})
     assert isinstance(cfg, DaemonConfig) and cfg.loop.strategy == "auto"
     assert cfg.robot.k == 50.0 and cfg.safety.watchdog_ms == 50.0
+    assert cfg.sensors == DaemonConfig().sensors  # every [sensors] key, at its default
 
 
 @pytest.mark.parametrize(
@@ -254,6 +255,8 @@ def test_the_annotated_example_config_loads() -> None:
         ("[safety]\ni_max_A = 40\n", [], "safety.i_max_A"),
         ("[loop]\nrat_hz = 1000\n", [], "loop.rat_hz: unknown key"),
         ("[robot]\nk = -1\n", [], "robot.k"),
+        ("[sensors]\nimpact_detector = 'ear'\n", [], "sensors.impact_detector"),
+        ("[sensors]\nlaser_jitter_s = -1e-6\n", [], "sensors.laser_jitter_s"),
         ("", ["--rate", "1e9"], "--rate"),
         ("", ["--strategy", "fast"], "--strategy"),
         ("[hal]\nbackend = 'serial'\n", [], "hal.port"),
