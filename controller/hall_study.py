@@ -155,7 +155,46 @@ def write_mc_figures(doc: dict[str, Any], out: Path) -> list[Path]:
         }
         path.with_suffix(".json").write_text(json.dumps(data))
         paths.append(path)
+    paths.append(write_mc_summary_figure(doc, out))
     return paths
+
+
+def write_mc_summary_figure(doc: dict[str, Any], out: Path) -> Path:
+    """Figs. 5.11–5.13 in one: the median and 95th-percentile error of each probe count and
+    solver per band of NL, the bound's 2σ beside each probe count."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (med, p95) = plt.subplots(1, 2, figsize=(12, 5), constrained_layout=True, sharey=True)
+    probes = sorted({r["probes"] for r in doc["rows"]})
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for k, n in enumerate(probes):
+        colour = colours[k % len(colours)]
+        for solver, style in (("thesis", "--"), ("robust", "-")):
+            rows = [r for r in doc["rows"] if r["probes"] == n and r["solver"] == solver and r["n"]]
+            if not rows:
+                continue
+            mid = [0.5e3 * (r["nl_lo_T"] + r["nl_hi_T"]) for r in rows]
+            label = f"{n} probes, {solver}"
+            med.plot(mid, [1e3 * r["median_err_m"] for r in rows], style, color=colour, label=label)
+            p95.plot(mid, [1e3 * r["p95_err_m"] for r in rows], style, color=colour, label=label)
+        c = [r for r in doc["crlb"] if r["probes"] == n]
+        for ax in (med, p95):
+            ax.plot(
+                [1e3 * r["nl_T"] for r in c], [2e3 * r["sigma_m"] for r in c], ":", color=colour
+            )
+    for ax, what in ((med, "median"), (p95, "95th percentile")):
+        ax.axhline(1.0, color="0.5", lw=0.8)
+        ax.set(xlabel="noise level NL (mT)", yscale="log", title=f"{what} error (dotted: 2σ CRLB)")
+    med.set_ylabel("|Z_m found − Z_m| (mm)")
+    med.legend(fontsize=8)
+    fig.suptitle(f"{doc['config']}, R_p = {doc['r_p_m'] * 1e3:g} mm, {doc['trials']} trials")
+    path = out / "hall_mc_summary.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def objective_curves(

@@ -111,6 +111,7 @@ def test_hall_mc_json_is_the_contract_and_seeded(
     for n in (5, 20):
         png = tmp_path / f"hall_mc_{n}probes.png"
         assert png.read_bytes()[:4] == b"\x89PNG" and png.with_suffix(".json").exists()
+    assert (tmp_path / "hall_mc_summary.png").read_bytes()[:4] == b"\x89PNG"
     assert dispatch(argv) == 0
     assert json.loads(capsys.readouterr().out) == doc  # the same seed, the same numbers
     # §5.4.8's claim, for the system it describes: 20 probes do not reach 0.45 mT
