@@ -141,6 +141,8 @@ def test_the_coils_calibration_recovers_each_probes_coefficients_within_its_erro
     per_amp = np.stack(
         [coil.field(1.0, SYSTEM.r_p, SYSTEM.probes_z)[0] for coil, _ in SYSTEM.coils], axis=1
     )  # (probes, coils) T/A
+    # (the coils' field the system reports, at its own ±15 A, is the same per-ampere sum)
+    assert np.allclose(SYSTEM.coils_field(), per_amp @ np.array([15.0, -15.0]), rtol=1e-12)
     offsets = np.linspace(-2e-5, 3e-5, SYSTEM.probes_z.size)
     rng = np.random.default_rng(11)
     currents = rng.uniform(-15, 15, (40, 2))
