@@ -90,12 +90,8 @@ def dipole_radial_field(
 def eq_5_5_as_printed(
     m_abs: npt.ArrayLike, z_m: npt.ArrayLike, z_p: npt.ArrayLike, r_p: float
 ) -> Floats:
-    """Eq. 5.5 exactly as printed: ‖m‖ and (Z_m − Z_pi)."""
-    dz = np.asarray(z_m, np.float64) - np.asarray(z_p, np.float64)
-    out: Floats = (
-        3.0 * MU0 * np.asarray(m_abs) * r_p * dz / (4.0 * math.pi * (dz * dz + r_p * r_p) ** 2.5)
-    )
-    return out
+    """Eq. 5.5 exactly as printed: ‖m‖ and (Z_m − Z_pi) — the dipole's field with −‖m‖."""
+    return dipole_radial_field(-np.asarray(m_abs, np.float64), z_m, z_p, r_p)
 
 
 def section_5_4_4(
@@ -129,7 +125,7 @@ def bench_system(n_probes: int = 20, r_p: float = 0.005, span_m: float = 0.015) 
 class Fix:
     """Positions found (m), with what tells a good fix from a local minimum: the residual's
     RMS (T), the objective's curvature there (T²/m²), and whether it is a clear minimum
-    (the best grid minimum beats every other local one by `margin` of the noise's share)."""
+    (the best grid minimum beats every other local one by more than the noise's share)."""
 
     z_m: Floats
     residual_rms_T: Floats

@@ -42,7 +42,7 @@ from firmware_sim.plant import (
 )
 from firmware_sim.policies import ConstantLevel, IdealClosedLoop, PartiallyClosedLoop
 from firmware_sim.senses import Senses
-from firmware_sim.sensors import SensorSettings, beam_positions
+from firmware_sim.sensors import SensorSettings, beam_positions, first_and_last_t_i
 
 Ints = npt.NDArray[np.int64]
 Floats = npt.NDArray[np.float64]
@@ -396,18 +396,9 @@ class SimDevice:
         and the last blocked interval since the previous impact (None without two)."""
         if self._senses is not None:
             return self._senses.interruptions()
-        spans = []
-        block: float | None = None
-        for t, is_block in self._beam_log:
-            if is_block:
-                block = t
-            elif block is not None:
-                spans.append(t - block)
-                block = None
+        t_i = first_and_last_t_i(self._beam_log)
         self._beam_log.clear()
-        if len(spans) < 2:
-            return None, None
-        return spans[0], spans[-1]
+        return t_i
 
     def _speed(self, t_i: float | None) -> float | None:
         return 2.0 * self.params.sphere_radius / t_i if t_i else None

@@ -17,7 +17,12 @@ import numpy as np
 
 from firmware_sim.detectors import BeamImpactDetector, OnsetDetector
 from firmware_sim.microphone import SWITCH, Microphone
-from firmware_sim.sensors import SensorSettings, measured_edge
+from firmware_sim.sensors import (
+    SensorSettings,
+    blocked_intervals,
+    first_and_last_t_i,
+    measured_edge,
+)
 
 _RING_SPAN_S = 0.07  # how long a sound is kept after its time (the ring's decay)
 
@@ -163,29 +168,16 @@ class Senses:
         clearance = self.sensors.l_b_m - 2.0 * radius
         if log and log[-1][1]:
             self.post_log = log[-1:]  # a block still open: its clear comes later
-        block: float | None = None
-        for t, is_block in log:
-            if is_block:
-                block = t
-            elif block is not None:
-                if clearance <= 0.0:
-                    return None
-                return t + clearance * (t - block) / (2.0 * radius)
-        return None
+        spans = blocked_intervals(log)
+        if not spans or clearance <= 0.0:
+            return None
+        block, clear = spans[0]
+        return clear + clearance * (clear - block) / (2.0 * radius)
 
     def interruptions(self) -> tuple[float | None, float | None]:
         """(t_i outbound after the previous impact, t_i inbound before this one), s: the
         first and the last complete interruption of the anterior beam since the previous
         impact (None without two)."""
-        spans = []
-        block: float | None = None
-        for t, is_block in self.beam_log:
-            if is_block:
-                block = t
-            elif block is not None:
-                spans.append(t - block)
-                block = None
+        t_i = first_and_last_t_i(self.beam_log)
         self.beam_log = self.beam_log[-1:] if self.beam_log and self.beam_log[-1][1] else []
-        if len(spans) < 2:
-            return None, None
-        return spans[0], spans[-1]
+        return t_i

@@ -115,6 +115,29 @@ def beam_positions(params: HammerParams, sensors: SensorSettings) -> tuple[float
     return x_ant, x_post
 
 
+def blocked_intervals(edges: list[tuple[float, bool]]) -> list[tuple[float, float]]:
+    """(block, clear) times of a beam's complete interruptions, from its (time, blocked)
+    edges in order."""
+    out = []
+    block: float | None = None
+    for t, is_block in edges:
+        if is_block:
+            block = t
+        elif block is not None:
+            out.append((block, t))
+            block = None
+    return out
+
+
+def first_and_last_t_i(edges: list[tuple[float, bool]]) -> tuple[float | None, float | None]:
+    """(the first, the last) interruption's t_i, s: outbound after the previous impact and
+    inbound before this one (None without two)."""
+    spans = blocked_intervals(edges)
+    if len(spans) < 2:
+        return None, None
+    return spans[0][1] - spans[0][0], spans[-1][1] - spans[-1][0]
+
+
 def receiver_delay_s(sensors: SensorSettings) -> float:
     """How late a laser receiver's comparator reports an edge, s."""
     tau = sensors.laser_rise_s / math.log(9.0)
