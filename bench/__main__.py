@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from bench import armed, link, sensing, soak, start, watch
+from bench import armed, link, power, sensing, soak, start, watch
 from bench.thesis_method import ideal_impact_speeds
 from controller.simulation import linspace, run_strategy, sweep
 from controller.strategies import PartiallyClosedLoop
@@ -513,6 +513,7 @@ BENCHMARKS = {
     "cmd_calls_overruns": lambda: _emit(**start.cmd_calls_overruns()),
     "impact_to_armed": lambda: [_emit(**row) for row in armed.impact_to_armed()],
     "detector_table": lambda: [_emit(**row) for row in sensing.detector_table()],
+    "direct_share": lambda: [_emit(**row) for row in power.direct_share()],
 }
 LONG = {"soak_faults"}  # 10 minutes: `make soak` (or `python -m bench soak_faults`)
 

@@ -159,9 +159,32 @@ class SafetyConfig(BaseModel):
 CAN_LOG_SUFFIXES = (".blf", ".asc", ".log", ".csv", ".trc")  # python-can's loggers, by suffix
 
 
+class PowerConfig(BaseModel):
+    """`[hal.power]`: the power stages the direct backend drives (SyRen 25 on one serial line:
+    address 128 the anterior coil, 129 the posterior)."""
+
+    model_config = _Strict
+    kind: Literal["syren"] = "syren"
+    port: str
+    supply_V: Annotated[float, Field(gt=0, le=60)] = 25.0
+    timeout_s: Annotated[float, Field(ge=0.1, le=12.7)] = 0.1  # the stages' dead-man
+    # the volts sent stay safe (within I_max) if the next packet comes this late: the host's
+    # worst tick gap and the line's delay (hal/direct.py; shorter: faster switches, and trips)
+    hold_s: Annotated[float, Field(ge=1e-3, le=0.05)] = 6e-3
+
+
+class SensorLinkConfig(BaseModel):
+    """`[hal.sensors]`: the sensor-only board the direct backend reads (its serial port)."""
+
+    model_config = _Strict
+    port: str
+
+
 class HalConfig(BaseModel):
     model_config = _Strict
-    backend: Literal["sim", "serial", "can"] = "sim"
+    backend: Literal["sim", "serial", "can", "direct"] = "sim"
+    power: PowerConfig | None = None  # direct: the power stages
+    sensors: SensorLinkConfig | None = None  # direct: the sensor board
     port: str | None = None  # serial: the board's port (a path, or a pyserial URL)
     baud: Annotated[int, Field(ge=1200, le=12_000_000)] = 115200
     can_interface: str | None = None  # can: python-can interface (socketcan, virtual, …)
@@ -177,6 +200,11 @@ class HalConfig(BaseModel):
     def _port_for_serial(self) -> HalConfig:
         if self.backend == "serial" and not self.port:
             raise ValueError("hal.port: backend 'serial' needs a port (--port PORT)")
+        if self.backend == "direct" and (self.power is None or self.sensors is None):
+            raise ValueError(
+                "hal.power, hal.sensors: backend 'direct' needs both ([hal.power] kind, port; "
+                "[hal.sensors] port)"
+            )
         if self.backend == "can" and not (self.can_interface and self.can_channel):
             raise ValueError(
                 "hal.can_interface, hal.can_channel: backend 'can' needs both "
@@ -284,6 +312,11 @@ class DaemonConfig(BaseModel):
 
     @model_validator(mode="after")
     def _consistent(self) -> DaemonConfig:
+        if self.hal.backend == "direct" and self.loop.strategy not in ("auto", "partial"):
+            raise ValueError(
+                f"loop.strategy = {self.loop.strategy!r}: the direct backend runs the partial "
+                "reflex on the host (auto or partial)"
+            )
         if self.hal.backend != "sim" and self.loop.clock == "virtual":
             raise ValueError(
                 f"loop.clock = 'virtual': the {self.hal.backend} board runs in real time (use real)"
@@ -353,7 +386,7 @@ class RouterConfig(BaseModel):
 def load_router_config(path: Path, listen: list[str] | None = None) -> RouterConfig:
     """The router's TOML, `--listen` on top; errors name the file and key or the flag."""
     doc: dict[str, Any] = read_toml(path)
-    origin: dict[tuple[str, str], str] = {}
+    origin: dict[tuple[str, ...], str] = {}
     if listen is not None:
         doc["listen"] = listen
     try:
@@ -376,6 +409,8 @@ RUN_FLAGS: Flags = {
     "seed": ("loop", "seed"),
     "hal": ("hal", "backend"),
     "port": ("hal", "port"),
+    "power_port": ("hal.power", "port"),
+    "sensors_port": ("hal.sensors", "port"),
     "baud": ("hal", "baud"),
     "can_interface": ("hal", "can_interface"),
     "can_channel": ("hal", "can_channel"),
@@ -406,16 +441,18 @@ def load_config(
     field or the flag."""
     doc: dict[str, Any] = read_toml(path) if path is not None else {}
     where = str(path) if path is not None else "config"
-    origin: dict[tuple[str, str], str] = {}
+    origin: dict[tuple[str, ...], str] = {}
     for dest, value in overrides.items():
         if value is None:
             continue
         section, key = flags[dest]
-        doc.setdefault(section, {})
-        if not isinstance(doc[section], dict):
-            raise ConfigError(f"{where}: [{section}] must be a table")
-        doc[section][key] = value
-        origin[(section, key)] = flag_name(dest)
+        table = doc
+        for name in section.split("."):  # ("hal.power": [hal.power], a table in [hal])
+            table = table.setdefault(name, {})
+            if not isinstance(table, dict):
+                raise ConfigError(f"{where}: [{section}] must be a table")
+        table[key] = value
+        origin[(*section.split("."), key)] = flag_name(dest)
     try:
         return DaemonConfig(**doc)
     except ValidationError as err:
@@ -431,7 +468,7 @@ def robot_config(path: Path | None, overrides: Mapping[str, Any]) -> HammerParam
 def describe(
     err: ValidationError,
     where: str,
-    origin: Mapping[tuple[str, str], str] | None = None,
+    origin: Mapping[tuple[str, ...], str] | None = None,
     model: type[BaseModel] = DaemonConfig,
 ) -> str:
     """The first error of a validation, naming the flag that set the value, or the file and
@@ -444,7 +481,7 @@ def describe(
         section = loc[0] if loc else "robot"
         flag = origin.get((section, cause.key))
         return cause.named(flag or f"{where}: {section}.{cause.key}")
-    flag = origin.get((loc[0], loc[1])) if len(loc) >= 2 else None
+    flag = next((origin[loc[:n]] for n in range(len(loc), 1, -1) if loc[:n] in origin), None)
     name = flag or f"{where}: {'.'.join(loc)}"
     if first["type"] == "extra_forbidden":
         if len(loc) == 1:

@@ -8,6 +8,7 @@ free for `--summary-json -`.
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import math
 import signal
@@ -167,6 +168,11 @@ async def run_daemon(
     notifier = Notifier()
 
     def ready() -> None:
+        # what start-up made lives as long as the run: out of the collector's sight, so that
+        # a full collection walks only what the run makes (it held the GIL 30–70 ms with them
+        # in, stalling the loop and, on the direct backend, the stages' thread)
+        gc.collect()
+        gc.freeze()
         if cfg.loop.realtime:  # the loop's thread only: the workers so far stay normal, and
             # the executor's (the tuner's fits) leave it as they start
             running.set_default_executor(ThreadPoolExecutor(initializer=leave_realtime))
@@ -290,12 +296,25 @@ def log_fault(log: structlog.stdlib.BoundLogger, loop: BenchLoop, fault: dict[st
 def _backend_args(cfg: DaemonConfig, clock: VirtualClock | RealClock) -> dict[str, Any]:
     """What the configured backend is built from: the in-process board takes the plant and
     the sensor settings; a real link takes its port (the board has its own settings)."""
-    if cfg.hal.backend in ("serial", "can"):
+    if cfg.hal.backend in ("serial", "can", "direct"):
         from hal.link import LinkSettings
 
         link = LinkSettings(
             link_timeout_s=cfg.hal.link_timeout_s, open_timeout_s=cfg.hal.open_timeout_s
         )
+        if cfg.hal.backend == "direct":
+            assert cfg.hal.power is not None and cfg.hal.sensors is not None
+            return {
+                "sensors_port": cfg.hal.sensors.port,
+                "power_port": cfg.hal.power.port,
+                "supply_V": cfg.hal.power.supply_V,
+                "stage_timeout_s": cfg.hal.power.timeout_s,
+                "hold_s": cfg.hal.power.hold_s,
+                "period_s": 1.0 / cfg.loop.rate_hz,
+                # the stages' thread above the loop's: its ticks are what keep the coils safe
+                "rt_priority": min(cfg.loop.rt_priority + 1, 99) if cfg.loop.realtime else None,
+                "link": link,
+            }
         if cfg.hal.backend == "serial":
             return {"port": cfg.hal.port, "baud": cfg.hal.baud, "link": link}
         return {

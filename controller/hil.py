@@ -288,7 +288,7 @@ class Board(Process):
             raise TypeError(
                 f"unknown board fault {sorted(unknown)}: choose from {sorted(BOARD_FAULTS)}"
             )
-        self.link = link
+        self.link, self.power = link, power
         self._own_dir = workdir is None
         self.workdir = (
             Path(tempfile.mkdtemp(prefix="hammer-board-")) if workdir is None else workdir
@@ -363,6 +363,8 @@ class Board(Process):
 
     def hal_args(self) -> list[str]:
         """The `hammer run` flags that reach this board."""
+        if self.link == "serial" and self.power == "syren":
+            return ["--hal", "direct", "--sensors-port", self.port, "--power-port", self.syren_port]
         if self.link == "serial":
             return ["--hal", "serial", "--port", self.port]
         return ["--hal", "can", "--can-interface", "hammer_tcp", "--can-channel", self.can_channel]

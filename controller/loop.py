@@ -451,6 +451,18 @@ class BenchLoop:
                 "protocol_version": self.device.protocol_version,
                 "capabilities": sorted(self.device.capabilities),
             },
+            **self._power_stage(),
+        }
+
+    def _power_stage(self) -> dict[str, Any]:
+        """Who drives the coils: the board's own stages (confirmed by its acks), or stages the
+        host drives itself, one-way, confirmed once a current they drove was measured."""
+        stage = None if self.device is None else self.device.power_stage
+        if stage is None:
+            return {"power_stage": "board", "confirmed": self.device is not None}
+        return {
+            "power_stage": stage,
+            "confirmed": bool(self.hal.counters().get("power_stage_confirmed", 0)),
         }
 
     # --- records out ------------------------------------------------------------------------

@@ -206,24 +206,19 @@ def _open(
         shell = SerialBoard(board, link)
         if not args.power:
             return shell, where, link.remove
-        from estimator.bench_coils import Bench
-        from firmware_sim.coils import CoilParams
-        from firmware_sim.serial_board import SyrenPty
-        from firmware_sim.syren import SyrenLine
+        from firmware_sim.serial_board import syren_stages
 
-        stages = PtyLink(args.syren_symlink)
+        priority = min(args.rt_priority + 1, 99) if args.realtime else None  # above the loop
         try:
-            stages_port = stages.open()
+            side = syren_stages(shell, args.syren_symlink, priority)
         except OSError as err:
             link.remove()
             raise OSError(f"cannot create the SyRen pty or --syren-symlink: {err}") from None
-        line = SyrenLine(CoilParams.from_bench(Bench()))
-        line.power_up(0)
-        shell.side = SyrenPty(line, stages, board)
-        where["syren_port"] = str(args.syren_symlink) if args.syren_symlink else stages_port
+        where["syren_port"] = str(args.syren_symlink) if args.syren_symlink else side.link.name
 
         def close() -> None:
-            stages.remove()
+            side.close()
+            side.link.remove()
             link.remove()
 
         return shell, where, close

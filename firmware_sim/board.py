@@ -60,6 +60,7 @@ class Board:
         if sensor_only:
             settings = dataclasses.replace(settings, watchdog_ns=_NO_WATCHDOG_NS)
         self.device = SimDevice(params, settings)
+        self.device.sensed_externally = sensor_only
         self.injection = injection
         self.log = log
         self.power_tripped = False

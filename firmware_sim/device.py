@@ -190,6 +190,9 @@ class SimDevice:
         self._decay = math.exp(-r * (_SAMPLE_NS / NS) / ind)  # of the RL current per sample
         self._i_drive = DRIVER_V / r  # where the full driver voltage would take the current
         self._i = (0.0, 0.0)  # the coil currents at the last sample, A
+        # a sensor-only board: the Hall samples are the stages' currents (`sense_currents`),
+        # not the board's own loop's
+        self.sensed_externally = False
         self._next_sample_ns = 0
         self._next_batch_ns = 0
         self._quiet_until_ns = 0
@@ -300,10 +303,26 @@ class SimDevice:
         if self.mode == "off":
             self._last_detected_ns = self.now_ns
         self.mode, self._hold = "direct", False
-        # not capped at I_max: the sensors read what flows (the host's supervisor judges it)
         self._direct = (abs(i_ant_A), abs(i_post_A))
-        self._i = self._direct
         self._start_cycle(self.now_ns, state)
+
+    @property
+    def stage_currents_A(self) -> tuple[float, float]:
+        """A sensor-only board: the stages' currents as last pushed (their magnitudes)."""
+        return self._direct if self.mode == "direct" else (0.0, 0.0)
+
+    def sense_currents(
+        self, times_ns: list[int], i_ant_A: list[float], i_post_A: list[float]
+    ) -> None:
+        """The Hall sensors' samples of the stages' currents at their device times (signed,
+        and not capped at I_max: the sensors read what flows, the host's supervisor judges
+        it); times after every sample so far."""
+        kept_t, kept_ant, kept_post = self._samples
+        kept_t += times_ns
+        kept_ant += i_ant_A
+        kept_post += i_post_A
+        if times_ns:
+            self._next_sample_ns = times_ns[-1] + _SAMPLE_NS
 
     def coils_off(self) -> None:
         self._commit()
@@ -859,7 +878,7 @@ class SimDevice:
         until it reaches the setpoint, then holds it (the regulated loop's closed-form,
         saturated response; the mutual coupling and the PID's 0.2 ms tail are left out:
         firmware_sim.coils has them)."""
-        if t_ns < self._next_sample_ns:
+        if t_ns < self._next_sample_ns or self.sensed_externally:
             return
         n = (t_ns - self._next_sample_ns) // _SAMPLE_NS + 1
         before, after, switch_s = self._setpoints()

@@ -13,8 +13,11 @@ import errno
 import math
 import os
 import select
+import sys
+import threading
 import tty
-from collections.abc import Iterator
+from collections import deque
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -71,9 +74,7 @@ class SerialBoard(BoardShell):
         self.decoder = p.FrameDecoder()
 
     def receive(self, timeout_s: float) -> list[p.Message]:
-        # (the power stages' pty wakes the loop too: their packets apply as they come)
-        side = [] if self.side is None else [self.side.fileno()]
-        if self.link.master not in select.select([self.link.master, *side], [], [], timeout_s)[0]:
+        if self.link.master not in select.select([self.link.master], [], [], timeout_s)[0]:
             return []
         try:
             data = os.read(self.link.master, 4096)
@@ -117,45 +118,110 @@ class SerialBoard(BoardShell):
 
 class SyrenPty:
     """SyRen stages on their own pty (firmware_sim.syren.SyrenLine), one-way as on the bench:
-    bytes in at the device time they arrive, nothing back. Their coils' currents go to the
-    sensor-only board's device every millisecond (what its Hall sensors read and what pulls
-    the sphere); what the stages did goes to the log."""
+    nothing back. A reader thread stamps the bytes with the device time they arrive, so they
+    apply then however late the board's loop comes round (a stage on the bench acts on a
+    packet as it lands). Their coils' currents go to the sensor-only board's device every
+    millisecond (what its Hall sensors read and what pulls the sphere); what the stages did
+    goes to the log."""
 
-    def __init__(self, line: SyrenLine, link: PtyLink, board: Board) -> None:
-        self.line, self.link, self.board = line, link, board
+    def __init__(
+        self,
+        line: SyrenLine,
+        link: PtyLink,
+        board: Board,
+        clock: Callable[[], int],
+        rt_priority: int | None = None,
+    ) -> None:
+        self.line, self.link, self.board, self._clock = line, link, board, clock
+        self._rt_priority = rt_priority
         self._pushed = (math.inf, math.inf)  # (nothing pushed yet: the first always goes)
         self._next_push_ns = 0
+        self._inbox: deque[tuple[int, bytes]] = deque()
+        self._stop = threading.Event()
+        self._reader = threading.Thread(target=self._read, name="syren-rx", daemon=True)
+        self._reader.start()
 
-    def poll(self, now_ns: int) -> None:
-        data = b""
-        while True:
+    def _read(self) -> None:
+        if self._rt_priority is not None:  # the stamps as prompt as the board's own loop
+            with contextlib.suppress(PermissionError):  # (the board's start says why)
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._rt_priority))
+        while not self._stop.is_set():
+            if not select.select([self.link.master], [], [], 0.05)[0]:
+                continue
             try:
                 chunk = os.read(self.link.master, 4096)
-            except (BlockingIOError, OSError):
-                break
-            if not chunk:
-                break
-            data += chunk
-        records = self.line.feed(data, now_ns) if data else self.line.advance(now_ns)
+            except BlockingIOError:
+                continue
+            except OSError:  # closed under us
+                return
+            if chunk:
+                self._inbox.append((self._clock(), chunk))
+
+    def poll(self, now_ns: int) -> None:
+        """The bytes so far, each at its time; at every millisecond on the way, the coils'
+        currents to the device: the Hall sensors' sample, and the pull on the sphere."""
+        records: list[dict[str, Any]] = []
+        times: list[int] = []
+        ants: list[float] = []
+        posts: list[float] = []
+        device = self.board.device
+        while self._next_push_ns <= now_ns:
+            push_ns = self._next_push_ns
+            while self._inbox and self._inbox[0][0] <= push_ns:
+                t_ns, chunk = self._inbox.popleft()
+                records += self.line.feed(chunk, t_ns)
+            records += self.line.advance(push_ns)
+            i_ant, i_post = float(self.line.currents_A[0]), float(self.line.currents_A[1])
+            times.append(push_ns)
+            ants.append(i_ant)
+            posts.append(i_post)
+            if any(
+                abs(a - b) > _PUSH_A for a, b in zip((i_ant, i_post), self._pushed, strict=True)
+            ):
+                self._pushed = (i_ant, i_post)
+                device.advance_to(push_ns)
+                device.drive_externally(i_ant, i_post)
+            self._next_push_ns += _PUSH_NS
+        if times:
+            device.advance_to(times[-1])
+            device.sense_currents(times, ants, posts)
+        while self._inbox:
+            t_ns, chunk = self._inbox.popleft()
+            records += self.line.feed(chunk, t_ns)
+        records += self.line.advance(now_ns)
         for record in records:
             self.board.log(record)
-        if now_ns >= self._next_push_ns:
-            self._next_push_ns = now_ns + _PUSH_NS
-            currents = (float(self.line.currents_A[0]), float(self.line.currents_A[1]))
-            if any(abs(a - b) > _PUSH_A for a, b in zip(currents, self._pushed, strict=True)):
-                self._pushed = currents
-                self.board.device.advance_to(now_ns)
-                self.board.device.drive_externally(*currents)
 
     def next_wakeup_ns(self, now_ns: int) -> int:
         return max(now_ns, self._next_push_ns)
 
-    def fileno(self) -> int:
-        return self.link.master
+    def close(self) -> None:
+        self._stop.set()
+        self._reader.join(timeout=1.0)
 
 
-_PUSH_NS = 1_000_000  # the coils' currents to the device every ms…
+_PUSH_NS = 1_000_000  # the coils' currents to the device every ms (the Hall samples' grid)…
 _PUSH_A = 1e-3  # …when they moved by more than this
+
+
+def syren_stages(
+    shell: SerialBoard, symlink: Path | None = None, rt_priority: int | None = None
+) -> SyrenPty:
+    """Two SyRen stages on a pty of their own beside the shell's (sensor-only) board, driving
+    its coils; OSError if the pty or the symlink cannot be made."""
+    from estimator.bench_coils import Bench
+    from firmware_sim.coils import CoilParams
+
+    link = PtyLink(symlink)
+    link.open()
+    # the stages' reader stamps bytes as it gets the GIL: within 0.1 ms, not the 5 ms
+    # default in which the board's loop would hold it
+    sys.setswitchinterval(min(sys.getswitchinterval(), 1e-4))
+    line = SyrenLine(CoilParams.from_bench(Bench()))
+    line.power_up(0)
+    side = SyrenPty(line, link, shell.board, shell.device_ns, rt_priority)
+    shell.side = side
+    return side
 
 
 @contextmanager
@@ -164,16 +230,22 @@ def board_thread(
     settings: DeviceSettings | None = None,
     injection: Injection | None = None,
     log: list[dict[str, Any]] | None = None,
+    power: bool = False,
 ) -> Iterator[SerialBoard]:
-    """A board on a fresh pty, run by a thread of this process (tests, benchmarks)."""
+    """A board on a fresh pty, run by a thread of this process (tests, benchmarks); with
+    `power`, sensor-only, and SyRen stages on a second pty (`shell.side.link.name`)."""
     settings = settings or DeviceSettings()
     records = log if log is not None else []
-    board = Board.warmed_up(params, settings, injection or Injection(), records.append)
+    board = Board.warmed_up(params, settings, injection or Injection(), records.append, power)
     link = PtyLink(None)
     link.open()
     shell = SerialBoard(board, link)
+    side = syren_stages(shell) if power else None
     try:
         with in_thread(shell):
             yield shell
     finally:
+        if side is not None:
+            side.close()
+            side.link.remove()
         link.remove()

@@ -34,8 +34,8 @@ class SideLink(Protocol):
     def next_wakeup_ns(self, now_ns: int) -> int:
         """Look again by then."""
 
-    def fileno(self) -> int:
-        """What to wait on beside the board's own port (its input wakes the loop)."""
+    def close(self) -> None:
+        """Stop what it runs of its own."""
 
 
 class BoardShell(ABC):
@@ -97,7 +97,10 @@ class BoardShell(ABC):
             if self._down_until_ns:
                 time.sleep(timeout)
             else:
-                for msg in self.receive(timeout):
+                messages = self.receive(timeout)
+                if messages and self.side is not None:  # the bench to now before the host's
+                    self.side.poll(self.device_ns())  # messages move the device on
+                for msg in messages:
                     now = self.device_ns()
                     self.send(board.handle(msg, now), now)
             now = self.device_ns()

@@ -61,7 +61,7 @@ class Hal(Protocol):
 
 BACKENDS: dict[str, Callable[..., Hal]] = {}
 # imported when first asked for
-_MODULES = {"sim": "hal.sim", "serial": "hal.serial", "can": "hal.can"}
+_MODULES = {"sim": "hal.sim", "serial": "hal.serial", "can": "hal.can", "direct": "hal.direct"}
 
 
 def register(name: str) -> Callable[[Callable[..., Hal]], Callable[..., Hal]]:

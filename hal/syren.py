@@ -31,6 +31,7 @@ RAMPING = 16  # 0: off
 COMMANDS = (FORWARD, BACKWARD, DRIVE, 7, SERIAL_TIMEOUT, BAUD, RAMPING)
 BAUDS = {1: 2400, 2: 9600, 3: 19200, 4: 38400}
 STOP = 64
+_NEAR_A = 1.0  # with a horizon, the PI acts within this of the setpoint
 STEPS = 63  # drive steps either side of stop (reverse has one more: 0 is clipped to full)
 
 
@@ -78,7 +79,9 @@ def start_sequence(address: int, timeout_s: float) -> bytes:
 @dataclass
 class CurrentLoop:
     """The host's loop for one coil on a SyRen: the duty from a current setpoint and the
-    measured current, every `period_s`. Feed-forward I·R/V (the steady duty), a PI on the
+    measured current, every `period_s`. Feed-forward I·R/V (the steady duty; with
+    `horizon_s`, the volts that bring the RL current from where it is to the setpoint in that
+    time, V = R·(I − i·e)/(1 − e), e = exp(−R·h/L): the steady one as h grows), a PI on the
     error (Kp = L·ω_c, Ki = R·ω_c/10: the board's loop, firmware_sim.coils), the integrator
     held while the output is saturated (anti-windup). Units: A, Ω, H, V, s."""
 
@@ -87,6 +90,7 @@ class CurrentLoop:
     supply_V: float
     period_s: float
     bandwidth_Hz: float = 100.0
+    horizon_s: float = 0.0
     integral_A_s: float = 0.0
 
     def __post_init__(self) -> None:
@@ -94,12 +98,24 @@ class CurrentLoop:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} = {value!r}: must be > 0")
+        if not (math.isfinite(self.horizon_s) and self.horizon_s >= 0):
+            raise ValueError(f"horizon_s = {self.horizon_s!r}: must be >= 0")
 
     def duty(self, setpoint_A: float, measured_A: float) -> float:
         omega = 2.0 * math.pi * self.bandwidth_Hz
         kp, ki = self.inductance_H * omega, self.resistance_ohm * omega / 10.0
         error = setpoint_A - measured_A
-        volts = setpoint_A * self.resistance_ohm + kp * error + ki * self.integral_A_s
+        r = self.resistance_ohm
+        if self.horizon_s > 0:
+            e = math.exp(-r * self.horizon_s / self.inductance_H)
+            feed = r * (setpoint_A - measured_A * e) / (1.0 - e)
+        else:
+            feed = setpoint_A * r
+        if self.horizon_s > 0 and abs(error) > _NEAR_A:
+            # far from the setpoint the feed-forward alone: a P term on a large error would
+            # make a late tick overshoot (its volts held longer than the horizon allows for)
+            return max(-1.0, min(1.0, feed / self.supply_V))
+        volts = feed + kp * error + ki * self.integral_A_s
         duty = volts / self.supply_V
         if -1.0 < duty < 1.0 or (duty >= 1.0) != (error > 0):  # not pushing further out
             self.integral_A_s += error * self.period_s

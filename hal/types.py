@@ -23,6 +23,7 @@ class DeviceInfo:
     capabilities: frozenset[str]  # "reflex_partial", "reflex_ideal", "laser", "current_samples",
     # "position" (firmware_sim.protocol.CAPABILITIES)
     i_max_A: float
+    power_stage: str | None = None  # the stages the host drives itself ("syren"); None: the board's
 
 
 @dataclass(frozen=True)

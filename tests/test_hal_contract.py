@@ -1,8 +1,12 @@
 """One contract for every HAL backend (python-can's back-to-back tests; ros2_control's mock
 hardware passing the real hardware's tests): the in-process `sim`, `serial` to a board on a
-pty, `can` to a board on python-can's `virtual` bus and on `hammer_tcp` (loopback TCP). Each
-test runs the same assertions on all four; the board behind the link is firmware_sim's, in a
-thread of this process, so the device's own state can be checked against what the host saw.
+pty, `can` to a board on python-can's `virtual` bus and on `hammer_tcp` (loopback TCP), and
+`direct` (the host's own reflex and current loops driving SyRen stages on a pty, a
+sensor-only board on another). Each test runs the same assertions on all five; the board
+behind the link is firmware_sim's, in a thread of this process, so the device's own state can
+be checked against what the host saw. Where `direct` differs it is by its physics, named
+in `Bench`: its currents are the stages' RL response to the host's loop (within 0.5 A of the
+setpoint, a few ms to get there), not a regulated board's step.
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ BACKENDS = [
     "sim",
     *(
         pytest.param(b, marks=pytest.mark.realtime)
-        for b in ("serial", "can-virtual", "can-hammer_tcp")
+        for b in ("serial", "can-virtual", "can-hammer_tcp", "direct")
     ),
 ]
 # the boards are threads of this (busy) test process: a watchdog that a starved thread does
@@ -62,6 +66,9 @@ class Bench:
     clock: Clock
     device: SimDevice
     device_now: Callable[[], int]
+    current_tol_A: float = 1e-6  # of a steady current against its setpoint…
+    settle_ns: int = 3_000_000  # …this long after the command's time
+    first_sample_ns: int = 1_000_000  # the first sample to show a command's change
 
     async def run_for(self, seconds: float, heartbeats: bool = True) -> list[Event]:
         events: list[Event] = []
@@ -94,6 +101,16 @@ def bench(
             with board_thread(PARAMS, settings) as shell:
                 hal = SerialHal(shell.link.name, link=link)
                 yield Bench(hal, clock, shell.board.device, shell.device_ns)
+        elif backend == "direct":
+            from hal.direct import DirectHal
+
+            with board_thread(PARAMS, settings, power=True) as shell:
+                assert shell.side is not None
+                # (the board is a thread of this process: the stage thread waits on its GIL,
+                # so the volts are made safe for a longer hold than a bench PC's 4 ms)
+                hal = DirectHal(shell.link.name, shell.side.link.name, hold_s=0.008, link=link)
+                device = shell.board.device
+                yield Bench(hal, clock, device, shell.device_ns, 0.5, 30_000_000, 3_000_000)
         elif backend == "can-virtual":
             channel = f"contract-{os.getpid()}"
             with can_board_thread(PARAMS, "virtual", channel, settings) as can_shell:
@@ -148,7 +165,7 @@ def test_the_partial_reflex_reports_impacts_and_samples_in_device_time(backend: 
         assert np.all(np.abs(np.array([e.t_ns for e in impacts]) - true_ns) < resolution_ns)
         batches = [e for e in events if isinstance(e, CurrentSamples)]
         i_post = np.concatenate([s.i_post_A for s in batches])
-        assert np.max(np.abs(i_post)) == pytest.approx(15.0, rel=1e-6)
+        assert np.max(np.abs(i_post)) == pytest.approx(15.0, abs=max(b.current_tol_A, 1e-5))
         sample_times = np.concatenate([s.times_ns for s in batches])
         assert np.all(np.diff(sample_times) == 1_000_000)  # 1 kHz, none lost or repeated
         assert abs(hal.now() - b.device_now()) <= 2_000_000  # the host knows device time
@@ -172,15 +189,21 @@ def test_the_board_reports_what_its_microphone_heard_with_the_lasers_t_i(backend
         late_ns = np.array([e.t_ns for e in impacts]) - true_ns
         # (the first, slow from rest, rings quietly and crosses the threshold later)
         assert 0 < late_ns[0] < 1_000_000 and np.all((late_ns[1:] > 0) & (late_ns[1:] < 200_000))
-        timed = [e for e in impacts if e.t_i_pre is not None]
-        assert len(timed) >= len(impacts) - 2
+        # (direct: the stages' first cycles from rest ramp slowly, too weak to cross the
+        # beams both ways or to reach the spring, which the beam's estimate assumes: the
+        # speeds and contacts from the fourth impact on)
+        settled = impacts[3:] if backend == "direct" else impacts
+        timed = [e for e in settled if e.t_i_pre is not None]
+        assert len(timed) >= len(settled) - 2
         for e in timed:  # CAN carries t_i in µs and speeds in mm/s
             assert e.v_pre == pytest.approx(2 * PARAMS.sphere_radius / e.t_i_pre, abs=2e-3)
         # the spring contact from the posterior beam, to the device's own (CAN: 10 µs)
         springs = np.array(b.device.true_spring_s)
-        sprung = [e for e in impacts if e.t_spring_ns is not None]
-        assert len(sprung) >= len(impacts) - 3
-        for e in sprung:
+        sprung = [e for e in settled if e.t_spring_ns is not None]
+        assert len(sprung) >= len(settled) - 3
+        # (direct: the device's truth misses contacts of the first weak cycles under the
+        # stages' re-plans every millisecond, noted in the README: the last five, settled)
+        for e in sprung[-5:] if backend == "direct" else sprung:
             assert e.t_ns - 200_000_000 < e.t_spring_ns < e.t_ns
             assert np.min(np.abs(springs - e.t_spring_ns / 1e9)) < 1e-3
 
@@ -188,7 +211,10 @@ def test_the_board_reports_what_its_microphone_heard_with_the_lasers_t_i(backend
 
 
 # the CAN protocol carries no positions: the board refuses a probe row there (test_position.py)
-POSITION_BACKENDS = [b for b in BACKENDS if not str(getattr(b, "values", [b])[0]).startswith("can")]
+# and `direct` runs no ideal loop (the host sees no reversal)
+POSITION_BACKENDS = [
+    b for b in BACKENDS if str(getattr(b, "values", [b])[0]).startswith(("sim", "serial"))
+]
 
 
 @pytest.mark.parametrize("backend", POSITION_BACKENDS)
@@ -229,11 +255,14 @@ def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> No
     async def go(b: Bench) -> None:
         await b.hal.open()
         await b.hal.command(ReflexPolicy("partial", default_t_s(PARAMS)))
-        await b.run_for(0.8)
+        await b.run_for(1.2)
         closed_ns = b.device_now()  # (read after the close, a stall would hide bounces)
         await b.hal.close()
-        assert b.hal.coils_off and b.device.mode == "off"
+        assert b.hal.coils_off
         await b.run_for(0.5, heartbeats=False)
+        assert b.device.mode == ("direct" if backend == "direct" else "off")  # (driven, at 0 A)
+        if backend == "direct":  # the stages' currents, as the sensor board last saw them
+            assert np.max(np.abs(b.device.stage_currents_A)) < 1e-3
         # from the impact that ended the cycle the close cut short: each bounce slower
         times, speeds = list(b.device.true_impact_ns), list(b.device.true_speeds)
         n = min(len(times), len(speeds))  # (the board's thread appends to both meanwhile)
@@ -255,8 +284,9 @@ def test_a_time_tagged_coil_command_applies_at_its_device_time(backend: str) -> 
         i_post = np.concatenate([s.i_post_A for s in batches])
         assert np.all(i_post[times < on_ns] == 0.0)  # nothing before its time
         rising = times[(times > on_ns) & (i_post > 0.0)]
-        assert rising.size and rising[0] - on_ns <= 1_000_000  # the first sample after it
-        assert np.all(i_post[times >= on_ns + 3_000_000] == pytest.approx(15.0))
+        assert rising.size and rising[0] - on_ns <= b.first_sample_ns  # the first sample after
+        steady = i_post[times >= on_ns + b.settle_ns]
+        assert steady.size and np.all(np.abs(steady - 15.0) <= max(b.current_tol_A, 1e-5))
         assert b.device.mode == "direct"
 
     run(backend, go)
@@ -277,7 +307,10 @@ def test_restart_starts_a_cycle_only_if_no_impact_came(backend: str) -> None:
     run(backend, go)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+# (direct: the sensor-only board has no watchdog; the stages' own dead-man, tests/test_direct.py)
+@pytest.mark.parametrize(
+    "backend", [b for b in BACKENDS if getattr(b, "values", [b])[0] != "direct"]
+)
 def test_a_silent_host_trips_the_device_watchdog_and_the_host_hears_of_it(backend: str) -> None:
     async def go(b: Bench) -> None:
         await b.hal.open()

@@ -129,6 +129,7 @@ def status_rows(reply: dict[str, Any], bench_id: str) -> list[tuple[str, str]]:
         ("overruns", f"{loop.get('overruns', '-')}"),
         ("device", f"{device.get('name', '-')}"),
         ("protocol version", "-" if protocol is None else f"{protocol}"),
+        ("power stage", f"{reply.get('power_stage', '-')} (confirmed: {reply.get('confirmed')})"),
     ]
 
 

@@ -109,9 +109,21 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
         "--config", type=Path, metavar="FILE", help="the daemon's TOML (deploy/hammerd.toml)"
     )
     p.add_argument(
-        "--hal", choices=("sim", "serial", "can"), help="HAL backend ([hal] backend, default sim)"
+        "--hal",
+        choices=("sim", "serial", "can", "direct"),
+        help="HAL backend ([hal] backend, default sim; direct: [hal.power] and [hal.sensors])",
     )
     p.add_argument("--port", metavar="PORT", help="serial: the board's port ([hal] port)")
+    p.add_argument(
+        "--sensors-port",
+        metavar="PORT",
+        help="direct: the sensor-only board's port ([hal.sensors] port)",
+    )
+    p.add_argument(
+        "--power-port",
+        metavar="PORT",
+        help="direct: the SyRen stages' serial line ([hal.power] port)",
+    )
     p.add_argument(
         "--baud", type=COUNT, metavar="N", help="serial: baud rate ([hal] baud, default 115200)"
     )

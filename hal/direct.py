@@ -1,0 +1,430 @@
+"""Backend `direct`: the bench PC drives the power stages itself and keeps a sensor-only board
+(the board's serial protocol, `python -m firmware_sim --serial-pty --power syren`) for the
+impacts, the lasers and the Hall current sensors.
+
+The reflex and the coils' current loops run in a stage thread of their own, at the loop's
+rate on its own timer, so that the volts a stage holds never wait on the event loop's tick
+(the tuner's fit, telemetry): posterior from the impact the board reports (handed over as
+its frame arrives), anterior t_s after that impact's device time. Each coil's current
+follows its setpoint through the host's loop (hal.syren.CurrentLoop) on an estimate of the
+current now: the coils' exact RL step driven by the volts sent (an observer in the host's
+time), pulled toward the board's samples where the current was steady when they were taken.
+The samples come in 10 ms batches and the host knows their device time only to its clock
+estimate (a millisecond is 15 A of error at full drive): a loop on them alone would act on
+10–20 ms old currents.
+
+A SyRen holds the last volts it was sent. Each drive is therefore capped so that, held until
+the next tick comes as late as the stage thread's recent worst gap between ticks, the current
+stays within ±I_max: a stalled host slows the switches instead of overdriving the coils.
+
+Only the SyRen 25 stage is built (`[hal.power] kind = "syren"`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import math
+import os
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimator.bench_coils import I_MAX_A, Bench, coil_pair_step
+from hal.base import register
+from hal.link import LinkSettings
+from hal.serial import SerialHal
+from hal.syren import STOP, CurrentLoop, SyrenPort, applied_duty, drive_data
+from hal.types import (
+    ArmedTiming,
+    CoilCommand,
+    Command,
+    CurrentSamples,
+    DeviceInfo,
+    Event,
+    ImpactEvent,
+)
+
+NS = 1_000_000_000
+_COIL_OUTPUTS = frozenset({"reflex_partial", "coil_command"})
+_STEADY_A = 0.2  # the observer trusts a sample where its model moved less than this…
+_GAIN = 0.2  # …and moves this share of the way to it
+_CLOCK_SLACK_NS = 4_000_000  # how far off the host may place a sample in device time
+_PEAK_DECAY = 0.9999  # per tick: the worst recent gap between ticks forgets over ~7,000 ticks
+_HOLD_MARGIN = 1.25  # the volts are safe for this many times that gap
+_JITTER_S = 1e-3  # how much later than its tick a packet may take effect
+_CONFIRM_A = 1.0  # a measured current above this: the stages are there
+_KEEPALIVE_S = 0.02  # an unchanged drive is resent this often (the stages' timeout ≥ 100 ms)
+_DELAYS_KEPT = 4096
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What the stages are to do, set by the event loop and read by the stage thread (one
+    immutable object swapped whole: no lock either side waits on). Device ns."""
+
+    mode: str = "off"  # off | partial | direct
+    current_A: float = I_MAX_A
+    t_s: float = 0.0
+    impact_ns: int | None = None  # the impact that started this cycle
+    switch_ns: int | None = None  # …and its anterior switch
+    direct: tuple[float, float] = (0.0, 0.0)
+    scheduled: tuple[tuple[int, tuple[float, float]], ...] = ()  # direct: (from ns, currents)
+
+    def direct_at(self, now_ns: int) -> tuple[float, float]:
+        """The open-loop currents in force at now_ns: the newest scheduled one due."""
+        currents = self.direct
+        for at_ns, scheduled in self.scheduled:
+            if at_ns > now_ns:
+                break
+            currents = scheduled
+        return currents
+
+
+class StageLoop:
+    """The two coils' current loops and the reflex's switch, one `tick(now_ns)` per period.
+    `run` ticks on its own timer until `stop`; `tick` alone is what the tests step."""
+
+    def __init__(
+        self,
+        port: SyrenPort,
+        *,
+        supply_V: float,
+        period_s: float,
+        now_ns: Callable[[], int],
+        rt_priority: int | None = None,
+        hold_s: float = 6e-3,
+        bench: Bench | None = None,
+    ) -> None:
+        self.rt_priority, self.hold_s = rt_priority, hold_s
+        bench = bench or Bench()
+        self.port, self.supply_V, self.period_s, self._now = port, supply_V, period_s, now_ns
+        self._r, self._l, self._m = (
+            bench.resistance,
+            bench.self_inductance(),
+            bench.mutual_inductance(),
+        )
+        # the feed-forward lands each coil on its setpoint in 2 ms; the PI, near the
+        # setpoint, takes what the observer's model misses
+        self._loops = [
+            CurrentLoop(self._r, self._l, supply_V, period_s, bandwidth_Hz=20.0, horizon_s=2e-3)
+            for _ in port.addresses
+        ]
+        self.plan = _Plan()
+        self.samples: deque[CurrentSamples] = deque()
+        self._model = np.zeros(2)
+        self._model_ns: int | None = None
+        self._volts = np.zeros(2)
+        self._history: deque[tuple[int, np.ndarray]] = deque(maxlen=64)
+        self._sent: list[int | None] = [None, None]
+        self._sent_ns = [0, 0]
+        self._last_tick_ns: int | None = None
+        self.peak_gap_ns = 2 * round(period_s * NS)
+        self._seen: tuple[int | None, int | None] = (None, None)  # (impact, switch) timed
+        self.posterior_delays_ns: deque[int] = deque(maxlen=_DELAYS_KEPT)
+        self.anterior_delays_ns: deque[int] = deque(maxlen=_DELAYS_KEPT)
+        self.ticks = self.late_ticks = self.packets = self.max_gap_ns = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+        self.confirmed = False  # a current the stages drove was measured
+
+    # --- the thread ---------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self.run, name="stages", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+
+    def run(self) -> None:
+        period_ns = round(self.period_s * NS)
+        deadline = time.monotonic_ns()
+        try:
+            if self.rt_priority is not None:  # this thread only (the daemon checked the right)
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
+            while not self._stop.is_set():
+                deadline += period_ns
+                wait_ns = deadline - time.monotonic_ns()
+                if wait_ns > 0:
+                    time.sleep(wait_ns / NS)
+                else:
+                    deadline = time.monotonic_ns()  # late: the next tick a period from now
+                self.tick(self._now())
+        except BaseException as err:  # (reported by the backend's next drain)
+            self.error = err
+            with contextlib.suppress(Exception):  # the stages' timeout cuts them otherwise
+                self.port.stop()
+
+    # --- one tick -----------------------------------------------------------------------------
+
+    def tick(self, now_ns: int) -> None:
+        plan = self.plan
+        self._time_tick(now_ns)
+        while self.samples:
+            self._correct(self.samples.popleft())
+        setpoints = self._setpoints(plan, now_ns)
+        if plan.mode == "off":
+            for loop in self._loops:
+                loop.reset()
+            duties = [0.0, 0.0]
+        else:
+            estimate = self._advance_model(now_ns)
+            duties = [
+                self._safe(loop.duty(setpoint, float(i)), float(i), float(v))
+                for loop, setpoint, i, v in zip(
+                    self._loops, setpoints, estimate, self._volts, strict=True
+                )
+            ]
+        self._advance_model(now_ns)
+        for k, (address, duty) in enumerate(zip(self.port.addresses, duties, strict=True)):
+            data = drive_data(duty)
+            if data != self._sent[k] or now_ns - self._sent_ns[k] > _KEEPALIVE_S * NS:
+                self.port.drive(address, duty)
+                self._sent[k], self._sent_ns[k] = data, now_ns
+                self.packets += 1
+        self._volts = np.array(
+            [applied_duty(STOP if b is None else b) * self.supply_V for b in self._sent]
+        )
+
+    def _time_tick(self, now_ns: int) -> None:
+        self.ticks += 1
+        if self._last_tick_ns is not None:
+            gap = now_ns - self._last_tick_ns
+            self.max_gap_ns = max(self.max_gap_ns, gap)
+            self.late_ticks += gap > 2 * self.period_s * NS
+            self.peak_gap_ns = max(gap, round(self.peak_gap_ns * _PEAK_DECAY))
+        self._last_tick_ns = now_ns
+
+    def _setpoints(self, plan: _Plan, now_ns: int) -> tuple[float, float]:
+        if plan.mode == "direct":
+            return plan.direct_at(now_ns)
+        if plan.mode != "partial":
+            return 0.0, 0.0
+        anterior = plan.switch_ns is not None and now_ns >= plan.switch_ns
+        impact, switch = self._seen
+        if plan.impact_ns is not None and plan.impact_ns != impact:  # first tick on it
+            self.posterior_delays_ns.append(now_ns - plan.impact_ns)
+            impact = plan.impact_ns
+        if anterior and plan.switch_ns != switch:
+            self.anterior_delays_ns.append(now_ns - plan.switch_ns)  # type: ignore[operator]
+            switch = plan.switch_ns
+        self._seen = (impact, switch)
+        on = plan.current_A
+        return (on, 0.0) if anterior else (0.0, on)
+
+    def _advance_model(self, now_ns: int) -> np.ndarray:
+        """The observer to now under the volts in force since the last tick."""
+        if self._model_ns is None:
+            self._model_ns = now_ns
+        if now_ns > self._model_ns:
+            dt = (now_ns - self._model_ns) / NS
+            self._model = coil_pair_step(self._r, self._l, self._m, self._model, self._volts, dt)
+            self._model_ns = now_ns
+            self._history.append((now_ns, self._model.copy()))
+        return self._model
+
+    def _correct(self, samples: CurrentSamples) -> None:
+        """Pull the observer toward each sample taken where the model was steady (within
+        0.2 A over the 4 ms either side of it): there the host's error on the sample's device
+        time does not matter."""
+        measured = np.stack([samples.i_ant_A, samples.i_post_A], axis=1)
+        if not self.confirmed and np.max(np.abs(measured), initial=0.0) > _CONFIRM_A:
+            self.confirmed = True  # (no current flows in these coils but what a stage drives)
+        if len(self._history) < 3:
+            return
+        times = np.array([t for t, _ in self._history])
+        model = np.array([m for _, m in self._history])
+        for t, i in zip(samples.times_ns.tolist(), measured, strict=True):
+            around = np.abs(times - t) <= _CLOCK_SLACK_NS
+            if around.sum() < 2 or np.max(np.ptp(model[around], axis=0)) > _STEADY_A:
+                continue
+            self._model = self._model + _GAIN * (i - model[around].mean(axis=0))
+
+    def _safe(self, duty: float, current_A: float, volts_V: float) -> float:
+        """The duty capped so that, held until a tick as late as the recent worst (with a
+        margin), the coil's current stays within ±I_max: the stage keeps the last volts. The
+        estimate is as uncertain as the slew times the packets' jitter on their way."""
+        hold_s = max(self.hold_s, _HOLD_MARGIN * self.peak_gap_ns / NS)
+        e = math.exp(-self._r * hold_s / self._l)
+        spread = abs(volts_V - self._r * current_A) / self._l * _JITTER_S
+        hi = self._r * (I_MAX_A - (current_A + spread) * e) / (1.0 - e) / self.supply_V
+        lo = self._r * (-I_MAX_A - (current_A - spread) * e) / (1.0 - e) / self.supply_V
+        return max(lo, min(hi, duty))
+
+
+@register("direct")
+class DirectHal:
+    def __init__(
+        self,
+        sensors_port: str,
+        power_port: str,
+        *,
+        supply_V: float = 25.0,
+        addresses: tuple[int, int] = (128, 129),
+        stage_timeout_s: float = 0.1,
+        period_s: float = 1e-3,
+        hold_s: float = 6e-3,
+        rt_priority: int | None = None,
+        link: LinkSettings | None = None,
+    ) -> None:
+        self.sensors = SerialHal(sensors_port, link=link)
+        self.power = SyrenPort(power_port, addresses, timeout_s=stage_timeout_s)
+        self.stages = StageLoop(
+            self.power,
+            supply_V=supply_V,
+            period_s=period_s,
+            now_ns=self.sensors.now,
+            rt_priority=rt_priority,
+            hold_s=hold_s,
+        )
+        self._last_seq = 0
+        self._switch_interval_s: float | None = None
+        self.sensors.on_impact = self._on_impact
+
+    # --- the HAL contract ---------------------------------------------------------------------
+
+    async def open(self) -> DeviceInfo:
+        info = await self.sensors.open()
+        if info.capabilities & {"coil_command", "reflex_partial", "reflex_ideal"}:
+            await self.sensors.close()
+            raise OSError(
+                f"{info.name}: it drives coils of its own; the direct backend wants a "
+                "sensor-only board (python -m firmware_sim --serial-pty --power syren)"
+            )
+        self.power.connect()
+        # a thread waiting for the GIL gets it after the switch interval (5 ms by default:
+        # 26 A in a coil held at 11 V); the stage thread must not wait longer than a tick
+        self._switch_interval_s = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval_s, self.stages.period_s / 5))
+        self.stages.start()
+        caps = info.capabilities | _COIL_OUTPUTS
+        name = f"syren on {self.power.port} + {info.name}"
+        return dataclasses.replace(info, name=name, capabilities=caps, power_stage="syren")
+
+    def now(self) -> int:
+        return self.sensors.now()
+
+    def drain(self) -> list[Event]:
+        if self.stages.error is not None:
+            raise OSError(f"the stage thread stopped: {self.stages.error!r}")
+        events = self.sensors.drain()
+        plan = self.stages.plan
+        out: list[Event] = []
+        for event in events:
+            if isinstance(event, ImpactEvent):
+                self._last_seq = event.seq
+                if plan.mode == "partial":
+                    event = dataclasses.replace(event, t_s=plan.t_s)  # the reflex's, here
+            elif isinstance(event, CurrentSamples):
+                self.stages.samples.append(event)
+            out.append(event)
+        return out
+
+    async def command(self, command: Command) -> None:
+        plan, now = self.stages.plan, self.sensors.now()
+        if isinstance(command, CoilCommand):
+            currents = (min(command.i_ant_A, I_MAX_A), min(command.i_post_A, I_MAX_A))
+            base = plan.direct_at(now) if plan.mode == "direct" else self._in_force(plan, now)
+            later = tuple(e for e in plan.scheduled if e[0] > now) if plan.mode == "direct" else ()
+            if command.at_ns is None or command.at_ns <= now:
+                plan = _Plan("direct", direct=currents)
+            else:  # from its device time on (and what was due before it stays due)
+                due = tuple(
+                    sorted([*(e for e in later if e[0] < command.at_ns), (command.at_ns, currents)])
+                )
+                plan = _Plan("direct", direct=base, scheduled=due)
+        elif command.mode == "off":
+            plan = _Plan("off")
+        elif command.mode != "partial":
+            raise ValueError(
+                f"mode = {command.mode!r}: the direct backend runs the partial reflex "
+                "(the ideal one needs the reversal, which a sensor board does not report)"
+            )
+        else:
+            current = min(command.current_A, I_MAX_A)
+            if plan.mode == "partial":  # the new t_s from the next impact on
+                plan = dataclasses.replace(plan, t_s=command.t_s, current_A=current)
+            else:  # armed: a cycle starts now, as after an impact
+                plan = _Plan("partial", current, command.t_s, None, now + round(command.t_s * NS))
+        self.stages.plan = plan
+
+    def _in_force(self, plan: _Plan, now_ns: int) -> tuple[float, float]:
+        """The setpoints a reflex plan holds at now_ns."""
+        if plan.mode != "partial":
+            return (0.0, 0.0)
+        anterior = plan.switch_ns is not None and now_ns >= plan.switch_ns
+        return (plan.current_A, 0.0) if anterior else (0.0, plan.current_A)
+
+    def _on_impact(self, t_ns: int) -> None:
+        """An impact's frame, as it arrives: the posterior now, the anterior t_s after it."""
+        plan = self.stages.plan
+        if plan.mode == "partial":
+            switch = t_ns + round(plan.t_s * NS)
+            self.stages.plan = dataclasses.replace(plan, impact_ns=t_ns, switch_ns=switch)
+
+    def restart(self, since_seq: int) -> asyncio.Future[bool]:
+        answer: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
+        plan = self.stages.plan
+        started = plan.mode == "partial" and self._last_seq == since_seq
+        if started:
+            now = self.sensors.now()
+            self.stages.plan = dataclasses.replace(plan, switch_ns=now + round(plan.t_s * NS))
+        answer.set_result(started)
+        return answer
+
+    async def heartbeat(self) -> None:
+        await self.sensors.heartbeat()
+
+    async def close(self) -> None:
+        self.stages.plan = _Plan("off")
+        self.stages.stop()
+        if self._switch_interval_s is not None:
+            sys.setswitchinterval(self._switch_interval_s)
+        try:
+            self.power.close()
+        finally:
+            await self.sensors.close()
+
+    @property
+    def coils_off(self) -> bool:
+        return self.stages.plan.mode == "off"
+
+    def counters(self) -> dict[str, int]:
+        s = self.stages
+        return {
+            **self.sensors.counters(),
+            "stage_ticks": s.ticks,
+            "stage_late_ticks": s.late_ticks,
+            "stage_max_gap_us": s.max_gap_ns // 1000,
+            "stage_packets": s.packets,
+            # one-way stages: there only once a current they drove was measured
+            "power_stage_confirmed": int(s.confirmed),
+            **_delays_us("posterior_delay", s.posterior_delays_ns),
+            **_delays_us("anterior_delay", s.anterior_delays_ns),
+        }
+
+    def impact_to_armed(self) -> list[ArmedTiming]:
+        return []  # the reflex is armed here, as the impact's frame arrives
+
+
+def _delays_us(name: str, delays_ns: deque[int]) -> dict[str, int]:
+    """p50/p99/max of a switch's delay (the event's device time to the tick that drove the
+    change), µs; none before the first."""
+    if not delays_ns:
+        return {}
+    p50, p99 = np.percentile(np.array(delays_ns, dtype=np.float64), [50, 99])
+    return {
+        f"{name}_p50_us": round(p50 / 1e3),
+        f"{name}_p99_us": round(p99 / 1e3),
+        f"{name}_max_us": max(delays_ns) // 1000,
+    }

@@ -1,0 +1,274 @@
+"""The `direct` backend (issue: the power supplies themselves): the host's reflex and the
+coils' current loops driving SyRen stages, against the simulated stages' own decoder and RL
+pair (firmware_sim/syren.py, written apart from the host's code); over ptys, the daemon on
+the sensor-only board against the board's own reflex on the same bench, its status, its
+dead-men, and its errors."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.hil import Board, Daemon
+from estimator.bench_coils import Bench
+from estimator.params import HammerParams
+from firmware_sim.coils import CoilParams
+from firmware_sim.device import DeviceSettings
+from firmware_sim.serial_board import board_thread
+from firmware_sim.syren import SyrenLine
+from hal import syren as s
+from hal.direct import DirectHal, StageLoop, _Plan
+from hal.link import LinkSettings
+from hal.types import ReflexPolicy
+
+MS = 1_000_000
+NS_PER_S = 1_000_000_000
+T_S = 0.0286
+
+
+def run_cli(argv: list[str]) -> tuple[int, str, str]:
+    """`hammer …` as a user runs it: (exit code, stdout, stderr)."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "controller.cli", *argv], capture_output=True, text=True, timeout=120
+    )
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+class _LinePort:
+    """SyrenPort's `drive`/`stop` straight into a simulated line at the test's time."""
+
+    addresses = (128, 129)
+
+    def __init__(self) -> None:
+        self.line = SyrenLine(CoilParams.from_bench(Bench()))
+        self.line.power_up(0)
+        self.line.feed(b"".join(s.start_sequence(a, 0.1) for a in self.addresses), 0)
+        self.now_ns = 0
+        self.peak_A = 0.0
+
+    def to(self, t_ns: int) -> None:
+        """The line to t_ns, its worst current on the way (every 50 µs)."""
+        for t in range(self.now_ns + 50_000, t_ns + 1, 50_000):
+            self.line.advance(t)
+            self.peak_A = max(self.peak_A, float(np.max(np.abs(self.line.currents_A))))
+        self.line.advance(t_ns)
+        self.now_ns = t_ns
+
+    def drive(self, address: int, duty: float) -> int:
+        data = s.drive_data(duty)
+        self.line.feed(s.packet(address, s.DRIVE, data), self.now_ns)
+        return data
+
+    def stop(self) -> None:
+        for a in self.addresses:
+            self.line.feed(s.packet(a, s.DRIVE, s.STOP), self.now_ns)
+
+
+def _stages(port: _LinePort, hold_s: float = 6e-3) -> StageLoop:
+    return StageLoop(port, supply_V=25.0, period_s=1e-3, now_ns=lambda: port.now_ns, hold_s=hold_s)  # type: ignore[arg-type]
+
+
+def _tick_through(stages: StageLoop, port: _LinePort, times_ns: list[int]) -> None:
+    for t in times_ns:
+        port.to(t)
+        stages.tick(t)
+
+
+def test_a_late_tick_within_the_hold_never_takes_a_coil_past_15_A() -> None:
+    """The volts sent are capped so that, held until the next tick comes as late as `hold_s`,
+    the current stays within 15 A: switches with ticks on time, then with every tenth one
+    5.9 ms late, the simulated coils peak below 15 A (the supervisor trips at 15.75)."""
+    for gap_ns in (1 * MS, int(5.9 * MS)):
+        port = _LinePort()
+        stages = _stages(port)
+        stages.plan = _Plan("partial", 15.0, T_S, None, 40 * MS)  # posterior, anterior at 40 ms
+        times, t = [], 0
+        for k in range(120):
+            t += gap_ns if k % 10 == 9 else MS
+            times.append(t)
+        _tick_through(stages, port, times)
+        assert port.peak_A <= 15.0 + 1e-9, gap_ns
+        assert abs(port.line.currents_A[0] - 15.0) < 0.5  # the anterior coil on, near 15 A
+        assert abs(port.line.currents_A[1]) < 0.3  # the posterior off
+
+
+def test_without_the_cap_the_same_late_tick_would_overdrive_the_coil() -> None:
+    """The cap's counterpart: the feed-forward alone, 4 ms held at its first volts from 0 A,
+    would pass 15.75 A — what a late tick of an uncapped loop does."""
+    r, ind = Bench().resistance, Bench().self_inductance()
+    loop = s.CurrentLoop(r, ind, 25.0, 1e-3, bandwidth_Hz=20.0, horizon_s=2e-3)
+    volts = loop.duty(15.0, 0.0) * 25.0
+    held = volts / r * (1 - np.exp(-r * 4e-3 / ind))
+    assert held > 15.75
+
+
+def test_the_reflex_switches_at_the_impact_and_t_s_later_and_times_its_delays() -> None:
+    port = _LinePort()
+    stages = _stages(port)
+    stages.plan = _Plan("partial", 15.0, T_S, None, 10 * MS)
+    _tick_through(stages, port, [k * MS for k in range(1, 40)])  # anterior from 10 ms
+    assert port.line.currents_A[0] > 14.5 and stages.anterior_delays_ns[0] == 0
+    impact_ns = 39 * MS + 300_000
+    stages.plan = _Plan("partial", 15.0, T_S, impact_ns, impact_ns + round(T_S * NS_PER_S))
+    _tick_through(stages, port, [k * MS for k in range(40, 68)])  # the switch: 67.9 ms
+    assert list(stages.posterior_delays_ns) == [700_000]  # the next tick after the edge
+    assert port.line.currents_A[1] > 14.5 and port.line.currents_A[0] < 0.3
+    _tick_through(stages, port, [k * MS for k in range(68, 110)])
+    assert port.line.currents_A[0] > 14.5  # t_s after the impact: anterior again
+    assert stages.anterior_delays_ns[-1] == 68 * MS - (impact_ns + round(T_S * NS_PER_S))
+
+
+def test_time_tagged_open_loop_currents_apply_from_their_device_time() -> None:
+    plan = _Plan(
+        "direct", direct=(0.0, 0.0), scheduled=((5 * MS, (0.0, 15.0)), (9 * MS, (3.0, 0.0)))
+    )
+    assert plan.direct_at(4 * MS) == (0.0, 0.0)
+    assert plan.direct_at(5 * MS) == (0.0, 15.0)
+    assert plan.direct_at(12 * MS) == (3.0, 0.0)
+
+
+@pytest.mark.realtime
+def test_a_silent_host_leaves_the_stages_to_their_own_timeout() -> None:
+    """The host's stage thread stops without a word (as a host that dies does): the stages'
+    serial timeout, set at connect, cuts both coils 100 ms after their last packet."""
+    settings = DeviceSettings(watchdog_ns=300_000_000)
+    with board_thread(HammerParams(), settings, power=True) as shell:
+        assert shell.side is not None
+        line = shell.side.line
+
+        async def go() -> float:
+            hal = DirectHal(
+                shell.link.name, shell.side.link.name, link=LinkSettings(link_timeout_s=2.0)
+            )
+            await hal.open()
+            await hal.command(ReflexPolicy("partial", T_S))
+            for k in range(300):
+                await asyncio.sleep(0.001)
+                if k % 10 == 0:
+                    await hal.heartbeat()
+                hal.drain()
+            assert max(abs(line.duty(a)) for a in (128, 129)) > 0  # driving
+            hal.stages.stop()  # the host is gone: no stop, no packet
+            stopped = shell.device_ns()
+            for _ in range(400):
+                await asyncio.sleep(0.001)
+                if all(line.duty(a) == 0.0 for a in (128, 129)):
+                    break
+            cut_after_s = (shell.device_ns() - stopped) / 1e9
+            hal.stages.plan = _Plan("off")
+            await hal.sensors.close()
+            hal.power.close()
+            return cut_after_s
+
+        cut_after_s = asyncio.run(go())
+        assert (
+            0.08 <= cut_after_s <= 0.16
+        )  # 100 ms after the last packet, which came ≤ 20 ms before
+
+
+@pytest.mark.realtime
+def test_the_daemon_drives_the_syren_stages_against_the_board_reflex(tmp_path: Path) -> None:
+    """`hammer run --hal direct` over two ptys (the sensor-only board, the SyRen stages),
+    the auto strategy, 8 s, against the board's own reflex on the same simulated bench for
+    8 s: no fault, the stages confirmed by the current they drove, the share of the board's
+    v_avg_last100 above 0.7 (0.75–0.77 measured under the suite: the switches ramp at the
+    volts a 6 ms hold allows, see README), the switching delays within a few ticks."""
+    board = Board.start("serial", workdir=tmp_path)
+    try:
+        code, reflex = Daemon(board=board, duration=8, strategy="auto", telemetry=False).finish()
+    finally:
+        board.stop()
+    assert code == 0 and reflex["v_avg_last100"] > 1.3
+    stages = Board.start("serial", workdir=tmp_path, power="syren")
+    try:
+        daemon = Daemon(board=stages, duration=8, strategy="auto")
+        daemon.ready()
+        time.sleep(3.0)
+        status = daemon.cmd("status")
+        code, direct = daemon.finish()
+    finally:
+        stages.stop()
+    assert code == 0 and direct["faults"] == [], direct["faults"]
+    assert status["power_stage"] == "syren" and status["confirmed"] is True
+    share = direct["v_avg_last100"] / reflex["v_avg_last100"]
+    assert share > 0.7, share
+    link = direct["link"]
+    assert link["posterior_delay_p99_us"] < 5_000 and link["anterior_delay_p99_us"] < 3_000
+    assert direct["coils_off_at_exit"]
+    cuts = [d for d in stages.events() if d.get("event") == "serial_timeout"]
+    assert cuts == []  # the host drove them to the end, and stopped them itself
+
+
+@pytest.mark.realtime
+def test_a_daemon_killed_with_sigkill_leaves_the_stages_cutting_within_their_timeout(
+    tmp_path: Path,
+) -> None:
+    board = Board.start("serial", workdir=tmp_path, power="syren")
+    try:
+        daemon = Daemon(board=board, duration=30, strategy="auto", telemetry=False)
+        daemon.ready()
+        time.sleep(1.5)
+        daemon.signal(signal.SIGKILL)
+        daemon.wait(10)
+        deadline = time.monotonic() + 3.0
+        cuts: list[dict] = []  # type: ignore[type-arg]
+        while time.monotonic() < deadline and len({c["address"] for c in cuts}) < 2:
+            cuts = [d for d in board.events() if d.get("event") == "serial_timeout"]
+            time.sleep(0.02)
+    finally:
+        board.stop()
+    by_stage = {c["address"]: c for c in cuts}
+    assert set(by_stage) <= {128, 129} and by_stage, board.tail()
+    for cut in by_stage.values():  # one stage may have sat at stop already: nothing to cut
+        assert 0.1 <= cut["since_last_packet_s"] < 0.11
+
+
+@pytest.mark.parametrize(
+    ("argv", "named"),
+    [
+        (["--hal", "direct"], "hal.power"),
+        (["--hal", "direct", "--power-port", "/dev/null"], "hal.power, hal.sensors"),
+        (
+            [
+                "--hal",
+                "direct",
+                "--power-port",
+                "/x",
+                "--sensors-port",
+                "/y",
+                "--strategy",
+                "ideal",
+            ],
+            "loop.strategy",
+        ),
+    ],
+)
+def test_a_direct_run_without_its_ports_or_with_the_ideal_loop_is_refused_by_name(
+    argv: list[str], named: str
+) -> None:
+    code, _out, err = run_cli(["run", "--clock", "real", *argv])
+    assert code == 2 and named in err and "Traceback" not in err
+
+
+@pytest.mark.realtime
+def test_a_board_that_drives_its_own_coils_is_refused_by_the_direct_backend(
+    tmp_path: Path,
+) -> None:
+    board = Board.start("serial", workdir=tmp_path, power="syren")
+    own = Board.start("serial", workdir=tmp_path)
+    try:
+        argv = ["--hal", "direct", "--sensors-port", own.port, "--power-port", board.syren_port]
+        code, _out, err = run_cli(
+            ["run", "--clock", "real", "--duration", "2", "--no-telemetry", *argv]
+        )
+    finally:
+        own.stop()
+        board.stop()
+    assert code != 0 and "sensor-only board" in err and "Traceback" not in err, err
