@@ -200,6 +200,7 @@ class SyrenPty:
         self._reader.join(timeout=1.0)
 
 
+WIRE_BAUD = 38400  # the SyRen's fastest packetized rate: a packet in 1.04 ms
 _PUSH_NS = 1_000_000  # the coils' currents to the device every ms (the Hall samples' grid)…
 _PUSH_A = 1e-3  # …when they moved by more than this
 
@@ -217,7 +218,7 @@ def syren_stages(
     # the stages' reader stamps bytes as it gets the GIL: within 0.1 ms, not the 5 ms
     # default in which the board's loop would hold it
     sys.setswitchinterval(min(sys.getswitchinterval(), 1e-4))
-    line = SyrenLine(CoilParams.from_bench(Bench()))
+    line = SyrenLine(CoilParams.from_bench(Bench()), baud=WIRE_BAUD)
     line.power_up(0)
     side = SyrenPty(line, link, shell.board, shell.device_ns, rt_priority)
     shell.side = side

@@ -7,10 +7,17 @@ Decoding (the format: hal/syren.py): nothing is accepted before the bauding char
 between starts over; a bad checksum or another address is ignored. The serial timeout, once
 set, cuts a stage's output when no packet of its own came for that long (reported once, as
 `serial_timeout`); a power-up forgets the bauding and the timeout.
+
+With `baud`, the line carries bytes as a UART does: ten bits each (start, 8 data, stop), one
+after another, so a byte counts from when its stop bit lands — a packet at 38400 baud takes
+1.04 ms, and bytes written together go out back to back (what a host can time by: the second
+of two packets applies 1.04 ms after the first, however the host is scheduled). Without it
+every byte applies when fed (the decoder's own tests).
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,6 +51,7 @@ class SyrenLine:
     coil: CoilParams
     supply_V: float = 25.0
     addresses: tuple[int, ...] = (128, 129)
+    baud: int | None = None  # None: each byte applies when fed
     currents_A: np.ndarray = field(default_factory=lambda: np.zeros(2))
     bauded: bool = False
     now_ns: int = 0
@@ -51,6 +59,8 @@ class SyrenLine:
     ignored_bytes: int = 0
     _stages: dict[int, _Stage] = field(default_factory=dict)
     _partial: list[int] = field(default_factory=list)
+    _wire: deque[tuple[int, int]] = field(default_factory=deque)  # (its stop bit, ns; byte)
+    _wire_free_ns: int = 0
 
     def __post_init__(self) -> None:
         if len(self.addresses) != 2 or any(a not in ADDRESSES for a in self.addresses):
@@ -60,40 +70,54 @@ class SyrenLine:
     def power_up(self, t_ns: int) -> None:
         """The stages come up: stopped, waiting for the bauding character, no timeout."""
         self.advance(t_ns)
+        self._wire.clear()
         self.bauded = False
         self._partial.clear()
         self._stages = {a: _Stage(a) for a in self.addresses}
 
     def feed(self, data: bytes, t_ns: int) -> list[dict[str, Any]]:
-        """Bytes off the line at t_ns; what the stages did (a record per change of drive or
-        setting)."""
-        out = self.advance(t_ns)
+        """Bytes onto the line at t_ns; what the stages did up to t_ns (a record per change of
+        drive or setting): with `baud`, a byte counts once its ten bits are through."""
+        if self.baud is None:
+            out = self.advance(t_ns)
+            for byte in data:
+                out += self._byte(byte, t_ns)
+            return out
+        byte_ns = round(10 * NS / self.baud)
+        done = max(t_ns, self._wire_free_ns)
         for byte in data:
-            if not self.bauded:
-                if byte == AUTOBAUD:
-                    self.bauded = True
-                else:
-                    self.ignored_bytes += 1
-                continue
-            if byte >= 128:
-                if self._partial:
-                    self.ignored_bytes += len(self._partial)
-                self._partial = [byte]
-                continue
-            if not self._partial:
+            done += byte_ns
+            self._wire.append((done, byte))
+        self._wire_free_ns = done
+        return self.advance(t_ns)
+
+    def _byte(self, byte: int, t_ns: int) -> list[dict[str, Any]]:
+        if not self.bauded:
+            if byte == AUTOBAUD:
+                self.bauded = True
+            else:
                 self.ignored_bytes += 1
-                continue
-            self._partial.append(byte)
-            if len(self._partial) == 4:
-                address, command, value, check = self._partial
-                self._partial = []
-                if check != (address + command + value) & 0x7F:
-                    self.bad_checksums += 1
-                elif address in self._stages:
-                    record = self._apply(self._stages[address], command, value, t_ns)
-                    if record is not None:
-                        out.append(record)
-        return out
+            return []
+        if byte >= 128:
+            if self._partial:
+                self.ignored_bytes += len(self._partial)
+            self._partial = [byte]
+            return []
+        if not self._partial:
+            self.ignored_bytes += 1
+            return []
+        self._partial.append(byte)
+        if len(self._partial) < 4:
+            return []
+        address, command, value, check = self._partial
+        self._partial = []
+        if check != (address + command + value) & 0x7F:
+            self.bad_checksums += 1
+            return []
+        if address not in self._stages:
+            return []
+        record = self._apply(self._stages[address], command, value, t_ns)
+        return [] if record is None else [record]
 
     def _apply(self, stage: _Stage, command: int, value: int, t_ns: int) -> dict[str, Any] | None:
         stage.last_packet_ns = t_ns
@@ -120,7 +144,16 @@ class SyrenLine:
         return None  # baud, ramping: nothing this model changes
 
     def advance(self, t_ns: int) -> list[dict[str, Any]]:
-        """The coils to t_ns, each stage's timeout checked on the way (at its own time)."""
+        """The coils to t_ns, the bytes whose bits are through by then decoded at their
+        times, each stage's timeout checked on the way (at its own time)."""
+        out: list[dict[str, Any]] = []
+        while self._wire and self._wire[0][0] <= t_ns:
+            done, byte = self._wire.popleft()
+            out += self._run_to(done)
+            out += self._byte(byte, done)
+        return out + self._run_to(t_ns)
+
+    def _run_to(self, t_ns: int) -> list[dict[str, Any]]:
         out: list[dict[str, Any]] = []
         while self.now_ns < t_ns:
             deadlines = [d for d in map(_deadline_ns, self._stages.values()) if d is not None]

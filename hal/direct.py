@@ -40,7 +40,7 @@ from estimator.bench_coils import I_MAX_A, Bench, coil_pair_step
 from hal.base import register
 from hal.link import LinkSettings
 from hal.serial import SerialHal
-from hal.syren import STOP, CurrentLoop, SyrenPort, applied_duty, drive_data
+from hal.syren import STEPS, STOP, CurrentLoop, SyrenPort, applied_duty, drive_data
 from hal.types import (
     ArmedTiming,
     CoilCommand,
@@ -59,6 +59,7 @@ _CLOCK_SLACK_NS = 4_000_000  # how far off the host may place a sample in device
 _PEAK_DECAY = 0.9999  # per tick: the worst recent gap between ticks forgets over ~7,000 ticks
 _HOLD_MARGIN = 1.25  # the volts are safe for this many times that gap
 _JITTER_S = 1e-3  # how much later than its tick a packet may take effect
+_SWITCH_A = 3.0  # a setpoint moved more than this: a switch (the pulses), not a trim
 _CONFIRM_A = 1.0  # a measured current above this: the stages are there
 _KEEPALIVE_S = 0.02  # an unchanged drive is resent this often (the stages' timeout ≥ 100 ms)
 _DELAYS_KEPT = 4096
@@ -124,13 +125,20 @@ class StageLoop:
         self._history: deque[tuple[int, np.ndarray]] = deque(maxlen=64)
         self._sent: list[int | None] = [None, None]
         self._sent_ns = [0, 0]
+        # the line: a packet's time on the wire, when it is free, and the volts on their way
+        # (device ns each applies, coil, volts)
+        self._packet_ns = round(40 * NS / port.baud)
+        self._wire_free_ns = 0
+        self._schedule: deque[tuple[int, int, float]] = deque()
+        self._targets = (0.0, 0.0)  # the setpoints the stages were last steered to
         self._last_tick_ns: int | None = None
         self.peak_gap_ns = 2 * round(period_s * NS)
         self._seen: tuple[int | None, int | None] = (None, None)  # (impact, switch) timed
         self.posterior_delays_ns: deque[int] = deque(maxlen=_DELAYS_KEPT)
         self.anterior_delays_ns: deque[int] = deque(maxlen=_DELAYS_KEPT)
-        self.ticks = self.late_ticks = self.packets = self.max_gap_ns = 0
+        self.ticks = self.late_ticks = self.packets = self.max_gap_ns = self.switches = 0
         self._stop = threading.Event()
+        self._wake = threading.Event()  # set from the event loop's thread: tick now
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
         self.confirmed = False  # a current the stages drove was measured
@@ -141,8 +149,13 @@ class StageLoop:
         self._thread = threading.Thread(target=self.run, name="stages", daemon=True)
         self._thread.start()
 
+    def wake(self) -> None:
+        """Tick now (an impact came): never blocks the caller."""
+        self._wake.set()
+
     def stop(self) -> None:
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=1.0)
 
@@ -155,10 +168,11 @@ class StageLoop:
             while not self._stop.is_set():
                 deadline += period_ns
                 wait_ns = deadline - time.monotonic_ns()
-                if wait_ns > 0:
-                    time.sleep(wait_ns / NS)
-                else:
+                if wait_ns <= 0:
                     deadline = time.monotonic_ns()  # late: the next tick a period from now
+                elif self._wake.wait(wait_ns / NS):  # an impact: its switch now, not next tick
+                    self._wake.clear()
+                    deadline = time.monotonic_ns()
                 self.tick(self._now())
         except BaseException as err:  # (reported by the backend's next drain)
             self.error = err
@@ -173,28 +187,114 @@ class StageLoop:
         while self.samples:
             self._correct(self.samples.popleft())
         setpoints = self._setpoints(plan, now_ns)
+        self._advance_model(now_ns)
+        if self._wire_free_ns > now_ns + self._packet_ns // 2:
+            return  # the line still carries what was sent: nothing queues behind it
         if plan.mode == "off":
             for loop in self._loops:
                 loop.reset()
-            duties = [0.0, 0.0]
+            packets = [(k, 0.0) for k in (0, 1) if self._sent[k] != STOP]
+        elif any(abs(a - b) > _SWITCH_A for a, b in zip(setpoints, self._targets, strict=True)):
+            packets = self._switch(setpoints, now_ns)
         else:
-            estimate = self._advance_model(now_ns)
-            duties = [
-                self._safe(loop.duty(setpoint, float(i)), float(i), float(v))
-                for loop, setpoint, i, v in zip(
-                    self._loops, setpoints, estimate, self._volts, strict=True
-                )
-            ]
-        self._advance_model(now_ns)
-        for k, (address, duty) in enumerate(zip(self.port.addresses, duties, strict=True)):
-            data = drive_data(duty)
-            if data != self._sent[k] or now_ns - self._sent_ns[k] > _KEEPALIVE_S * NS:
-                self.port.drive(address, duty)
-                self._sent[k], self._sent_ns[k] = data, now_ns
-                self.packets += 1
-        self._volts = np.array(
-            [applied_duty(STOP if b is None else b) * self.supply_V for b in self._sent]
-        )
+            packets = self._trim(setpoints, now_ns)
+        self._targets = setpoints
+        if packets:
+            self._send(packets, now_ns)
+
+    def _switch(self, setpoints: tuple[float, float], now_ns: int) -> list[tuple[int, float]]:
+        """Both coils to new setpoints in four packets written at once — the coil that rises
+        most first: [its pulse][the other's pulse][its hold][the other's hold]. The UART sends
+        them back to back, so each pulse lasts exactly two packets' time whatever the host
+        does next, and its volts are solved to land on the setpoint when the hold comes."""
+        start = max(now_ns, self._wire_free_ns)
+        order = sorted((0, 1), key=lambda k: self._model[k] - setpoints[k])
+        holds = [(k, self._r * setpoints[k] / self.supply_V) for k in order]
+        volts = self._pulse_volts(order, setpoints, start)
+        pulses = [
+            (k, max(-1.0, min(1.0, v / self.supply_V))) for k, v in zip(order, volts, strict=True)
+        ]
+        for loop in self._loops:
+            loop.reset()
+        self.switches += 1
+        return [*pulses, *holds]
+
+    def _pulse_volts(
+        self, order: list[int], setpoints: tuple[float, float], start_ns: int
+    ) -> tuple[float, float]:
+        """The two pulses' volts that bring the first coil to its setpoint as its hold lands
+        (the third packet) and the second as its own does (the fourth), through the coils'
+        coupling: the currents are affine in the volts, so three runs of the exact step and
+        a 2×2 solve."""
+        a, b = order
+        pk = self._packet_ns
+        first = np.array([self._predict(k, start_ns + pk) for k in (0, 1)])
+        in_force = self._volts_after_schedule()
+
+        def ends(v_a: float, v_b: float) -> np.ndarray:
+            volts = in_force.copy()
+            i = first
+            volts[a] = v_a
+            i = coil_pair_step(self._r, self._l, self._m, i, volts, pk / NS)
+            volts[b] = v_b
+            i = coil_pair_step(self._r, self._l, self._m, i, volts, pk / NS)
+            i_a = i[a]
+            volts[a] = self._r * setpoints[a]
+            i = coil_pair_step(self._r, self._l, self._m, i, volts, pk / NS)
+            return np.array([i_a, i[b]])
+
+        base = ends(0.0, 0.0)
+        jac = np.stack([ends(1.0, 0.0) - base, ends(0.0, 1.0) - base], axis=1)
+        target = np.array([setpoints[a], setpoints[b]])
+        v_a = self._short(float(np.linalg.solve(jac, target - base)[0]))
+        # the first pulse as the 7-bit drive will have it; the second solved for it
+        v_b = self._short((target[1] - base[1] - jac[1, 0] * v_a) / jac[1, 1])
+        return v_a, v_b
+
+    def _short(self, volts: float) -> float:
+        """The 7-bit drive nearest `volts` toward 0 V: a pulse lands short of its setpoint,
+        never past it (the trim takes the rest)."""
+        steps = max(-float(STEPS), min(float(STEPS), volts / self.supply_V * STEPS))
+        return math.trunc(steps) / STEPS * self.supply_V
+
+    def _volts_after_schedule(self) -> np.ndarray:
+        volts = self._volts.copy()
+        for _, k, v in self._schedule:
+            volts[k] = v
+        return volts
+
+    def _trim(self, setpoints: tuple[float, float], now_ns: int) -> list[tuple[int, float]]:
+        """One packet a tick at most (the line carries ~960 a second): the coils in turn, each
+        its loop's duty, capped for a held packet; an unchanged drive again every 20 ms."""
+        for k in (self.ticks % 2, 1 - self.ticks % 2):
+            i, v = float(self._model[k]), float(self._volts[k])
+            duty = self._safe(self._loops[k].duty(setpoints[k], i), i, v)
+            stale = now_ns - self._sent_ns[k] > _KEEPALIVE_S * NS
+            if drive_data(duty) != self._sent[k] or stale:
+                return [(k, duty)]
+        return []
+
+    def _send(self, packets: list[tuple[int, float]], now_ns: int) -> None:
+        start = max(now_ns, self._wire_free_ns)
+        sent = self.port.drive_many([(self.port.addresses[k], duty) for k, duty in packets])
+        for j, ((k, _), data) in enumerate(zip(packets, sent, strict=True)):
+            volts = applied_duty(data) * self.supply_V
+            self._schedule.append((start + (j + 1) * self._packet_ns, k, volts))
+            self._sent[k], self._sent_ns[k] = data, now_ns
+        self._wire_free_ns = start + len(packets) * self._packet_ns
+        self.packets += len(packets)
+
+    def _predict(self, k: int, t_ns: int) -> float:
+        """Coil k's current at t_ns under the volts in force and those on the line."""
+        model, volts, at = self._model.copy(), self._volts.copy(), self._model_ns or t_ns
+        for t_apply, c, v in self._schedule:
+            if t_apply > at:
+                model = coil_pair_step(self._r, self._l, self._m, model, volts, (t_apply - at) / NS)
+                at = t_apply
+            volts[c] = v
+        if t_ns > at:
+            model = coil_pair_step(self._r, self._l, self._m, model, volts, (t_ns - at) / NS)
+        return float(model[k])
 
     def _time_tick(self, now_ns: int) -> None:
         self.ticks += 1
@@ -210,28 +310,39 @@ class StageLoop:
             return plan.direct_at(now_ns)
         if plan.mode != "partial":
             return 0.0, 0.0
-        anterior = plan.switch_ns is not None and now_ns >= plan.switch_ns
+        # the switch's pulses are written two packets early: the force's turn, from the first
+        # pulse to the last hold, centres on t_s as the board reflex's instant switch does
+        lead_ns = 2 * self._packet_ns
+        anterior = plan.switch_ns is not None and now_ns >= plan.switch_ns - lead_ns
         impact, switch = self._seen
         if plan.impact_ns is not None and plan.impact_ns != impact:  # first tick on it
             self.posterior_delays_ns.append(now_ns - plan.impact_ns)
             impact = plan.impact_ns
         if anterior and plan.switch_ns != switch:
-            self.anterior_delays_ns.append(now_ns - plan.switch_ns)  # type: ignore[operator]
+            self.anterior_delays_ns.append(now_ns + lead_ns - plan.switch_ns)  # type: ignore[operator]
             switch = plan.switch_ns
         self._seen = (impact, switch)
         on = plan.current_A
         return (on, 0.0) if anterior else (0.0, on)
 
     def _advance_model(self, now_ns: int) -> np.ndarray:
-        """The observer to now under the volts in force since the last tick."""
+        """The observer to now, each packet's volts from when the line delivered it."""
         if self._model_ns is None:
             self._model_ns = now_ns
-        if now_ns > self._model_ns:
-            dt = (now_ns - self._model_ns) / NS
-            self._model = coil_pair_step(self._r, self._l, self._m, self._model, self._volts, dt)
-            self._model_ns = now_ns
-            self._history.append((now_ns, self._model.copy()))
+        while self._schedule and self._schedule[0][0] <= now_ns:
+            t_apply, k, volts = self._schedule.popleft()
+            self._step_model(t_apply)
+            self._volts[k] = volts
+        self._step_model(now_ns)
         return self._model
+
+    def _step_model(self, t_ns: int) -> None:
+        assert self._model_ns is not None
+        if t_ns > self._model_ns:
+            dt = (t_ns - self._model_ns) / NS
+            self._model = coil_pair_step(self._r, self._l, self._m, self._model, self._volts, dt)
+            self._model_ns = t_ns
+            self._history.append((t_ns, self._model.copy()))
 
     def _correct(self, samples: CurrentSamples) -> None:
         """Pull the observer toward each sample taken where the model was steady (within
@@ -371,6 +482,7 @@ class DirectHal:
         if plan.mode == "partial":
             switch = t_ns + round(plan.t_s * NS)
             self.stages.plan = dataclasses.replace(plan, impact_ns=t_ns, switch_ns=switch)
+            self.stages.wake()
 
     def restart(self, since_seq: int) -> asyncio.Future[bool]:
         answer: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
@@ -407,6 +519,7 @@ class DirectHal:
             "stage_late_ticks": s.late_ticks,
             "stage_max_gap_us": s.max_gap_ns // 1000,
             "stage_packets": s.packets,
+            "stage_switches": s.switches,
             # one-way stages: there only once a current they drove was measured
             "power_stage_confirmed": int(s.confirmed),
             **_delays_us("posterior_delay", s.posterior_delays_ns),

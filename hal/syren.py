@@ -31,6 +31,7 @@ RAMPING = 16  # 0: off
 COMMANDS = (FORWARD, BACKWARD, DRIVE, 7, SERIAL_TIMEOUT, BAUD, RAMPING)
 BAUDS = {1: 2400, 2: 9600, 3: 19200, 4: 38400}
 STOP = 64
+LINE_BAUD = 38400  # the fastest packetized rate: a packet (40 bits) in 1.04 ms
 _NEAR_A = 1.0  # with a horizon, the PI acts within this of the setpoint
 STEPS = 63  # drive steps either side of stop (reverse has one more: 0 is clipped to full)
 
@@ -139,13 +140,14 @@ class SyrenPort:
             packet(address, DRIVE, STOP)  # (a bad address is refused before the port opens)
         start_sequence(addresses[0], timeout_s)
         self.port, self.addresses, self.timeout_s = port, addresses, timeout_s
+        self.baud = LINE_BAUD
         self.confirmed = False
         self._serial: Any = None
 
     def connect(self) -> None:
         import serial
 
-        self._serial = serial.serial_for_url(self.port, baudrate=38400, timeout=0)
+        self._serial = serial.serial_for_url(self.port, baudrate=self.baud, timeout=0)
         # the bauding character once for the line, then each stage's settings
         data = bytes((AUTOBAUD,)) + b"".join(
             start_sequence(a, self.timeout_s)[1:] for a in self.addresses
@@ -156,6 +158,15 @@ class SyrenPort:
         """The nearest 7-bit drive to `duty`; returns the byte sent."""
         data = drive_data(duty)
         self._serial.write(packet(address, DRIVE, data))
+        return data
+
+    def drive_many(self, drives: list[tuple[int, float]]) -> list[int]:
+        """(address, duty) packets in one write: the UART sends them back to back, each
+        applying a packet's time (40 bits) after the one before; returns the bytes sent."""
+        data = [drive_data(duty) for _, duty in drives]
+        self._serial.write(
+            b"".join(packet(a, DRIVE, d) for (a, _), d in zip(drives, data, strict=True))
+        )
         return data
 
     def stop(self) -> None:
