@@ -8,7 +8,6 @@ free for `--summary-json -`.
 from __future__ import annotations
 
 import asyncio
-import gc
 import json
 import math
 import signal
@@ -168,11 +167,6 @@ async def run_daemon(
     notifier = Notifier()
 
     def ready() -> None:
-        # what start-up made lives as long as the run: out of the collector's sight, so that
-        # a full collection walks only what the run makes (it held the GIL 30–70 ms with them
-        # in, stalling the loop and, on the direct backend, the stages' thread)
-        gc.collect()
-        gc.freeze()
         if cfg.loop.realtime:  # the loop's thread only: the workers so far stay normal, and
             # the executor's (the tuner's fits) leave it as they start
             running.set_default_executor(ThreadPoolExecutor(initializer=leave_realtime))

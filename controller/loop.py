@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import gc
 import math
 import resource
 import time
@@ -541,6 +542,12 @@ class BenchLoop:
     ) -> RunSummary:
         hal, clock = self.hal, self.clock
         started = await self._unless_stopped(in_daemon_thread(self._warm_up))
+        # what start-up made lives as long as the run: out of the collector's sight, so that a
+        # full collection walks only what the run makes (30–70 ms holding the GIL with it in,
+        # stalling the ticks and a backend's own threads); before the device is driven, so
+        # that the collection itself starves no watchdog
+        gc.collect()
+        gc.freeze()
         opening = asyncio.ensure_future(hal.open()) if started else None
         if opening is None or not await self._unless_stopped(opening):
             await hal.close()  # a signal while compiling or reaching the device: nothing ran

@@ -13,9 +13,12 @@ The samples come in 10 ms batches and the host knows their device time only to i
 estimate (a millisecond is 15 A of error at full drive): a loop on them alone would act on
 10–20 ms old currents.
 
-A SyRen holds the last volts it was sent. Each drive is therefore capped so that, held until
-the next tick comes as late as the stage thread's recent worst gap between ticks, the current
-stays within ±I_max: a stalled host slows the switches instead of overdriving the coils.
+A SyRen holds the last volts it was sent, and the host may not come back in time. A switch is
+therefore four packets written at once, pulses then holds, which the UART sends back to back:
+each pulse lasts exactly two packets' time (1.04 ms each at 38400 baud) whatever the host does
+next. Between switches each trim is capped so that, held `hold_s` (or the stage thread's recent
+worst gap between ticks, if longer), the current stays within ±I_max: a stalled host slows the
+coils' trim instead of overdriving them.
 
 Only the SyRen 25 stage is built (`[hal.power] kind = "syren"`).
 """
