@@ -362,7 +362,8 @@ class Board(Process):
         return int(self._where()["protocol_version"])
 
     def hal_args(self) -> list[str]:
-        """The `hammer run` flags that reach this board."""
+        """The `hammer run` flags that reach this board (power="syren": the direct backend,
+        its sensor port and the stages' line)."""
         if self.link == "serial" and self.power == "syren":
             return ["--hal", "direct", "--sensors-port", self.port, "--power-port", self.syren_port]
         if self.link == "serial":

@@ -309,8 +309,8 @@ class StageLoop:
         self._last_tick_ns = now_ns
 
     def _setpoints(self, plan: _Plan, now_ns: int) -> tuple[float, float]:
-        if plan.mode == "direct":
-            return plan.direct_at(now_ns)
+        if plan.mode == "direct":  # written a packet early: the first pulse lands on time
+            return plan.direct_at(now_ns + self._packet_ns)
         if plan.mode != "partial":
             return 0.0, 0.0
         # the switch's pulses are written two packets early: the force's turn, from the first

@@ -110,7 +110,8 @@ def bench(
                 # so the volts are made safe for a longer hold than a bench PC's 4 ms)
                 hal = DirectHal(shell.link.name, shell.side.link.name, hold_s=0.008, link=link)
                 device = shell.board.device
-                yield Bench(hal, clock, device, shell.device_ns, 0.5, 30_000_000, 3_000_000)
+                # (a change goes down the SyRen's line, a packet of 1.04 ms, before it acts)
+                yield Bench(hal, clock, device, shell.device_ns, 0.5, 30_000_000, 4_000_000)
         elif backend == "can-virtual":
             channel = f"contract-{os.getpid()}"
             with can_board_thread(PARAMS, "virtual", channel, settings) as can_shell:
@@ -284,7 +285,7 @@ def test_a_time_tagged_coil_command_applies_at_its_device_time(backend: str) -> 
         i_post = np.concatenate([s.i_post_A for s in batches])
         assert np.all(i_post[times < on_ns] == 0.0)  # nothing before its time
         rising = times[(times > on_ns) & (i_post > 0.0)]
-        assert rising.size and rising[0] - on_ns <= b.first_sample_ns  # the first sample after
+        assert rising.size and rising[0] - on_ns <= b.first_sample_ns, b.hal.counters()  # 1st after
         steady = i_post[times >= on_ns + b.settle_ns]
         assert steady.size and np.all(np.abs(steady - 15.0) <= max(b.current_tol_A, 1e-5))
         assert b.device.mode == "direct"
