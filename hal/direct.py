@@ -209,7 +209,7 @@ class StageLoop:
         """Both coils to new setpoints in four packets written at once — the coil that rises
         most first: [its pulse][the other's pulse][its hold][the other's hold]. The UART sends
         them back to back, so each pulse lasts exactly two packets' time whatever the host
-        does next, and its volts are solved to land on the setpoint when the hold comes."""
+        does next, and its volts are solved to land just short of the setpoint as the hold comes."""
         start = max(now_ns, self._wire_free_ns)
         order = sorted((0, 1), key=lambda k: self._model[k] - setpoints[k])
         holds = [(k, self._r * setpoints[k] / self.supply_V) for k in order]
