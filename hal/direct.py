@@ -90,6 +90,19 @@ class _Plan:
             currents = scheduled
         return currents
 
+    def anterior_at(self, t_ns: int) -> bool:
+        """The reflex's cycle is past its anterior switch at t_ns."""
+        return self.switch_ns is not None and t_ns >= self.switch_ns
+
+    def setpoints_at(self, t_ns: int) -> tuple[float, float]:
+        """(anterior, posterior) current setpoints the plan holds at t_ns, A."""
+        if self.mode == "direct":
+            return self.direct_at(t_ns)
+        if self.mode != "partial":
+            return (0.0, 0.0)
+        on = self.current_A
+        return (on, 0.0) if self.anterior_at(t_ns) else (0.0, on)
+
 
 class StageLoop:
     """The two coils' current loops and the reflex's switch, one `tick(now_ns)` per period.
@@ -309,24 +322,20 @@ class StageLoop:
         self._last_tick_ns = now_ns
 
     def _setpoints(self, plan: _Plan, now_ns: int) -> tuple[float, float]:
-        if plan.mode == "direct":  # written a packet early: the first pulse lands on time
-            return plan.direct_at(now_ns + self._packet_ns)
-        if plan.mode != "partial":
-            return 0.0, 0.0
+        if plan.mode != "partial":  # (direct: a packet early, so the first pulse lands on time)
+            return plan.setpoints_at(now_ns + self._packet_ns)
         # the switch's pulses are written two packets early: the force's turn, from the first
         # pulse to the last hold, centres on t_s as the board reflex's instant switch does
         lead_ns = 2 * self._packet_ns
-        anterior = plan.switch_ns is not None and now_ns >= plan.switch_ns - lead_ns
         impact, switch = self._seen
         if plan.impact_ns is not None and plan.impact_ns != impact:  # first tick on it
             self.posterior_delays_ns.append(now_ns - plan.impact_ns)
             impact = plan.impact_ns
-        if anterior and plan.switch_ns != switch:
+        if plan.anterior_at(now_ns + lead_ns) and plan.switch_ns != switch:
             self.anterior_delays_ns.append(now_ns + lead_ns - plan.switch_ns)  # type: ignore[operator]
             switch = plan.switch_ns
         self._seen = (impact, switch)
-        on = plan.current_A
-        return (on, 0.0) if anterior else (0.0, on)
+        return plan.setpoints_at(now_ns + lead_ns)
 
     def _advance_model(self, now_ns: int) -> np.ndarray:
         """The observer to now, each packet's volts from when the line delivered it."""
@@ -448,8 +457,8 @@ class DirectHal:
         plan, now = self.stages.plan, self.sensors.now()
         if isinstance(command, CoilCommand):
             currents = (min(command.i_ant_A, I_MAX_A), min(command.i_post_A, I_MAX_A))
-            base = plan.direct_at(now) if plan.mode == "direct" else self._in_force(plan, now)
-            later = tuple(e for e in plan.scheduled if e[0] > now) if plan.mode == "direct" else ()
+            base = plan.setpoints_at(now)
+            later = tuple(e for e in plan.scheduled if e[0] > now)
             if command.at_ns is None or command.at_ns <= now:
                 plan = _Plan("direct", direct=currents)
             else:  # from its device time on (and what was due before it stays due)
@@ -471,13 +480,6 @@ class DirectHal:
             else:  # armed: a cycle starts now, as after an impact
                 plan = _Plan("partial", current, command.t_s, None, now + round(command.t_s * NS))
         self.stages.plan = plan
-
-    def _in_force(self, plan: _Plan, now_ns: int) -> tuple[float, float]:
-        """The setpoints a reflex plan holds at now_ns."""
-        if plan.mode != "partial":
-            return (0.0, 0.0)
-        anterior = plan.switch_ns is not None and now_ns >= plan.switch_ns
-        return (plan.current_A, 0.0) if anterior else (0.0, plan.current_A)
 
     def _on_impact(self, t_ns: int) -> None:
         """An impact's frame, as it arrives: the posterior now, the anterior t_s after it."""
