@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import math
 import os
 import select
 import sys
@@ -28,7 +27,7 @@ from estimator.params import HammerParams
 from firmware_sim import protocol as p
 from firmware_sim.board import Board, Injection
 from firmware_sim.device import DeviceSettings
-from firmware_sim.shell import BoardShell, in_thread
+from firmware_sim.shell import BoardShell, StagesSide, in_thread
 from firmware_sim.syren import SyrenLine
 
 
@@ -116,13 +115,11 @@ class SerialBoard(BoardShell):
         return raw.tobytes()
 
 
-class SyrenPty:
+class SyrenPty(StagesSide):
     """SyRen stages on their own pty (firmware_sim.syren.SyrenLine), one-way as on the bench:
     nothing back. A reader thread stamps the bytes with the device time they arrive, so they
     apply then however late the board's loop comes round (a stage on the bench acts on a
-    packet as it lands). Their coils' currents go to the sensor-only board's device every
-    millisecond (what its Hall sensors read and what pulls the sphere); what the stages did
-    goes to the log."""
+    packet as it lands)."""
 
     def __init__(
         self,
@@ -132,10 +129,9 @@ class SyrenPty:
         clock: Callable[[], int],
         rt_priority: int | None = None,
     ) -> None:
-        self.line, self.link, self.board, self._clock = line, link, board, clock
+        super().__init__(board)
+        self.line, self.link, self._clock = line, link, clock
         self._rt_priority = rt_priority
-        self._pushed = (math.inf, math.inf)  # (nothing pushed yet: the first always goes)
-        self._next_push_ns = 0
         self._inbox: deque[tuple[int, bytes]] = deque()
         self._stop = threading.Event()
         self._reader = threading.Thread(target=self._read, name="syren-rx", daemon=True)
@@ -157,43 +153,16 @@ class SyrenPty:
             if chunk:
                 self._inbox.append((self._clock(), chunk))
 
-    def poll(self, now_ns: int) -> None:
-        """The bytes so far, each at its time; at every millisecond on the way, the coils'
-        currents to the device: the Hall sensors' sample, and the pull on the sphere."""
+    def run_to(self, t_ns: int) -> list[dict[str, Any]]:
         records: list[dict[str, Any]] = []
-        times: list[int] = []
-        ants: list[float] = []
-        posts: list[float] = []
-        device = self.board.device
-        while self._next_push_ns <= now_ns:
-            push_ns = self._next_push_ns
-            while self._inbox and self._inbox[0][0] <= push_ns:
-                t_ns, chunk = self._inbox.popleft()
-                records += self.line.feed(chunk, t_ns)
-            records += self.line.advance(push_ns)
-            i_ant, i_post = float(self.line.currents_A[0]), float(self.line.currents_A[1])
-            times.append(push_ns)
-            ants.append(i_ant)
-            posts.append(i_post)
-            if any(
-                abs(a - b) > _PUSH_A for a, b in zip((i_ant, i_post), self._pushed, strict=True)
-            ):
-                self._pushed = (i_ant, i_post)
-                device.advance_to(push_ns)
-                device.drive_externally(i_ant, i_post)
-            self._next_push_ns += _PUSH_NS
-        if times:
-            device.advance_to(times[-1])
-            device.sense_currents(times, ants, posts)
-        while self._inbox:
-            t_ns, chunk = self._inbox.popleft()
-            records += self.line.feed(chunk, t_ns)
-        records += self.line.advance(now_ns)
-        for record in records:
-            self.board.log(record)
+        while self._inbox and self._inbox[0][0] <= t_ns:
+            rx_ns, chunk = self._inbox.popleft()
+            records += self.line.feed(chunk, rx_ns)
+        return records + self.line.advance(t_ns)
 
-    def next_wakeup_ns(self, now_ns: int) -> int:
-        return max(now_ns, self._next_push_ns)
+    @property
+    def currents_A(self) -> tuple[float, float]:
+        return float(self.line.currents_A[0]), float(self.line.currents_A[1])
 
     def close(self) -> None:
         self._stop.set()
@@ -201,8 +170,6 @@ class SyrenPty:
 
 
 WIRE_BAUD = 38400  # the SyRen's fastest packetized rate: a packet in 1.04 ms
-_PUSH_NS = 1_000_000  # the coils' currents to the device every ms (the Hall samples' grid)…
-_PUSH_A = 1e-3  # …when they moved by more than this
 
 
 def syren_stages(

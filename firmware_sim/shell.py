@@ -6,6 +6,7 @@ lines on stdin (`{"inject": NAME, "value": X}`)."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import select
 import threading
@@ -14,7 +15,7 @@ from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -34,6 +35,65 @@ class SideLink(Protocol):
     def next_wakeup_ns(self, now_ns: int) -> int:
         """Look again by then."""
 
+    def close(self) -> None:
+        """Stop what it runs of its own."""
+
+
+_PUSH_NS = 1_000_000  # the coils' currents to the device every ms (the Hall samples' grid)…
+_PUSH_A = 1e-3  # …when they moved by more than this
+
+
+class StagesSide(ABC):
+    """Power stages beside a sensor-only board (a SideLink): what reached them applied at its
+    time, and at every millisecond on the way their coils' currents to the board's device —
+    the Hall sensors' sample, and the pull on the sphere. What the stages did goes to the log."""
+
+    def __init__(self, board: Board) -> None:
+        self.board = board
+        self._pushed = (math.inf, math.inf)  # (nothing pushed yet: the first always goes)
+        self._next_push_ns = 0
+
+    @abstractmethod
+    def run_to(self, t_ns: int) -> list[dict[str, Any]]:
+        """What reached the stages by t_ns applied at its times, their coils brought to t_ns;
+        the log records of what they did."""
+
+    @property
+    @abstractmethod
+    def currents_A(self) -> tuple[float, float]:
+        """The coils' currents now (anterior, posterior), A, signed."""
+
+    def poll(self, now_ns: int) -> None:
+        records: list[dict[str, Any]] = []
+        times: list[int] = []
+        ants: list[float] = []
+        posts: list[float] = []
+        device = self.board.device
+        while self._next_push_ns <= now_ns:
+            push_ns = self._next_push_ns
+            records += self.run_to(push_ns)
+            i_ant, i_post = self.currents_A
+            times.append(push_ns)
+            ants.append(i_ant)
+            posts.append(i_post)
+            if any(
+                abs(a - b) > _PUSH_A for a, b in zip((i_ant, i_post), self._pushed, strict=True)
+            ):
+                self._pushed = (i_ant, i_post)
+                device.advance_to(push_ns)
+                device.drive_externally(i_ant, i_post)
+            self._next_push_ns += _PUSH_NS
+        if times:
+            device.advance_to(times[-1])
+            device.sense_currents(times, ants, posts)
+        records += self.run_to(now_ns)
+        for record in records:
+            self.board.log(record)
+
+    def next_wakeup_ns(self, now_ns: int) -> int:
+        return max(now_ns, self._next_push_ns)
+
+    @abstractmethod
     def close(self) -> None:
         """Stop what it runs of its own."""
 

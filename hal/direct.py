@@ -33,6 +33,7 @@ import os
 import sys
 import threading
 import time
+from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -104,49 +105,17 @@ class _Plan:
         return (on, 0.0) if self.anterior_at(t_ns) else (0.0, on)
 
 
-class StageLoop:
-    """The two coils' current loops and the reflex's switch, one `tick(now_ns)` per period.
-    `run` ticks on its own timer until `stop`; `tick` alone is what the tests step."""
+class ReflexThread(ABC):
+    """The stage thread both kinds of power stage share: `tick(now_ns)` once a period on its
+    own timer (`run`, until `stop`) or at once when an impact's frame wakes it, the plan read
+    whole each tick, the reflex's setpoints `lead_ns` early at the anterior switch (and
+    `direct_lead_ns` early for a time-tagged command), and each switch's delay kept."""
 
-    def __init__(
-        self,
-        port: SyrenPort,
-        *,
-        supply_V: float,
-        period_s: float,
-        now_ns: Callable[[], int],
-        rt_priority: int | None = None,
-        hold_s: float = 6e-3,
-        bench: Bench | None = None,
-    ) -> None:
-        self.rt_priority, self.hold_s = rt_priority, hold_s
-        bench = bench or Bench()
-        self.port, self.supply_V, self.period_s, self._now = port, supply_V, period_s, now_ns
-        self._r, self._l, self._m = (
-            bench.resistance,
-            bench.self_inductance(),
-            bench.mutual_inductance(),
-        )
-        # the feed-forward lands each coil on its setpoint in 2 ms; the PI, near the
-        # setpoint, takes what the observer's model misses
-        self._loops = [
-            CurrentLoop(self._r, self._l, supply_V, period_s, bandwidth_Hz=20.0, horizon_s=2e-3)
-            for _ in port.addresses
-        ]
+    def __init__(self, period_s: float, now_ns: Callable[[], int], rt_priority: int | None) -> None:
+        self.period_s, self._now, self.rt_priority = period_s, now_ns, rt_priority
+        self.lead_ns = self.direct_lead_ns = 0
         self.plan = _Plan()
         self.samples: deque[CurrentSamples] = deque()
-        self._model = np.zeros(2)
-        self._model_ns: int | None = None
-        self._volts = np.zeros(2)
-        self._history: deque[tuple[int, np.ndarray]] = deque(maxlen=64)
-        self._sent: list[int | None] = [None, None]
-        self._sent_ns = [0, 0]
-        # the line: a packet's time on the wire, when it is free, and the volts on their way
-        # (device ns each applies, coil, volts)
-        self._packet_ns = round(40 * NS / port.baud)
-        self._wire_free_ns = 0
-        self._schedule: deque[tuple[int, int, float]] = deque()
-        self._targets = (0.0, 0.0)  # the setpoints the stages were last steered to
         self._last_tick_ns: int | None = None
         self.peak_gap_ns = 2 * round(period_s * NS)
         self._seen: tuple[int | None, int | None] = (None, None)  # (impact, switch) timed
@@ -157,7 +126,19 @@ class StageLoop:
         self._wake = threading.Event()  # set from the event loop's thread: tick now
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
-        self.confirmed = False  # a current the stages drove was measured
+        self.confirmed = False  # the stages are known to be there
+
+    @abstractmethod
+    def tick(self, now_ns: int) -> None:
+        """One period: the plan's setpoints to the stages."""
+
+    @abstractmethod
+    def safe_stop(self) -> None:
+        """The coils off at once (the thread is ending on an error)."""
+
+    def faults(self) -> list[str]:
+        """What the stages reported wrong since the last call (one-way stages: nothing)."""
+        return []
 
     # --- the thread ---------------------------------------------------------------------------
 
@@ -192,8 +173,84 @@ class StageLoop:
                 self.tick(self._now())
         except BaseException as err:  # (reported by the backend's next drain)
             self.error = err
-            with contextlib.suppress(Exception):  # the stages' timeout cuts them otherwise
-                self.port.stop()
+            with contextlib.suppress(Exception):  # the stages' own dead-man cuts them otherwise
+                self.safe_stop()
+
+    # --- the reflex's timing ----------------------------------------------------------------
+
+    def _time_tick(self, now_ns: int) -> None:
+        self.ticks += 1
+        if self._last_tick_ns is not None:
+            gap = now_ns - self._last_tick_ns
+            self.max_gap_ns = max(self.max_gap_ns, gap)
+            self.late_ticks += gap > 2 * self.period_s * NS
+            self.peak_gap_ns = max(gap, round(self.peak_gap_ns * _PEAK_DECAY))
+        self._last_tick_ns = now_ns
+
+    def _setpoints(self, plan: _Plan, now_ns: int) -> tuple[float, float]:
+        if plan.mode != "partial":
+            return plan.setpoints_at(now_ns + self.direct_lead_ns)
+        lead_ns = self.lead_ns
+        impact, switch = self._seen
+        if plan.impact_ns is not None and plan.impact_ns != impact:  # first tick on it
+            self.posterior_delays_ns.append(now_ns - plan.impact_ns)
+            impact = plan.impact_ns
+        if plan.anterior_at(now_ns + lead_ns) and plan.switch_ns != switch:
+            self.anterior_delays_ns.append(now_ns + lead_ns - plan.switch_ns)  # type: ignore[operator]
+            switch = plan.switch_ns
+        self._seen = (impact, switch)
+        return plan.setpoints_at(now_ns + lead_ns)
+
+
+class StageLoop(ReflexThread):
+    """The two coils' current loops and the reflex's switch, one `tick(now_ns)` per period.
+    `run` ticks on its own timer until `stop`; `tick` alone is what the tests step."""
+
+    def __init__(
+        self,
+        port: SyrenPort,
+        *,
+        supply_V: float,
+        period_s: float,
+        now_ns: Callable[[], int],
+        rt_priority: int | None = None,
+        hold_s: float = 6e-3,
+        bench: Bench | None = None,
+    ) -> None:
+        super().__init__(period_s, now_ns, rt_priority)
+        self.hold_s = hold_s
+        bench = bench or Bench()
+        self.port, self.supply_V = port, supply_V
+        self._r, self._l, self._m = (
+            bench.resistance,
+            bench.self_inductance(),
+            bench.mutual_inductance(),
+        )
+        # the feed-forward lands each coil on its setpoint in 2 ms; the PI, near the
+        # setpoint, takes what the observer's model misses
+        self._loops = [
+            CurrentLoop(self._r, self._l, supply_V, period_s, bandwidth_Hz=20.0, horizon_s=2e-3)
+            for _ in port.addresses
+        ]
+        self._model = np.zeros(2)
+        self._model_ns: int | None = None
+        self._volts = np.zeros(2)
+        self._history: deque[tuple[int, np.ndarray]] = deque(maxlen=64)
+        self._sent: list[int | None] = [None, None]
+        self._sent_ns = [0, 0]
+        # the line: a packet's time on the wire, when it is free, and the volts on their way
+        # (device ns each applies, coil, volts)
+        self._packet_ns = round(40 * NS / port.baud)
+        self._wire_free_ns = 0
+        self._schedule: deque[tuple[int, int, float]] = deque()
+        self._targets = (0.0, 0.0)  # the setpoints the stages were last steered to
+        # the switch's pulses are written two packets early: the force's turn, from the first
+        # pulse to the last hold, centres on t_s as the board reflex's instant switch does;
+        # a time-tagged command a packet early, so that its first pulse lands on time
+        self.lead_ns, self.direct_lead_ns = 2 * self._packet_ns, self._packet_ns
+
+    def safe_stop(self) -> None:
+        self.port.stop()
 
     # --- one tick -----------------------------------------------------------------------------
 
@@ -311,31 +368,6 @@ class StageLoop:
         if t_ns > at:
             model = coil_pair_step(self._r, self._l, self._m, model, volts, (t_ns - at) / NS)
         return float(model[k])
-
-    def _time_tick(self, now_ns: int) -> None:
-        self.ticks += 1
-        if self._last_tick_ns is not None:
-            gap = now_ns - self._last_tick_ns
-            self.max_gap_ns = max(self.max_gap_ns, gap)
-            self.late_ticks += gap > 2 * self.period_s * NS
-            self.peak_gap_ns = max(gap, round(self.peak_gap_ns * _PEAK_DECAY))
-        self._last_tick_ns = now_ns
-
-    def _setpoints(self, plan: _Plan, now_ns: int) -> tuple[float, float]:
-        if plan.mode != "partial":  # (direct: a packet early, so the first pulse lands on time)
-            return plan.setpoints_at(now_ns + self._packet_ns)
-        # the switch's pulses are written two packets early: the force's turn, from the first
-        # pulse to the last hold, centres on t_s as the board reflex's instant switch does
-        lead_ns = 2 * self._packet_ns
-        impact, switch = self._seen
-        if plan.impact_ns is not None and plan.impact_ns != impact:  # first tick on it
-            self.posterior_delays_ns.append(now_ns - plan.impact_ns)
-            impact = plan.impact_ns
-        if plan.anterior_at(now_ns + lead_ns) and plan.switch_ns != switch:
-            self.anterior_delays_ns.append(now_ns + lead_ns - plan.switch_ns)  # type: ignore[operator]
-            switch = plan.switch_ns
-        self._seen = (impact, switch)
-        return plan.setpoints_at(now_ns + lead_ns)
 
     def _advance_model(self, now_ns: int) -> np.ndarray:
         """The observer to now, each packet's volts from when the line delivered it."""
