@@ -17,11 +17,17 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 
 def _plant() -> None:
-    """The plant's cached kernel for the reflexes, and the coil-current samples."""
+    """The plant's cached kernel for the reflexes, the coil-current samples, the drives'
+    current loop."""
     from estimator.params import HammerParams
     from firmware_sim.device import DeviceSettings, SimDevice
 
     SimDevice(HammerParams(), DeviceSettings()).warm_up()  # (the exact detector: no signals)
+    import numpy as np
+
+    from firmware_sim.coils import pid_pair_advance  # the simulated CiA 402 drives' loop
+
+    pid_pair_advance(np.ones(8), 1.0, np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2), 0.0, 0.0)
 
 
 def _signals() -> None:

@@ -54,13 +54,27 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--can-channel", metavar="CH", help="python-can channel (with --can-interface)")
     ap.add_argument(
         "--power",
-        choices=("syren",),
+        choices=("syren", "cia402"),
         help="the host drives the power stages: the board sensor-only on its pty and two "
-        "simulated SyRen 25 stages (addresses 128 anterior, 129 posterior) on a second pty "
-        '("syren_port" in the first line; --serial-pty only)',
+        "simulated stages for the coils (--serial-pty only). syren: SyRen 25 stages "
+        '(addresses 128 anterior, 129 posterior) on a second pty ("syren_port" in the first '
+        "line); cia402: CiA 402 drives (nodes 10 anterior, 11 posterior) on a CAN bus "
+        '("drive_interface", "drive_channel", "drive_nodes" in the first line)',
     )
     ap.add_argument(
         "--syren-symlink", type=Path, help="a stable name for the SyRen pty (with --power)"
+    )
+    ap.add_argument(
+        "--drive-interface",
+        default="hammer_tcp",
+        metavar="NAME",
+        help="the CiA 402 drives' python-can interface (hammer_tcp: served here)",
+    )
+    ap.add_argument(
+        "--drive-channel",
+        default="127.0.0.1:0",
+        metavar="CH",
+        help="its channel (127.0.0.1:0: a free port, named in the first line)",
     )
     ap.add_argument("--bitrate", type=int, default=500_000, help="CAN bit rate (500000)")
     ap.add_argument("--params", type=Path, metavar="FILE", help="TOML file with a [robot] section")
@@ -101,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.can_interface and not args.can_channel:
         ap.error("--can-interface needs --can-channel")
     if args.power and not args.serial_pty:
-        ap.error("--power syren: the stages are on a pty (--serial-pty)")
+        ap.error(f"--power {args.power}: the board is sensor-only on a pty (--serial-pty)")
     ensure_writable_cache()  # before the board loads numba
     from firmware_sim.board import Board, Injection
     from firmware_sim.config_file import (
@@ -206,6 +220,27 @@ def _open(
         shell = SerialBoard(board, link)
         if not args.power:
             return shell, where, link.remove
+        if args.power == "cia402":
+            from firmware_sim.cia402 import cia402_stages
+
+            try:
+                drives, channel = cia402_stages(
+                    shell, args.drive_interface, args.drive_channel, args.bitrate
+                )
+            except OSError:
+                link.remove()
+                raise
+            where |= {
+                "drive_interface": args.drive_interface,
+                "drive_channel": channel,
+                "drive_nodes": list(drives.drives.axes),
+            }
+
+            def close_drives() -> None:
+                drives.close()
+                link.remove()
+
+            return shell, where, close_drives
         from firmware_sim.serial_board import syren_stages
 
         priority = min(args.rt_priority + 1, 99) if args.realtime else None  # above the loop

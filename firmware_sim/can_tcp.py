@@ -18,6 +18,7 @@ from __future__ import annotations
 import select
 import socket
 import struct
+import threading
 import time
 from typing import Any
 
@@ -90,6 +91,9 @@ class TcpBus(can.BusABC):
         self._listener: socket.socket | None = None
         self._peers: list[_Peer] = []
         self._inbox: list[can.Message] = []
+        # senders in several threads (a periodic heartbeat, a notifier's relay, the caller):
+        # one record at a time on each socket
+        self._lock = threading.Lock()
         if serve:
             self._listener = socket.create_server((host, port))
             self._listener.setblocking(False)
@@ -108,7 +112,8 @@ class TcpBus(can.BusABC):
         if self._listener is None and not self._peers:
             raise can.CanOperationError("hammer_tcp: the bus is gone")
         record = _pack(msg)
-        self._peers = [peer for peer in self._peers if peer.send(record)]
+        with self._lock:
+            self._peers = [peer for peer in self._peers if peer.send(record)]
         if self._listener is None and not self._peers:
             raise can.CanOperationError("hammer_tcp: the serving node is gone")
 
@@ -132,26 +137,30 @@ class TcpBus(can.BusABC):
         if self._listener is not None and self._listener in readable:
             try:
                 sock, _ = self._listener.accept()
-                self._peers.append(_Peer(sock))
             except BlockingIOError:
                 pass
+            else:
+                with self._lock:
+                    self._peers.append(_Peer(sock))
         for peer in [p for p in self._peers if p.sock in readable]:
             records = peer.records()
             if records is None:
                 peer.sock.close()
-                self._peers.remove(peer)
+                with self._lock:
+                    if peer in self._peers:
+                        self._peers.remove(peer)
                 continue
-            for record in records:
-                if self._listener is not None:  # the hub: everyone else hears it too
-                    others = [p for p in self._peers if p is not peer]
-                    for other in others:
-                        other.send(record)
-                self._inbox.append(_unpack(record))
+            if self._listener is not None:  # the hub: everyone else hears it too
+                with self._lock:
+                    for other in [p for p in self._peers if p is not peer]:
+                        other.send(b"".join(records))
+            self._inbox += [_unpack(record) for record in records]
 
     def shutdown(self) -> None:
-        for peer in self._peers:
-            peer.sock.close()
-        self._peers = []
+        with self._lock:
+            for peer in self._peers:
+                peer.sock.close()
+            self._peers = []
         if self._listener is not None:
             self._listener.close()
             self._listener = None

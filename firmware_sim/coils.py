@@ -300,6 +300,43 @@ class CoilDriver:
             left -= span
 
 
+@njit
+def pid_pair_advance(
+    c: FloatArray,
+    rate_Hz: float,
+    currents_A: FloatArray,
+    integral: FloatArray,
+    volts_V: FloatArray,
+    setpoints_A: FloatArray,
+    phase_s: float,
+    dt: float,
+) -> float:
+    """`CoilDriver.step` without the Hall noise and the derivative path (Kd = 0), in one
+    compiled call: the two PI loops at rate_Hz, their volts held between ticks and the coupled
+    pair propagated exactly over each hold. currents_A, integral and volts_V are updated in
+    place; returns the time left to the next tick (pass it back). c = CoilParams.packed()."""
+    r, la, lm, v_max, kp, ki = c[0], c[1], c[2], c[3], c[4], c[5]
+    h = 1.0 / rate_Hz
+    left = dt
+    while left > 0.0:
+        if phase_s <= 0.0:
+            for k in range(2):
+                sp, i = setpoints_A[k], currents_A[k]
+                volts_V[k], integrate = _pid_voltage(r, kp, ki, 0.0, v_max, sp, i, integral[k], 0.0)
+                if integrate:
+                    integral[k] += (sp - i) * h
+            phase_s = h
+        span = min(left, phase_s)
+        # the common and differential modes decay with L + M and L − M (coil_pair_step)
+        s0, s1 = volts_V[0] / r, volts_V[1] / r
+        common = 0.5 * (currents_A[0] - s0 + currents_A[1] - s1) * math.exp(-r * span / (la + lm))
+        diff = 0.5 * (currents_A[0] - s0 - currents_A[1] + s1) * math.exp(-r * span / (la - lm))
+        currents_A[0], currents_A[1] = s0 + common + diff, s1 + common - diff
+        phase_s -= span
+        left -= span
+    return phase_s
+
+
 def regulated_rise_time(
     params: CoilParams, target_A: float = I_MAX_A, *, seed: int = 0, t_max: float = 0.05
 ) -> float:

@@ -198,22 +198,32 @@ def board_thread(
     settings: DeviceSettings | None = None,
     injection: Injection | None = None,
     log: list[dict[str, Any]] | None = None,
-    power: bool = False,
+    power: bool | str = False,
 ) -> Iterator[SerialBoard]:
     """A board on a fresh pty, run by a thread of this process (tests, benchmarks); with
-    `power`, sensor-only, and SyRen stages on a second pty (`shell.side.link.name`)."""
+    `power`, sensor-only, and its stages: True or "syren", SyRen stages on a second pty
+    (`shell.side.link.name`); "cia402", CiA 402 drives on a python-can `virtual` bus of this
+    process (`shell.side.channel`)."""
+    if power not in (False, True, "syren", "cia402"):
+        raise ValueError(f"power = {power!r}: False, True/'syren' or 'cia402'")
     settings = settings or DeviceSettings()
     records = log if log is not None else []
-    board = Board.warmed_up(params, settings, injection or Injection(), records.append, power)
-    link = PtyLink(None)
-    link.open()
-    shell = SerialBoard(board, link)
-    side = syren_stages(shell) if power else None
-    try:
+    board = Board.warmed_up(params, settings, injection or Injection(), records.append, bool(power))
+    with contextlib.ExitStack() as stack:  # (closed in reverse: the stages, then the pty)
+        link = PtyLink(None)
+        link.open()
+        stack.callback(link.remove)
+        shell = SerialBoard(board, link)
+        if power == "cia402":
+            import uuid
+
+            from firmware_sim.cia402 import cia402_stages
+
+            drives, _ = cia402_stages(shell, "virtual", f"drives-{uuid.uuid4().hex[:8]}")
+            stack.callback(drives.close)
+        elif power:
+            syren = syren_stages(shell)
+            stack.callback(syren.link.remove)
+            stack.callback(syren.close)
         with in_thread(shell):
             yield shell
-    finally:
-        if side is not None:
-            side.close()
-            side.link.remove()
-        link.remove()
