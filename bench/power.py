@@ -1,10 +1,11 @@
-"""direct_share: the `direct` backend (the host's reflex and the stages' current loops)
-against the board's own reflex on the same simulated bench, the auto strategy 10 s each.
+"""direct_share: the `direct` backend (the host's reflex and the stages' current loops), on
+SyRen stages over their serial line and on CiA 402 drives over CAN (hammer_tcp), against the
+board's own reflex on the same simulated bench, the auto strategy 10 s each.
 
 Baseline, measured in the same run: the board reflex (`--hal serial` to a firmware_sim board
 that drives its coils itself). Each row: the share of its `v_avg_last100`, and the switching
 delays the host measured (the event's device time to the stage tick that drove the change:
-posterior from the impact edge, anterior from its t_s), at the loop rates asked."""
+posterior from the impact edge, anterior from its t_s), per stage and loop rate."""
 
 from __future__ import annotations
 
@@ -45,7 +46,9 @@ def _run(board: Board, rate_hz: float, duration_s: float) -> dict[str, Any]:
 
 
 def direct_share(
-    rates_hz: tuple[float, ...] = (1000.0, 2000.0), duration_s: float = 10.0
+    rates_hz: tuple[float, ...] = (1000.0, 2000.0),
+    duration_s: float = 10.0,
+    stages: tuple[str, ...] = ("syren", "cia402"),
 ) -> Iterator[dict[str, Any]]:
     """One row per stage and loop rate, each as soon as it is measured."""
     realtime = probe_realtime(50) is None
@@ -55,12 +58,12 @@ def direct_share(
     try:
         reflex = _run(Board.start(), 1000.0, duration_s)
         v_board = reflex["v_avg_last100"]
-        for rate in rates_hz:
-            row = _run(Board.start(power="syren"), rate, duration_s)
+        for stage, rate in ((s, r) for s in stages for r in rates_hz):
+            row = _run(Board.start(power=stage), rate, duration_s)
             v = row["v_avg_last100"]
             yield {
                 "name": "direct_share",
-                "stage": "syren",
+                "stage": stage,
                 "rate_hz": rate,
                 "value": None if v is None or not v_board else v / v_board,
                 "unit": "share",

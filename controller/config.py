@@ -160,17 +160,47 @@ CAN_LOG_SUFFIXES = (".blf", ".asc", ".log", ".csv", ".trc")  # python-can's logg
 
 
 class PowerConfig(BaseModel):
-    """`[hal.power]`: the power stages the direct backend drives (SyRen 25 on one serial line:
-    address 128 the anterior coil, 129 the posterior)."""
+    """`[hal.power]`: the power stages the direct backend drives — `kind = "syren"`: SyRen 25
+    stages on one serial line (`port`; address 128 the anterior coil, 129 the posterior);
+    `kind = "cia402"`: CiA 402 drives on a CAN bus (`interface`, `channel`, `node_ids` the
+    anterior's and the posterior's, the host's own `host_node_id` for its heartbeat)."""
 
     model_config = _Strict
-    kind: Literal["syren"] = "syren"
-    port: str
+    kind: Literal["syren", "cia402"] = "syren"
+    port: str | None = None  # syren
+    interface: str | None = None  # cia402: python-can interface (socketcan, hammer_tcp, …)
+    channel: str | None = None  # cia402: its channel
+    node_ids: tuple[Annotated[int, Field(ge=1, le=127)], Annotated[int, Field(ge=1, le=127)]] = (
+        10,
+        11,
+    )
+    host_node_id: Annotated[int, Field(ge=1, le=127)] = 1
+    bitrate: Annotated[int, Field(ge=10_000, le=1_000_000)] = 1_000_000
     supply_V: Annotated[float, Field(gt=0, le=60)] = 25.0
-    timeout_s: Annotated[float, Field(ge=0.1, le=12.7)] = 0.1  # the stages' dead-man
-    # the volts sent stay safe (within I_max) if the next packet comes this late: the host's
-    # worst tick gap and the line's delay (hal/direct.py; shorter: faster switches, and trips)
+    # the stages' dead-man: the SyRen's serial timeout, the drives' consumer heartbeat time
+    timeout_s: Annotated[float, Field(ge=0.1, le=12.7)] = 0.1
+    # syren: the volts sent stay safe (within I_max) if the next packet comes this late: the
+    # host's worst tick gap and the line's delay (hal/direct.py; shorter: faster switches,
+    # and trips)
     hold_s: Annotated[float, Field(ge=1e-3, le=0.05)] = 6e-3
+
+    @model_validator(mode="after")
+    def _where(self) -> PowerConfig:
+        if self.kind == "syren" and not self.port:
+            raise ValueError("port: kind 'syren' needs the stages' serial port (--power-port)")
+        if self.kind == "cia402" and not (self.interface and self.channel):
+            raise ValueError(
+                "interface, channel: kind 'cia402' needs the drives' CAN bus "
+                "(--power-interface NAME --power-channel CH)"
+            )
+        if self.kind == "cia402" and (
+            self.node_ids[0] == self.node_ids[1] or self.host_node_id in self.node_ids
+        ):
+            raise ValueError(
+                f"node_ids = {list(self.node_ids)}, host_node_id = {self.host_node_id}: "
+                "three different node ids"
+            )
+        return self
 
 
 class SensorLinkConfig(BaseModel):
@@ -202,8 +232,8 @@ class HalConfig(BaseModel):
             raise ValueError("hal.port: backend 'serial' needs a port (--port PORT)")
         if self.backend == "direct" and (self.power is None or self.sensors is None):
             raise ValueError(
-                "hal.power, hal.sensors: backend 'direct' needs both ([hal.power] kind, port; "
-                "[hal.sensors] port)"
+                "hal.power, hal.sensors: backend 'direct' needs both ([hal.power] kind and "
+                "port, or interface and channel; [hal.sensors] port)"
             )
         if self.backend == "can" and not (self.can_interface and self.can_channel):
             raise ValueError(
@@ -409,7 +439,10 @@ RUN_FLAGS: Flags = {
     "seed": ("loop", "seed"),
     "hal": ("hal", "backend"),
     "port": ("hal", "port"),
+    "power_kind": ("hal.power", "kind"),
     "power_port": ("hal.power", "port"),
+    "power_interface": ("hal.power", "interface"),
+    "power_channel": ("hal.power", "channel"),
     "sensors_port": ("hal.sensors", "port"),
     "baud": ("hal", "baud"),
     "can_interface": ("hal", "can_interface"),

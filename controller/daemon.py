@@ -298,12 +298,19 @@ def _backend_args(cfg: DaemonConfig, clock: VirtualClock | RealClock) -> dict[st
         )
         if cfg.hal.backend == "direct":
             assert cfg.hal.power is not None and cfg.hal.sensors is not None
+            power = cfg.hal.power
             return {
                 "sensors_port": cfg.hal.sensors.port,
-                "power_port": cfg.hal.power.port,
-                "supply_V": cfg.hal.power.supply_V,
-                "stage_timeout_s": cfg.hal.power.timeout_s,
-                "hold_s": cfg.hal.power.hold_s,
+                "kind": power.kind,
+                "power_port": power.port,
+                "power_interface": power.interface,
+                "power_channel": power.channel,
+                "node_ids": power.node_ids,
+                "host_node_id": power.host_node_id,
+                "power_bitrate": power.bitrate,
+                "supply_V": power.supply_V,
+                "stage_timeout_s": power.timeout_s,
+                "hold_s": power.hold_s,
                 "period_s": 1.0 / cfg.loop.rate_hz,
                 # the stages' thread above the loop's: its ticks are what keep the coils safe
                 "rt_priority": min(cfg.loop.rt_priority + 1, 99) if cfg.loop.realtime else None,

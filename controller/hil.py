@@ -265,7 +265,8 @@ class Board(Process):
     """`python -m firmware_sim` on a pty (`link="serial"`, with a stable symlink) or serving a
     `hammer_tcp` CAN bus on a free loopback port (`link="can"`). `params`: a TOML file with a
     `[robot]` section, or the section as a mapping; `power="syren"`: the board sensor-only and
-    two SyRen stages on a second pty (`syren_port`); `faults`: firmware_sim's fault flags
+    two SyRen stages on a second pty (`syren_port`), `power="cia402"`: two CiA 402 drives on a
+    hammer_tcp bus of their own (`drive_channel`); `faults`: firmware_sim's fault flags
     (corrupt_rate, drop_rate, delay_ms, miss_rate, stuck_laser, timing_noise_s, lost_rate,
     watchdog_ms). Call `ready()` (or use `Board.start`) before reaching it."""
 
@@ -281,8 +282,8 @@ class Board(Process):
     ) -> None:
         if link not in ("serial", "can"):
             raise ValueError(f"link = {link!r}: choose serial or can")
-        if power not in (None, "syren") or (power and link != "serial"):
-            raise ValueError(f"power = {power!r}: None, or 'syren' on the serial link")
+        if power not in (None, "syren", "cia402") or (power and link != "serial"):
+            raise ValueError(f"power = {power!r}: None, or 'syren' or 'cia402' on the serial link")
         unknown = set(faults) - set(BOARD_FAULTS)
         if unknown:
             raise TypeError(
@@ -358,14 +359,27 @@ class Board(Process):
         return str(port)
 
     @property
+    def drive_channel(self) -> str:
+        """The CiA 402 drives' hammer_tcp channel (a board started with power="cia402")."""
+        channel = self._where().get("drive_channel")
+        if channel is None:
+            raise RuntimeError(f"{self.name}: no CiA 402 drives (start it with power='cia402')")
+        return str(channel)
+
+    @property
     def protocol_version(self) -> int:
         return int(self._where()["protocol_version"])
 
     def hal_args(self) -> list[str]:
-        """The `hammer run` flags that reach this board (power="syren": the direct backend,
-        its sensor port and the stages' line)."""
+        """The `hammer run` flags that reach this board (power set: the direct backend, its
+        sensor port and the stages' line or bus)."""
         if self.link == "serial" and self.power == "syren":
             return ["--hal", "direct", "--sensors-port", self.port, "--power-port", self.syren_port]
+        if self.link == "serial" and self.power == "cia402":
+            return [
+                *("--hal", "direct", "--power-kind", "cia402", "--sensors-port", self.port),
+                *("--power-interface", "hammer_tcp", "--power-channel", self.drive_channel),
+            ]
         if self.link == "serial":
             return ["--hal", "serial", "--port", self.port]
         return ["--hal", "can", "--can-interface", "hammer_tcp", "--can-channel", self.can_channel]

@@ -37,6 +37,7 @@ from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -52,8 +53,12 @@ from hal.types import (
     CurrentSamples,
     DeviceInfo,
     Event,
+    FaultEvent,
     ImpactEvent,
 )
+
+if TYPE_CHECKING:
+    from hal.cia402 import Cia402Port
 
 NS = 1_000_000_000
 _COIL_OUTPUTS = frozenset({"reflex_partial", "coil_command"})
@@ -164,7 +169,12 @@ class ReflexThread(ABC):
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
             while not self._stop.is_set():
                 deadline += period_ns
-                wait_ns = deadline - time.monotonic_ns()
+                mono_ns = time.monotonic_ns()
+                switch_ns = self._switch_due_ns()
+                if switch_ns is not None:  # the anterior switch on its time, not a tick after
+                    at_ns = mono_ns + switch_ns - self._now()
+                    deadline = max(mono_ns, at_ns) if at_ns < deadline else deadline
+                wait_ns = deadline - mono_ns
                 if wait_ns <= 0:
                     deadline = time.monotonic_ns()  # late: the next tick a period from now
                 elif self._wake.wait(wait_ns / NS):  # an impact: its switch now, not next tick
@@ -186,6 +196,13 @@ class ReflexThread(ABC):
             self.late_ticks += gap > 2 * self.period_s * NS
             self.peak_gap_ns = max(gap, round(self.peak_gap_ns * _PEAK_DECAY))
         self._last_tick_ns = now_ns
+
+    def _switch_due_ns(self) -> int | None:
+        """When (device ns) the reflex's pending anterior switch is to be written, if any."""
+        plan = self.plan
+        if plan.mode != "partial" or plan.switch_ns is None or plan.switch_ns == self._seen[1]:
+            return None
+        return plan.switch_ns - self.lead_ns
 
     def _setpoints(self, plan: _Plan, now_ns: int) -> tuple[float, float]:
         if plan.mode != "partial":
@@ -419,11 +436,15 @@ class StageLoop(ReflexThread):
 
 @register("direct")
 class DirectHal:
+    """`kind`: "syren" (SyRen 25 stages on `power_port`) or "cia402" (CiA 402 drives, nodes
+    `node_ids`, on the CAN bus `power_interface`/`power_channel`)."""
+
     def __init__(
         self,
         sensors_port: str,
-        power_port: str,
+        power_port: str | None = None,
         *,
+        kind: str = "syren",
         supply_V: float = 25.0,
         addresses: tuple[int, int] = (128, 129),
         stage_timeout_s: float = 0.1,
@@ -431,17 +452,50 @@ class DirectHal:
         hold_s: float = 6e-3,
         rt_priority: int | None = None,
         link: LinkSettings | None = None,
+        power_interface: str | None = None,
+        power_channel: str | None = None,
+        node_ids: tuple[int, int] = (10, 11),
+        host_node_id: int = 1,
+        power_bitrate: int = 1_000_000,
     ) -> None:
         self.sensors = SerialHal(sensors_port, link=link)
-        self.power = SyrenPort(power_port, addresses, timeout_s=stage_timeout_s)
-        self.stages = StageLoop(
-            self.power,
-            supply_V=supply_V,
-            period_s=period_s,
-            now_ns=self.sensors.now,
-            rt_priority=rt_priority,
-            hold_s=hold_s,
-        )
+        self.kind = kind
+        self.power: SyrenPort | Cia402Port
+        self.stages: ReflexThread
+        if kind == "syren":
+            if power_port is None:
+                raise ValueError("kind = 'syren' needs power_port (the stages' serial line)")
+            self.power = SyrenPort(power_port, addresses, timeout_s=stage_timeout_s)
+            self.stages = StageLoop(
+                self.power,
+                supply_V=supply_V,
+                period_s=period_s,
+                now_ns=self.sensors.now,
+                rt_priority=rt_priority,
+                hold_s=hold_s,
+            )
+        elif kind == "cia402":
+            from hal.cia402 import Cia402Port, DriveLoop
+
+            if power_interface is None or power_channel is None:
+                raise ValueError("kind = 'cia402' needs power_interface and power_channel")
+            self.power = Cia402Port(
+                power_interface,
+                power_channel,
+                node_ids,
+                host_node_id=host_node_id,
+                bitrate=power_bitrate,
+                timeout_s=stage_timeout_s,
+            )
+            self.stages = DriveLoop(
+                self.power,
+                supply_V=supply_V,
+                period_s=period_s,
+                now_ns=self.sensors.now,
+                rt_priority=rt_priority,
+            )
+        else:
+            raise ValueError(f"kind = {kind!r}: choose syren or cia402")
         self._last_seq = 0
         self._switch_interval_s: float | None = None
         self.sensors.on_impact = self._on_impact
@@ -454,17 +508,23 @@ class DirectHal:
             await self.sensors.close()
             raise OSError(
                 f"{info.name}: it drives coils of its own; the direct backend wants a "
-                "sensor-only board (python -m firmware_sim --serial-pty --power syren)"
+                "sensor-only board (python -m firmware_sim --serial-pty --power syren|cia402)"
             )
-        self.power.connect()
+        try:  # (the drives' SDO exchanges block: off the event loop's thread)
+            await asyncio.get_running_loop().run_in_executor(None, self.power.connect)
+        except BaseException:
+            await self.sensors.close()
+            raise
         # a thread waiting for the GIL gets it after the switch interval (5 ms by default:
         # 26 A in a coil held at 11 V); the stage thread must not wait longer than a tick
         self._switch_interval_s = sys.getswitchinterval()
         sys.setswitchinterval(min(self._switch_interval_s, self.stages.period_s / 5))
         self.stages.start()
         caps = info.capabilities | _COIL_OUTPUTS
-        name = f"syren on {self.power.port} + {info.name}"
-        return dataclasses.replace(info, name=name, capabilities=caps, power_stage="syren")
+        if self.kind == "cia402":
+            self.stages.confirmed = True  # (they answered, and are enabled)
+        name = f"{self.kind} on {self.power.port} + {info.name}"
+        return dataclasses.replace(info, name=name, capabilities=caps, power_stage=self.kind)
 
     def now(self) -> int:
         return self.sensors.now()
@@ -483,6 +543,9 @@ class DirectHal:
             elif isinstance(event, CurrentSamples):
                 self.stages.samples.append(event)
             out.append(event)
+        for detail in self.stages.faults():  # (a drive in fault holds its coil at 0 A)
+            self.stages.plan = _Plan("off")
+            out.append(FaultEvent(self.sensors.now(), "power_stage_trip", detail))
         return out
 
     async def command(self, command: Command) -> None:

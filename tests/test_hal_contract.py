@@ -1,12 +1,14 @@
 """One contract for every HAL backend (python-can's back-to-back tests; ros2_control's mock
 hardware passing the real hardware's tests): the in-process `sim`, `serial` to a board on a
-pty, `can` to a board on python-can's `virtual` bus and on `hammer_tcp` (loopback TCP), and
+pty, `can` to a board on python-can's `virtual` bus and on `hammer_tcp` (loopback TCP),
 `direct` (the host's own reflex and current loops driving SyRen stages on a pty, a
-sensor-only board on another). Each test runs the same assertions on all five; the board
-behind the link is firmware_sim's, in a thread of this process, so the device's own state can
-be checked against what the host saw. Where `direct` differs it is by its physics, named
-in `Bench`: its currents are the stages' RL response to the host's loop (within 0.5 A of the
-setpoint, a few ms to get there), not a regulated board's step.
+sensor-only board on another) and `direct-cia402` (the host's reflex driving CiA 402 drives
+on a `virtual` bus, their own current loops). Each test runs the same assertions on all six;
+the board behind the link is firmware_sim's, in a thread of this process, so the device's
+own state can be checked against what the host saw. Where `direct` differs it is by its
+physics, named in `Bench`: its currents are the stages' response to the host's commands
+(within 0.5 A of the setpoint on the SyRen, 0.1 A on a drive's own loop, a few ms to get
+there), not a regulated board's step.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ BACKENDS = [
     "sim",
     *(
         pytest.param(b, marks=pytest.mark.realtime)
-        for b in ("serial", "can-virtual", "can-hammer_tcp", "direct")
+        for b in ("serial", "can-virtual", "can-hammer_tcp", "direct", "direct-cia402")
     ),
 ]
 # the boards are threads of this (busy) test process: a watchdog that a starved thread does
@@ -112,6 +114,23 @@ def bench(
                 device = shell.board.device
                 # (a change goes down the SyRen's line, a packet of 1.04 ms, before it acts)
                 yield Bench(hal, clock, device, shell.device_ns, 0.5, 30_000_000, 4_000_000)
+        elif backend == "direct-cia402":
+            from hal.direct import DirectHal
+
+            with board_thread(PARAMS, settings, power="cia402") as shell:
+                assert shell.side is not None
+                hal = DirectHal(
+                    shell.link.name,
+                    kind="cia402",
+                    power_interface="virtual",
+                    power_channel=shell.side.channel,  # type: ignore[attr-defined]
+                    link=link,
+                )
+                # (the drive's own loop: within 0.1 A; a frame at the next tick, the coil
+                # then 1.25 ms to turn 15 A)
+                yield Bench(
+                    hal, clock, shell.board.device, shell.device_ns, 0.1, 10_000_000, 3_000_000
+                )
         elif backend == "can-virtual":
             channel = f"contract-{os.getpid()}"
             with can_board_thread(PARAMS, "virtual", channel, settings) as can_shell:
@@ -193,7 +212,7 @@ def test_the_board_reports_what_its_microphone_heard_with_the_lasers_t_i(backend
         # (direct: the stages' first cycles from rest ramp slowly, too weak to cross the
         # beams both ways or to reach the spring, which the beam's estimate assumes: the
         # speeds and contacts from the fourth impact on)
-        settled = impacts[3:] if backend == "direct" else impacts
+        settled = impacts[3:] if backend.startswith("direct") else impacts
         timed = [e for e in settled if e.t_i_pre is not None]
         assert len(timed) >= len(settled) - 2
         for e in timed:  # CAN carries t_i in µs and speeds in mm/s
@@ -204,7 +223,7 @@ def test_the_board_reports_what_its_microphone_heard_with_the_lasers_t_i(backend
         assert len(sprung) >= len(settled) - 3
         # (direct: the device's truth misses contacts of the first weak cycles under the
         # stages' re-plans every millisecond, noted in the README: the last five, settled)
-        for e in sprung[-5:] if backend == "direct" else sprung:
+        for e in sprung[-5:] if backend.startswith("direct") else sprung:
             assert e.t_ns - 200_000_000 < e.t_spring_ns < e.t_ns
             assert np.min(np.abs(springs - e.t_spring_ns / 1e9)) < 1e-3
 
@@ -261,8 +280,8 @@ def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> No
         await b.hal.close()
         assert b.hal.coils_off
         await b.run_for(0.5, heartbeats=False)
-        assert b.device.mode == ("direct" if backend == "direct" else "off")  # (driven, at 0 A)
-        if backend == "direct":  # the stages' currents, as the sensor board last saw them
+        assert b.device.mode == ("direct" if backend.startswith("direct") else "off")  # (at 0 A)
+        if backend.startswith("direct"):  # the stages' currents, as the sensor board last saw them
             assert np.max(np.abs(b.device.stage_currents_A)) < 1e-3
         # from the impact that ended the cycle the close cut short: each bounce slower
         times, speeds = list(b.device.true_impact_ns), list(b.device.true_speeds)
@@ -310,7 +329,7 @@ def test_restart_starts_a_cycle_only_if_no_impact_came(backend: str) -> None:
 
 # (direct: the sensor-only board has no watchdog; the stages' own dead-man, tests/test_direct.py)
 @pytest.mark.parametrize(
-    "backend", [b for b in BACKENDS if getattr(b, "values", [b])[0] != "direct"]
+    "backend", [b for b in BACKENDS if not str(getattr(b, "values", [b])[0]).startswith("direct")]
 )
 def test_a_silent_host_trips_the_device_watchdog_and_the_host_hears_of_it(backend: str) -> None:
     async def go(b: Bench) -> None:

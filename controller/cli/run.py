@@ -120,9 +120,24 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
         help="direct: the sensor-only board's port ([hal.sensors] port)",
     )
     p.add_argument(
+        "--power-kind",
+        choices=("syren", "cia402"),
+        help="direct: the power stages ([hal.power] kind, default syren)",
+    )
+    p.add_argument(
         "--power-port",
         metavar="PORT",
         help="direct: the SyRen stages' serial line ([hal.power] port)",
+    )
+    p.add_argument(
+        "--power-interface",
+        metavar="NAME",
+        help="direct: the CiA 402 drives' python-can interface ([hal.power] interface)",
+    )
+    p.add_argument(
+        "--power-channel",
+        metavar="CH",
+        help="direct: the CiA 402 drives' CAN channel ([hal.power] channel)",
     )
     p.add_argument(
         "--baud", type=COUNT, metavar="N", help="serial: baud rate ([hal] baud, default 115200)"
