@@ -14,6 +14,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from controller.hil import REALTIME_ENV, Board, Daemon
+from controller.stall_witness import steal_ms
 from firmware_sim.realtime import probe_realtime
 
 GOAL = "share >= 0.95 of the board reflex's v_avg_last100, no trips"
@@ -21,6 +22,7 @@ _DELAYS = ("posterior_delay", "anterior_delay")
 
 
 def _run(board: Board, rate_hz: float, duration_s: float) -> dict[str, Any]:
+    steal0 = steal_ms()  # (what the hypervisor took meanwhile: a noisy run says so)
     try:
         daemon = Daemon(
             board=board,
@@ -42,6 +44,7 @@ def _run(board: Board, rate_hz: float, duration_s: float) -> dict[str, Any]:
             d: {q: link.get(f"{d}_{q}_us") for q in ("p50", "p99", "max")} for d in _DELAYS
         },
         "stage_max_gap_us": link.get("stage_max_gap_us"),
+        "steal_s": round((steal_ms() - steal0) / 1000, 2),
     }
 
 

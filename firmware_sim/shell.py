@@ -39,14 +39,17 @@ class SideLink(Protocol):
         """Stop what it runs of its own."""
 
 
-_PUSH_NS = 1_000_000  # the coils' currents to the device every ms (the Hall samples' grid)…
+_SAMPLE_NS = 1_000_000  # the Hall sensors sample the coils' currents every ms…
+_PUSH_NS = 250_000  # …and the pull on the sphere follows them on this grid…
 _PUSH_A = 1e-3  # …when they moved by more than this
 
 
 class StagesSide(ABC):
     """Power stages beside a sensor-only board (a SideLink): what reached them applied at its
-    time, and at every millisecond on the way their coils' currents to the board's device —
-    the Hall sensors' sample, and the pull on the sphere. What the stages did goes to the log."""
+    time, and on the way their coils' currents to the board's device — every 0.25 ms the pull
+    on the sphere (the force held between: held a ms, it lagged the current by 0.5 ms on
+    average, a share of a switch's 1–3 ms; it costs the board 2–5 % more of a core), every
+    ms the Hall sensors' sample. What the stages did goes to the log."""
 
     def __init__(self, board: Board) -> None:
         self.board = board
@@ -73,9 +76,10 @@ class StagesSide(ABC):
             push_ns = self._next_push_ns
             records += self.run_to(push_ns)
             i_ant, i_post = self.currents_A
-            times.append(push_ns)
-            ants.append(i_ant)
-            posts.append(i_post)
+            if push_ns % _SAMPLE_NS == 0:
+                times.append(push_ns)
+                ants.append(i_ant)
+                posts.append(i_post)
             if any(
                 abs(a - b) > _PUSH_A for a, b in zip((i_ant, i_post), self._pushed, strict=True)
             ):
