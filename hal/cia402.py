@@ -325,3 +325,7 @@ class DriveLoop(ReflexThread):
 
     def faults(self) -> list[str]:
         return self.port.faults()
+
+    def counters(self) -> dict[str, int]:
+        port = self.port
+        return {"drive_tpdos": port.tpdos, "drive_emcys": port.emcys}

@@ -145,6 +145,10 @@ class ReflexThread(ABC):
         """What the stages reported wrong since the last call (one-way stages: nothing)."""
         return []
 
+    def counters(self) -> dict[str, int]:
+        """What the stages said back (one-way stages: nothing)."""
+        return {}
+
     # --- the thread ---------------------------------------------------------------------------
 
     def start(self) -> None:
@@ -624,6 +628,7 @@ class DirectHal:
             "power_stage_confirmed": int(s.confirmed),
             **_delays_us("posterior_delay", s.posterior_delays_ns),
             **_delays_us("anterior_delay", s.anterior_delays_ns),
+            **s.counters(),
         }
 
     def impact_to_armed(self) -> list[ArmedTiming]:

@@ -340,6 +340,8 @@ def test_the_daemon_drives_cia402_drives_and_a_sigkill_leaves_them_to_their_hear
     assert status["power_stage"] == "cia402" and status["confirmed"] is True, status
     assert status["faults"] == [] and status["stopped_reason"] is None, status
     assert status["impacts"] > 40 and status["v_last"] > 1.2, status
+    link = status["link"]  # a TPDO from each drive on every SYNC, one SYNC a tick
+    assert link["drive_tpdos"] >= 1.5 * link["stage_ticks"] and link["drive_emcys"] == 0, link
     timeouts = {d["node"]: d for d in events if d.get("event") == "heartbeat_timeout"}
     offs = {d["node"]: d for d in events if d.get("event") == "coil_off"}
     assert set(timeouts) == {10, 11} == set(offs), events[-10:]
