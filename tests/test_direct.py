@@ -193,7 +193,7 @@ def test_the_daemon_drives_the_syren_stages_against_the_board_reflex(tmp_path: P
     """`hammer run --hal direct` over two ptys (the sensor-only board, the SyRen stages),
     the auto strategy, 8 s, against the board's own reflex on the same simulated bench for
     8 s: no fault, the stages confirmed by the current they drove, the share of the board's
-    v_avg_last100 above 0.8 (0.89 measured: see README), the switching delays within a few
+    v_avg_last100 above 0.8 (0.90–0.915 measured: see README), the switching delays within a few
     ticks."""
     board = Board.start("serial", workdir=tmp_path)
     try:
