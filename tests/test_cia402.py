@@ -313,34 +313,6 @@ def test_a_drive_that_does_not_answer_is_named() -> None:
 
 
 @pytest.mark.realtime
-def test_the_daemon_on_cia402_drives_reaches_nine_tenths_of_the_board_reflex(
-    tmp_path: Path,
-) -> None:
-    """The auto strategy 8 s on the board's own reflex, then 8 s on the drives (the same
-    simulated bench, the host's reflex over the pty and `hammer_tcp`): the share of the
-    board's v_avg_last100 above 0.9 (0.941–0.962 measured: README), no fault, the drives
-    stopped by the host at the end (no heartbeat timeout), the switches within a few ticks."""
-    board = Board.start("serial", workdir=tmp_path)
-    try:
-        code, reflex = Daemon(board=board, duration=8, strategy="auto", telemetry=False).finish()
-    finally:
-        board.stop()
-    assert code == 0 and reflex["v_avg_last100"] > 1.3
-    drives = Board.start("serial", workdir=tmp_path, power="cia402")
-    try:
-        code, direct = Daemon(board=drives, duration=8, strategy="auto", telemetry=False).finish()
-    finally:
-        drives.stop()
-    assert code == 0 and direct["faults"] == [], direct["faults"]
-    share = direct["v_avg_last100"] / reflex["v_avg_last100"]
-    assert share > 0.9, share
-    link = direct["link"]
-    assert link["posterior_delay_p50_us"] < 3_000 and link["anterior_delay_p50_us"] < 1_000
-    assert direct["coils_off_at_exit"]
-    assert [d for d in drives.events() if d.get("event") in ("heartbeat_timeout", "fault")] == []
-
-
-@pytest.mark.realtime
 def test_the_daemon_drives_cia402_drives_and_a_sigkill_leaves_them_to_their_heartbeat(
     tmp_path: Path,
 ) -> None:

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -188,19 +189,27 @@ def test_a_silent_host_leaves_the_stages_to_their_own_timeout() -> None:
         )  # 100 ms after the last packet, which came ≤ 20 ms before
 
 
-@pytest.mark.realtime
-def test_the_daemon_drives_the_syren_stages_against_the_board_reflex(tmp_path: Path) -> None:
-    """`hammer run --hal direct` over two ptys (the sensor-only board, the SyRen stages),
-    the auto strategy, 8 s, against the board's own reflex on the same simulated bench for
-    8 s: no fault, the stages confirmed by the current they drove, the share of the board's
-    v_avg_last100 above 0.8 (0.90–0.915 measured: see README), the switching delays within a few
-    ticks."""
-    board = Board.start("serial", workdir=tmp_path)
+@pytest.fixture(scope="module")
+def board_reflex(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The auto strategy 8 s on the board's own reflex: the summary the direct backend's
+    shares are measured against (the same simulated bench)."""
+    board = Board.start("serial", workdir=tmp_path_factory.mktemp("reflex"))
     try:
         code, reflex = Daemon(board=board, duration=8, strategy="auto", telemetry=False).finish()
     finally:
         board.stop()
     assert code == 0 and reflex["v_avg_last100"] > 1.3
+    return reflex
+
+
+@pytest.mark.realtime
+def test_the_daemon_drives_the_syren_stages_against_the_board_reflex(
+    tmp_path: Path, board_reflex: dict[str, Any]
+) -> None:
+    """`hammer run --hal direct` over two ptys (the sensor-only board, the SyRen stages),
+    the auto strategy, 8 s, against the board's own reflex: no fault, the stages confirmed by
+    the current they drove, the share of the board's v_avg_last100 above 0.8 (0.90–0.915
+    measured: see README), the switching delays within a few ticks."""
     stages = Board.start("serial", workdir=tmp_path, power="syren")
     try:
         daemon = Daemon(board=stages, duration=8, strategy="auto")
@@ -212,7 +221,7 @@ def test_the_daemon_drives_the_syren_stages_against_the_board_reflex(tmp_path: P
         stages.stop()
     assert code == 0 and direct["faults"] == [], direct["faults"]
     assert status["power_stage"] == "syren" and status["confirmed"] is True
-    share = direct["v_avg_last100"] / reflex["v_avg_last100"]
+    share = direct["v_avg_last100"] / board_reflex["v_avg_last100"]
     assert share > 0.8, share
     link = direct["link"]
     assert link["posterior_delay_p50_us"] < 3_000 and link["anterior_delay_p50_us"] < 2_000
@@ -220,6 +229,29 @@ def test_the_daemon_drives_the_syren_stages_against_the_board_reflex(tmp_path: P
     assert direct["coils_off_at_exit"]
     cuts = [d for d in stages.events() if d.get("event") == "serial_timeout"]
     assert cuts == []  # the host drove them to the end, and stopped them itself
+
+
+@pytest.mark.realtime
+def test_the_daemon_on_cia402_drives_reaches_nine_tenths_of_the_board_reflex(
+    tmp_path: Path, board_reflex: dict[str, Any]
+) -> None:
+    """`hammer run --hal direct --power-kind cia402` (the sensor-only board on a pty, two
+    CiA 402 drives on `hammer_tcp`), the auto strategy, 8 s, against the board's own reflex:
+    the share of its v_avg_last100 above 0.9 (0.941–0.962 measured: README), no fault, the
+    drives stopped by the host at the end (no heartbeat timeout), the switches within a few
+    ticks. (The drives themselves, and their SIGKILL test: tests/test_cia402.py.)"""
+    drives = Board.start("serial", workdir=tmp_path, power="cia402")
+    try:
+        code, direct = Daemon(board=drives, duration=8, strategy="auto", telemetry=False).finish()
+    finally:
+        drives.stop()
+    assert code == 0 and direct["faults"] == [], direct["faults"]
+    share = direct["v_avg_last100"] / board_reflex["v_avg_last100"]
+    assert share > 0.9, share
+    link = direct["link"]
+    assert link["posterior_delay_p50_us"] < 3_000 and link["anterior_delay_p50_us"] < 1_000
+    assert direct["coils_off_at_exit"]
+    assert [d for d in drives.events() if d.get("event") in ("heartbeat_timeout", "fault")] == []
 
 
 @pytest.mark.realtime
