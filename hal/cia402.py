@@ -82,12 +82,12 @@ class Cia402Port:
         self.port = f"{interface}:{channel}"
         self._network: canopen.Network | None = None
         self._nodes: list[canopen.RemoteNode] = []
-        self._permille_per_A = 1000.0 / I_MAX_A
+        self._permille_per_A = {n: 1000.0 / I_MAX_A for n in node_ids}  # (each its rating)
         self._lock = threading.Lock()  # what the bus's thread reports, read by the event loop
         self._faults: list[str] = []
         self._heard: dict[int, float] = {}  # node → its last heartbeat, monotonic s
-        self.statuswords: dict[int, int] = {}
-        self.actual_A: dict[int, float] = {}
+        self.statuswords: dict[int, int] = {}  # node → its last TPDO's statusword…
+        self.actual_mA: dict[int, int] = {}  # …and current
         self.tpdos = self.emcys = 0
         self._silent: set[int] = set()  # drives already reported silent
 
@@ -138,7 +138,7 @@ class Cia402Port:
                 f"{name}: rated current 0x6075 = {rated_mA} mA, rated torque 0x6076 = "
                 f"{rated_torque}: a coil drive has torque = current (set them equal)"
             )
-        self._permille_per_A = 1e6 / rated_mA
+        self._permille_per_A[node_id] = 1e6 / rated_mA
         for comm, mapping, expected, cob in (
             (0x1400, 0x1600, RPDO1_MAP, 0x200),
             (0x1800, 0x1A00, TPDO1_MAP, 0x180),
@@ -156,7 +156,7 @@ class Cia402Port:
         if self._u(node, 0x1800, 2, 1) != 1:
             raise OSError(f"{name}: TPDO 1 must be sent on every SYNC (0x1800 sub 2 = 1)")
         node.sdo.download(0x6060, 0, struct.pack("<b", PROFILE_TORQUE))
-        max_permille = min(1000, round(I_MAX_A * self._permille_per_A))
+        max_permille = min(1000, round(I_MAX_A * self._permille_per_A[node_id]))
         node.sdo.download(0x6072, 0, struct.pack("<H", max_permille))
         node.sdo.download(0x1017, 0, struct.pack("<H", round(self.heartbeat_s * 1000)))
         consumer = (self.host_node_id << 16) | round(self.timeout_s * 1000)
@@ -204,7 +204,7 @@ class Cia402Port:
         with self._lock:
             self.tpdos += 1
             self.statuswords[node] = statusword
-            self.actual_A[node] = permille / self._permille_per_A
+            self.actual_mA[node] = round(permille / self._permille_per_A[node] * 1000)
             if drive_state(statusword) == "fault" and not any(
                 f.startswith(f"drive {node}:") for f in self._faults
             ):
@@ -233,7 +233,8 @@ class Cia402Port:
         """RPDO 1 to each drive: its coil's current (A) as the target."""
         network = self._need()
         for node_id, current in zip(self.node_ids, currents_A, strict=True):
-            permille = max(-32768, min(32767, round(current * self._permille_per_A)))
+            permille = round(current * self._permille_per_A[node_id])
+            permille = max(-32768, min(32767, permille))
             network.send_message(0x200 + node_id, struct.pack("<Hh", control, permille))
 
     def sync(self) -> None:
@@ -260,6 +261,10 @@ class Cia402Port:
             self.drive((0.0, 0.0), SHUTDOWN)
 
     def close(self) -> None:
+        """A clean stop: each drive shut down (0 A) and seen so, its watch on the host's
+        heartbeat lifted, the nodes pre-operational — so that the drives do not fault 100 ms
+        later for a host that left on purpose. A drive that does not answer is left to its
+        dead-man."""
         network, self._network = self._network, None
         if network is None:
             return
@@ -267,7 +272,12 @@ class Cia402Port:
             if network.bus is not None:
                 for node_id in self.node_ids:
                     network.send_message(0x200 + node_id, struct.pack("<Hh", SHUTDOWN, 0))
-        except (can.CanError, RuntimeError):
+                for node_id, node in zip(self.node_ids, self._nodes, strict=True):
+                    node.sdo.download(0x6040, 0, struct.pack("<H", SHUTDOWN))
+                    self._wait_state(node_id, node, "ready_to_switch_on")
+                    node.sdo.download(0x1016, 1, struct.pack("<I", 0))
+                network.nmt.send_command(0x80)
+        except (can.CanError, RuntimeError, OSError, SdoAbortedError, SdoCommunicationError):
             pass  # (the drives' dead-man takes it from here)
         finally:
             network.disconnect()
@@ -328,4 +338,9 @@ class DriveLoop(ReflexThread):
 
     def counters(self) -> dict[str, int]:
         port = self.port
-        return {"drive_tpdos": port.tpdos, "drive_emcys": port.emcys}
+        return {
+            "drive_tpdos": port.tpdos,
+            "drive_emcys": port.emcys,
+            **{f"drive_{n}_statusword": w for n, w in port.statuswords.items()},
+            **{f"drive_{n}_current_mA": i for n, i in port.actual_mA.items()},
+        }

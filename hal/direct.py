@@ -606,8 +606,8 @@ class DirectHal:
         self.stages.stop()
         if self._switch_interval_s is not None:
             sys.setswitchinterval(self._switch_interval_s)
-        try:
-            self.power.close()
+        try:  # (the drives' clean stop is SDO: off the event loop's thread)
+            await asyncio.get_running_loop().run_in_executor(None, self.power.close)
         finally:
             await self.sensors.close()
 

@@ -342,6 +342,9 @@ def test_the_daemon_drives_cia402_drives_and_a_sigkill_leaves_them_to_their_hear
     assert status["impacts"] > 40 and status["v_last"] > 1.2, status
     link = status["link"]  # a TPDO from each drive on every SYNC, one SYNC a tick
     assert link["drive_tpdos"] >= 1.5 * link["stage_ticks"] and link["drive_emcys"] == 0, link
+    assert {link["drive_10_statusword"] & 0x6F, link["drive_11_statusword"] & 0x6F} == {0x27}
+    # the drives' own currents: one at 15 A, the other at 0 (turning over, they cross at 7.5)
+    assert max(link["drive_10_current_mA"], link["drive_11_current_mA"]) > 7_000, link
     timeouts = {d["node"]: d for d in events if d.get("event") == "heartbeat_timeout"}
     offs = {d["node"]: d for d in events if d.get("event") == "coil_off"}
     assert set(timeouts) == {10, 11} == set(offs), events[-10:]

@@ -245,6 +245,7 @@ def test_the_daemon_on_cia402_drives_against_the_board_reflex(
     drives = Board.start("serial", workdir=tmp_path, power="cia402")
     try:
         code, direct = Daemon(board=drives, duration=8, strategy="auto", telemetry=False).finish()
+        time.sleep(0.3)  # (past the drives' 100 ms heartbeat watch: lifted by the clean stop)
     finally:
         drives.stop()
     assert code == 0 and direct["faults"] == [], direct["faults"]
