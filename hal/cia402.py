@@ -89,12 +89,15 @@ class Cia402Port:
         self.statuswords: dict[int, int] = {}  # node → its last TPDO's statusword…
         self.actual_mA: dict[int, int] = {}  # …and current
         self.tpdos = self.emcys = 0
-        self._silent: set[int] = set()  # drives already reported silent
+        self._silent: set[int] = set()  # drives already reported silent…
+        self._faulted: set[int] = set()  # …and in fault
 
     # --- connect ------------------------------------------------------------------------------
 
     def connect(self) -> None:
         """Configure and enable both drives; OSError naming the drive and what is wrong."""
+        self._faulted.clear()  # (a connect resets the drives' faults)
+        self._silent.clear()
         network = canopen.Network()
         network.NOTIFIER_CYCLE = 0.05  # (its thread ends within this at close)
         try:
@@ -205,9 +208,8 @@ class Cia402Port:
             self.tpdos += 1
             self.statuswords[node] = statusword
             self.actual_mA[node] = round(permille / self._permille_per_A[node] * 1000)
-            if drive_state(statusword) == "fault" and not any(
-                f.startswith(f"drive {node}:") for f in self._faults
-            ):
+            if drive_state(statusword) == "fault" and node not in self._faulted:
+                self._faulted.add(node)  # (once, and not after its EMCY said why)
                 self._faults.append(f"drive {node}: in fault (statusword 0x{statusword:04X})")
 
     def _on_emcy(self, can_id: int, data: bytearray, timestamp: float) -> None:
@@ -218,6 +220,7 @@ class Cia402Port:
             return  # (error reset)
         with self._lock:
             self.emcys += 1
+            self._faulted.add(can_id - 0x80)
             self._faults.append(
                 f"drive {can_id - 0x80}: EMCY 0x{code:04X} "
                 f"({canopen.emcy.EmcyError(code, register, b'', timestamp).get_desc()})"
@@ -317,11 +320,7 @@ class DriveLoop(ReflexThread):
         self.samples.clear()  # (the drives run the current loop: the host needs no samples)
         setpoints = self._setpoints(plan, now_ns)
         if self._sent is None or setpoints != self._sent or now_ns - self._sent_ns > _KEEPALIVE_NS:
-            if (
-                self._sent is not None
-                and max(abs(a - b) for a, b in zip(setpoints, self._sent, strict=True)) > 3.0
-            ):
-                self.switches += 1
+            self.switches += self._sent is not None and self._is_switch(setpoints, self._sent)
             self.port.drive(setpoints)
             self._sent, self._sent_ns = setpoints, now_ns
             self.packets += 2

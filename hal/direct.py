@@ -201,6 +201,11 @@ class ReflexThread(ABC):
             self.peak_gap_ns = max(gap, round(self.peak_gap_ns * _PEAK_DECAY))
         self._last_tick_ns = now_ns
 
+    @staticmethod
+    def _is_switch(setpoints: tuple[float, float], before: tuple[float, float]) -> bool:
+        """A setpoint moved by more than a trim: the reflex switched (or a command came)."""
+        return any(abs(a - b) > _SWITCH_A for a, b in zip(setpoints, before, strict=True))
+
     def _switch_due_ns(self) -> int | None:
         """When (device ns) the reflex's pending anterior switch is to be written, if any."""
         plan = self.plan
@@ -288,7 +293,7 @@ class StageLoop(ReflexThread):
             for loop in self._loops:
                 loop.reset()
             packets = [(k, 0.0) for k in (0, 1) if self._sent[k] != STOP]
-        elif any(abs(a - b) > _SWITCH_A for a, b in zip(setpoints, self._targets, strict=True)):
+        elif self._is_switch(setpoints, self._targets):
             packets = self._switch(setpoints, now_ns)
         else:
             packets = self._trim(setpoints, now_ns)
