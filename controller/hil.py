@@ -449,6 +449,7 @@ class Telemetry:
         prefix = f"hammer/{bench_id}/"
         self._prefix = prefix
         self._miss_listeners: list[Any] = []
+        self._closed = False
         there = bool(connect) and bench_id_taken(self.session, bench_id)  # a late joiner
         self._subs: list[Any] = [
             self._records_subscriber(prefix + kind, there) for kind in RECORD_KINDS
@@ -537,6 +538,10 @@ class Telemetry:
             time.sleep(0.01)
 
     def close(self) -> None:
+        """Undeclare and close the session (once: a second call does nothing)."""
+        if self._closed:
+            return
+        self._closed = True
         try:
             for listener in self._miss_listeners:
                 listener.undeclare()
@@ -652,8 +657,12 @@ class Daemon(Process):
         return self.docs()
 
     def summary(self, timeout: float = 300.0) -> dict[str, Any]:
-        """The run's summary (`--summary-json -`), once it has exited."""
+        """The run's summary (`--summary-json -`), once it has exited; its records stay
+        readable, the session that took them is closed (its callback threads, not daemonic,
+        held the interpreter's exit otherwise)."""
         self.wait(timeout)
+        if self.telemetry is not None:
+            self.telemetry.close()
         text = "\n".join(self.lines("stdout"))
         try:
             doc: dict[str, Any] = json.loads(text)

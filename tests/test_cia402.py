@@ -321,6 +321,7 @@ def test_the_daemon_drives_cia402_drives_and_a_sigkill_leaves_them_to_their_hear
     0.95 of it measured over 10 s: README), no fault, the drives confirmed; then SIGKILL: each
     drive faults 100 ms after the host's last heartbeat and its coil is at 0 A 2 ms later."""
     board = Board.start("serial", workdir=tmp_path, power="cia402")
+    daemon = None
     try:
         daemon = Daemon(board=board, duration=60, strategy="auto", telemetry=True)
         daemon.ready()
@@ -336,6 +337,8 @@ def test_the_daemon_drives_cia402_drives_and_a_sigkill_leaves_them_to_their_hear
             time.sleep(0.02)
         events = board.events()
     finally:
+        if daemon is not None:
+            daemon.stop()  # (its telemetry's session too: its threads hold the exit)
         board.stop()
     assert status["power_stage"] == "cia402" and status["confirmed"] is True, status
     assert status["faults"] == [] and status["stopped_reason"] is None, status

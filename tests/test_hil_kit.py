@@ -131,3 +131,24 @@ def test_a_misspelt_daemon_flag_is_refused_naming_the_choices() -> None:
 
     with pytest.raises(TypeError, match="t_s"):
         Daemon(strategy="partial", t_sss=0.03, telemetry=False)
+
+
+def test_a_finished_daemon_leaves_no_thread_to_hold_the_exit() -> None:
+    """A test that reads a daemon's summary without stopping it: its telemetry session's
+    callback threads (not daemonic) are gone with the summary, or a one-process pytest run
+    hangs at its exit; the records stay readable."""
+    import threading
+
+    from controller.hil import Daemon
+
+    before = set(threading.enumerate())
+    daemon = Daemon(strategy="auto", impacts=50)
+    try:
+        daemon.ready()
+        summary = daemon.summary(timeout=120)
+        left = [t.name for t in threading.enumerate() if t not in before and not t.daemon]
+    finally:
+        daemon.stop()  # (what a test that fails before its summary has to do)
+    assert left == []  # (9 `pyo3-closure` threads, before the summary closed the session)
+    assert summary["impacts"] == 50
+    assert daemon.telemetry is not None and len(daemon.telemetry.impacts()) == 50
