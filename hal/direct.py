@@ -72,6 +72,7 @@ _SWITCH_A = 3.0  # a setpoint moved more than this: a switch (the pulses), not a
 _CONFIRM_A = 1.0  # a measured current above this: the stages are there
 _KEEPALIVE_S = 0.02  # an unchanged drive is resent this often (the stages' timeout ≥ 100 ms)
 _DELAYS_KEPT = 4096
+_LATE_SWITCH_NS = 10_000_000  # a posterior switch this late: the coil pulled the rebound back
 
 
 @dataclass(frozen=True)
@@ -126,6 +127,7 @@ class ReflexThread(ABC):
         self._seen: tuple[int | None, int | None] = (None, None)  # (impact, switch) timed
         self.posterior_delays_ns: deque[int] = deque(maxlen=_DELAYS_KEPT)
         self.anterior_delays_ns: deque[int] = deque(maxlen=_DELAYS_KEPT)
+        self.posterior_switched = self.posterior_late = 0  # all of them, not the last kept
         self.ticks = self.late_ticks = self.packets = self.max_gap_ns = self.switches = 0
         self._stop = threading.Event()
         self._wake = threading.Event()  # set from the event loop's thread: tick now
@@ -219,7 +221,10 @@ class ReflexThread(ABC):
         lead_ns = self.lead_ns
         impact, switch = self._seen
         if plan.impact_ns is not None and plan.impact_ns != impact:  # first tick on it
-            self.posterior_delays_ns.append(now_ns - plan.impact_ns)
+            delay_ns = now_ns - plan.impact_ns
+            self.posterior_delays_ns.append(delay_ns)
+            self.posterior_switched += 1
+            self.posterior_late += delay_ns >= _LATE_SWITCH_NS
             impact = plan.impact_ns
         if plan.anterior_at(now_ns + lead_ns) and plan.switch_ns != switch:
             self.anterior_delays_ns.append(now_ns + lead_ns - plan.switch_ns)  # type: ignore[operator]
@@ -632,6 +637,8 @@ class DirectHal:
             # one-way stages: there only once a current they drove was measured
             "power_stage_confirmed": int(s.confirmed),
             **_delays_us("posterior_delay", s.posterior_delays_ns),
+            "posterior_switches": s.posterior_switched,
+            "posterior_late_switches": s.posterior_late,
             **_delays_us("anterior_delay", s.anterior_delays_ns),
             **s.counters(),
         }

@@ -16,6 +16,7 @@ import functools
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -99,6 +100,18 @@ def _host_stalled(item: pytest.Item) -> bool:
     attempt of `item` (setup to teardown)?"""
     witness, stalls = _attempt_stalls(item)
     return witness.realtime and any(s.late_ns >= STALL_BUDGET_MS * 1e6 for s in stalls)
+
+
+@pytest.fixture
+def host_stalls() -> Callable[[int, int], list[Stall]]:
+    """The stalls the witness saw between two CLOCK_MONOTONIC ns, where it saw them from
+    SCHED_FIFO (a normal witness's lateness is the tests' own load too: none then)."""
+
+    def between(t0_ns: int, t1_ns: int) -> list[Stall]:
+        witness = StallWitness(Path(os.environ[STALL_LOG_ENV]))
+        return witness.stalls(t0_ns, t1_ns) if witness.realtime else []
+
+    return between
 
 
 @pytest.hookimpl(tryfirst=True)

@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,7 @@ import numpy as np
 import pytest
 
 from controller.hil import Board, Daemon
+from controller.stall_witness import Stall
 from estimator.bench_coils import Bench
 from estimator.params import HammerParams
 from firmware_sim.coils import CoilParams
@@ -189,6 +191,14 @@ def test_a_silent_host_leaves_the_stages_to_their_own_timeout() -> None:
         )  # 100 ms after the last packet, which came ≤ 20 ms before
 
 
+def _switches_stalls_made_late(stalls: list[Stall], cycle_ns: int) -> int:
+    """How many posterior switches the host's stalls can have made 10 ms late: a switch is
+    written within 2 ms of its impact, so a stall of L ≥ 8 ms makes late those of the impacts
+    from 2 ms before it began to 10 ms before it ended, a window of L − 8 ms: one, and one more
+    for each shortest cycle of the run (`cycle_ns`) the window holds."""
+    return sum(1 + (s.late_ns - 8 * MS) // cycle_ns for s in stalls if s.late_ns >= 8 * MS)
+
+
 @pytest.fixture(scope="module")
 def board_reflex(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """The auto strategy 8 s on the board's own reflex: the summary the direct backend's
@@ -204,20 +214,28 @@ def board_reflex(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
 @pytest.mark.realtime
 def test_the_daemon_drives_the_syren_stages_against_the_board_reflex(
-    tmp_path: Path, board_reflex: dict[str, Any]
+    tmp_path: Path, board_reflex: dict[str, Any], host_stalls: Callable[[int, int], list[Stall]]
 ) -> None:
     """`hammer run --hal direct` over two ptys (the sensor-only board, the SyRen stages),
     the auto strategy, 8 s, against the board's own reflex: no fault, the stages confirmed by
     the current they drove, the share of the board's v_avg_last100 above 0.8 (0.90–0.915
-    measured: see README), the switching delays within a few ticks."""
+    measured: see README), the switching delays within a few ticks: a posterior switch 10 ms
+    late in at most 1 % of the impacts, besides those the host's own stalls account for."""
     stages = Board.start("serial", workdir=tmp_path, power="syren")
+    daemon = None
     try:
         daemon = Daemon(board=stages, duration=8, strategy="auto")
         daemon.ready()
+        t0_ns = time.monotonic_ns()
         time.sleep(3.0)
         status = daemon.cmd("status")
         code, direct = daemon.finish()
+        stalls = host_stalls(t0_ns, time.monotonic_ns())
+        assert daemon.telemetry is not None
+        impacts_t = [r["t"] for r in daemon.telemetry.impacts()]
     finally:
+        if daemon is not None:
+            daemon.stop()  # (its telemetry's session too: its threads hold the exit)
         stages.stop()
     assert code == 0 and direct["faults"] == [], direct["faults"]
     assert status["power_stage"] == "syren" and status["confirmed"] is True
@@ -225,7 +243,9 @@ def test_the_daemon_drives_the_syren_stages_against_the_board_reflex(
     assert share > 0.8, share
     link = direct["link"]
     assert link["posterior_delay_p50_us"] < 3_000 and link["anterior_delay_p50_us"] < 2_000
-    assert link["posterior_delay_p99_us"] < 10_000  # (a stalled tick or a late detection)
+    cycle_ns = round(float(np.diff(impacts_t).min()) * 1e9)  # (a lost record: a longer one)
+    late = link["posterior_late_switches"] - _switches_stalls_made_late(stalls, cycle_ns)
+    assert late <= 0.01 * link["posterior_switches"], (link, stalls)  # (a stalled tick…)
     assert direct["coils_off_at_exit"]
     cuts = [d for d in stages.events() if d.get("event") == "serial_timeout"]
     assert cuts == []  # the host drove them to the end, and stopped them itself
