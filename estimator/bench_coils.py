@@ -38,6 +38,16 @@ def coil_resistance(turns: float, r_in: float, r_out: float, wire_area: float) -
 
 
 @dataclass(frozen=True)
+class CoilCircuit:
+    """The coil pair as a circuit: each coil's resistance and self-inductance and their
+    mutual inductance, Ω, H, H (a `Bench`'s takes a second to integrate: compute it once)."""
+
+    resistance_ohm: float
+    self_inductance_H: float
+    mutual_H: float
+
+
+@dataclass(frozen=True)
 class Bench:
     """Two Table 5.1 coils, `gap` m face to face, centred on z = 0 (posterior at −z)."""
 
@@ -65,6 +75,9 @@ class Bench:
 
     def mutual_inductance(self, n: int = 16) -> float:
         return coil_mutual_inductance(self.posterior, self.anterior, n)
+
+    def circuit(self) -> CoilCircuit:
+        return CoilCircuit(self.resistance, self.self_inductance(), self.mutual_inductance())
 
     def axis_field(self, i_ant: float, i_post: float, z: npt.ArrayLike) -> tuple[Array, Array]:
         """B_z and dB_z/dz on the axis (closed form), T and T/m."""

@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from estimator.bench_coils import I_MAX_A, Bench, coil_pair_step
+from estimator.bench_coils import I_MAX_A, Bench, CoilCircuit, coil_pair_step
 from hal.base import register
 from hal.link import LinkSettings
 from hal.serial import SerialHal
@@ -246,17 +246,13 @@ class StageLoop(ReflexThread):
         now_ns: Callable[[], int],
         rt_priority: int | None = None,
         hold_s: float = 6e-3,
-        bench: Bench | None = None,
+        circuit: CoilCircuit | None = None,
     ) -> None:
         super().__init__(period_s, now_ns, rt_priority)
         self.hold_s = hold_s
-        bench = bench or Bench()
+        c = circuit or Bench().circuit()
         self.port, self.supply_V = port, supply_V
-        self._r, self._l, self._m = (
-            bench.resistance,
-            bench.self_inductance(),
-            bench.mutual_inductance(),
-        )
+        self._r, self._l, self._m = c.resistance_ohm, c.self_inductance_H, c.mutual_H
         # the feed-forward lands each coil on its setpoint in 2 ms; the PI, near the
         # setpoint, takes what the observer's model misses
         self._loops = [
@@ -368,14 +364,24 @@ class StageLoop(ReflexThread):
         return volts
 
     def _trim(self, setpoints: tuple[float, float], now_ns: int) -> list[tuple[int, float]]:
-        """One packet a tick at most (the line carries ~960 a second): the coils in turn, each
-        its loop's duty, capped for a held packet; an unchanged drive again every 20 ms."""
+        """One coil a tick at most (the line carries ~960 packets a second), in turn: its
+        loop's duty, capped for a held packet; an unchanged drive again every 20 ms. A duty
+        whose volts, held, would take the coil past ±I_max is followed on the line by the
+        loop's steady one: the UART ends it after one packet's time, whatever the host does
+        next (a stalled host no longer holds it)."""
+        band = self._r * I_MAX_A / self.supply_V
         for k in (self.ticks % 2, 1 - self.ticks % 2):
             i, v = float(self._model[k]), float(self._volts[k])
-            duty = self._safe(self._loops[k].duty(setpoints[k], i), i, v)
+            loop = self._loops[k]
+            duty = self._safe(loop.duty(setpoints[k], i), i, v)
             stale = now_ns - self._sent_ns[k] > _KEEPALIVE_S * NS
             if drive_data(duty) != self._sent[k] or stale:
-                return [(k, duty)]
+                if abs(duty) <= band:
+                    return [(k, duty)]
+                held = self._short(
+                    max(-band, min(band, loop.steady_duty(setpoints[k]))) * self.supply_V
+                )
+                return [(k, duty), (k, held / self.supply_V)]
         return []
 
     def _send(self, packets: list[tuple[int, float]], now_ns: int) -> None:

@@ -122,6 +122,13 @@ class CurrentLoop:
             self.integral_A_s += error * self.period_s
         return max(-1.0, min(1.0, duty))
 
+    def steady_duty(self, setpoint_A: float) -> float:
+        """The duty that holds the setpoint once there: I·R and what the integrator learned
+        of the coil (a resistance off the model's)."""
+        omega = 2.0 * math.pi * self.bandwidth_Hz
+        ki = self.resistance_ohm * omega / 10.0
+        return (setpoint_A * self.resistance_ohm + ki * self.integral_A_s) / self.supply_V
+
     def reset(self) -> None:
         self.integral_A_s = 0.0
 

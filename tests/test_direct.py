@@ -20,7 +20,7 @@ import pytest
 
 from controller.hil import Board, Daemon
 from controller.stall_witness import Stall
-from estimator.bench_coils import Bench
+from estimator.bench_coils import Bench, CoilCircuit
 from estimator.params import HammerParams
 from firmware_sim.coils import CoilParams
 from firmware_sim.device import DeviceSettings
@@ -34,6 +34,8 @@ from hal.types import ReflexPolicy
 MS = 1_000_000
 NS_PER_S = 1_000_000_000
 T_S = 0.0286
+COIL = CoilParams.from_bench(Bench())  # (a second to integrate: once)
+CIRCUIT = CoilCircuit(COIL.resistance_ohm, COIL.inductance_H, COIL.mutual_H)
 
 
 def run_cli(argv: list[str]) -> tuple[int, str, str]:
@@ -51,7 +53,7 @@ class _LinePort:
     baud = s.LINE_BAUD
 
     def __init__(self) -> None:
-        self.line = SyrenLine(CoilParams.from_bench(Bench()), baud=s.LINE_BAUD)
+        self.line = SyrenLine(COIL, baud=s.LINE_BAUD)
         self.line.power_up(0)
         self.line.feed(b"".join(s.start_sequence(a, 0.1) for a in self.addresses), 0)
         self.now_ns = 0
@@ -82,7 +84,14 @@ class _LinePort:
 
 
 def _stages(port: _LinePort, hold_s: float = 6e-3) -> StageLoop:
-    return StageLoop(port, supply_V=25.0, period_s=1e-3, now_ns=lambda: port.now_ns, hold_s=hold_s)  # type: ignore[arg-type]
+    return StageLoop(
+        port,  # type: ignore[arg-type]
+        supply_V=25.0,
+        period_s=1e-3,
+        now_ns=lambda: port.now_ns,
+        hold_s=hold_s,
+        circuit=CIRCUIT,
+    )
 
 
 def _tick_through(stages: StageLoop, port: _LinePort, times_ns: list[int]) -> None:
@@ -109,6 +118,28 @@ def test_a_late_tick_within_the_hold_never_takes_a_coil_near_the_trip() -> None:
         assert port.peak_A <= 15.25, (gap_ns, port.peak_A)
         assert abs(port.line.currents_A[0] - 15.0) < 0.5  # the anterior coil on, near 15 A
         assert abs(port.line.currents_A[1]) < 0.3  # the posterior off
+
+
+def test_a_host_stalled_after_any_tick_leaves_no_coil_driven_past_15_A() -> None:
+    """The host's observer 1 A low on both coils at a trim's tick (any in a cycle: after the
+    posterior switch, around the anterior one 40 ms later), then no tick for 60 ms — ten
+    times the hold the cap allows for, within the stages' 100 ms timeout: the line holds the
+    trim's steady follower, never the trim's own volts, and no coil passes 15.25 A (the 7-bit
+    drive's step above 15 A; the supervisor trips at 15.75). Held, that trim's volts took
+    the coil to 17.4 A (measured without the follower)."""
+    peaks = []
+    for stall_after in range(2, 80, 3):
+        port = _LinePort()
+        stages = _stages(port)
+        stages.plan = _Plan("partial", 15.0, T_S, None, 40 * MS)
+        _tick_through(stages, port, [k * MS for k in range(1, stall_after)])
+        stages._model = stages._model - 1.0  # (what a sample's noise and timing can leave)
+        switches = stages.switches
+        _tick_through(stages, port, [stall_after * MS])
+        port.to((stall_after + 60) * MS)
+        if stages.switches == switches:  # (a switch on a wrong observer overshoots, stall or not)
+            peaks.append((stall_after, round(port.peak_A, 2)))
+    assert max(p for _, p in peaks) <= 15.25, [x for x in peaks if x[1] > 15.25]
 
 
 def test_without_the_cap_the_same_late_tick_would_overdrive_the_coil() -> None:
