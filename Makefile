@@ -6,11 +6,14 @@ STAMP := $(VENV)/.installed
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile  # (a changed setup runs again)
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
 	$(PY) -m controller.precompile  # numba's kernels compiled ahead, side by side: a warm first run
+	# our modules' bytecode too: where PYTHONDONTWRITEBYTECODE is set (these machines), every
+	# start compiled ~60 of them from source again (0.13 s of the daemon's 1.24 s to ready)
+	$(PY) -m compileall -q controller estimator firmware_sim hal bench > /dev/null
 	touch $(STAMP)
 
 DEMO_SECONDS ?= 30
