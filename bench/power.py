@@ -1,5 +1,6 @@
 """direct_share: the `direct` backend (the host's reflex and the stages' current loops), on
-SyRen stages over their serial line and on CiA 402 drives over CAN (hammer_tcp), against the
+SyRen stages over their serial line (a pty: `syren`; a loopback TCP port: `syren-tcp`) and on
+CiA 402 drives over CAN (hammer_tcp), against the
 board's own reflex on the same simulated bench, the auto strategy 10 s each.
 
 Baseline, measured in the same run: the board reflex (`--hal serial` to a firmware_sim board
@@ -51,7 +52,7 @@ def _run(board: Board, rate_hz: float, duration_s: float) -> dict[str, Any]:
 def direct_share(
     rates_hz: tuple[float, ...] = (1000.0, 2000.0),
     duration_s: float = 10.0,
-    stages: tuple[str, ...] = ("syren", "cia402"),
+    stages: tuple[str, ...] = ("syren", "syren-tcp", "cia402"),
 ) -> Iterator[dict[str, Any]]:
     """One row per stage and loop rate, each as soon as it is measured."""
     realtime = probe_realtime(50) is None
@@ -62,7 +63,8 @@ def direct_share(
         reflex = _run(Board.start(), 1000.0, duration_s)
         v_board = reflex["v_avg_last100"]
         for stage, rate in ((s, r) for s in stages for r in rates_hz):
-            row = _run(Board.start(power=stage), rate, duration_s)
+            power, _, line = stage.partition("-")  # syren-tcp: the stages on a TCP port
+            row = _run(Board.start(power=power, syren_link=line or "pty"), rate, duration_s)
             v = row["v_avg_last100"]
             yield {
                 "name": "direct_share",

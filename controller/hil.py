@@ -265,7 +265,8 @@ class Board(Process):
     """`python -m firmware_sim` on a pty (`link="serial"`, with a stable symlink) or serving a
     `hammer_tcp` CAN bus on a free loopback port (`link="can"`). `params`: a TOML file with a
     `[robot]` section, or the section as a mapping; `power="syren"`: the board sensor-only and
-    two SyRen stages on a second pty (`syren_port`), `power="cia402"`: two CiA 402 drives on a
+    two SyRen stages on a second pty (`syren_port`; `syren_link="tcp"`: on a loopback TCP port,
+    `socket://…`), `power="cia402"`: two CiA 402 drives on a
     hammer_tcp bus of their own (`drive_channel`); `faults`: firmware_sim's fault flags
     (corrupt_rate, drop_rate, delay_ms, miss_rate, stuck_laser, timing_noise_s, lost_rate,
     watchdog_ms). Call `ready()` (or use `Board.start`) before reaching it."""
@@ -278,12 +279,15 @@ class Board(Process):
         params: Path | Mapping[str, Any] | None = None,
         workdir: Path | None = None,
         power: str | None = None,
+        syren_link: str = "pty",
         **faults: Any,
     ) -> None:
         if link not in ("serial", "can"):
             raise ValueError(f"link = {link!r}: choose serial or can")
         if power not in (None, "syren", "cia402") or (power and link != "serial"):
             raise ValueError(f"power = {power!r}: None, or 'syren' or 'cia402' on the serial link")
+        if syren_link not in ("pty", "tcp") or (syren_link == "tcp" and power != "syren"):
+            raise ValueError(f"syren_link = {syren_link!r}: 'pty', or 'tcp' with power='syren'")
         unknown = set(faults) - set(BOARD_FAULTS)
         if unknown:
             raise TypeError(
@@ -300,6 +304,8 @@ class Board(Process):
             argv += ["--serial-pty", "--symlink", str(self.symlink)]
             if power:
                 argv += ["--power", power]
+            if syren_link != "pty":
+                argv += ["--syren-link", syren_link]
         else:
             argv += ["--can-interface", "hammer_tcp", "--can-channel", "127.0.0.1:0"]
         if params is not None:
@@ -352,7 +358,8 @@ class Board(Process):
 
     @property
     def syren_port(self) -> str:
-        """The SyRen stages' pty (a board started with power="syren")."""
+        """The SyRen stages' line: their pty, or `socket://…` (a board started with
+        power="syren")."""
         port = self._where().get("syren_port")
         if port is None:
             raise RuntimeError(f"{self.name}: no SyRen stages (start it with power='syren')")

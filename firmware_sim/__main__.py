@@ -65,6 +65,14 @@ def parser() -> argparse.ArgumentParser:
         "--syren-symlink", type=Path, help="a stable name for the SyRen pty (with --power)"
     )
     ap.add_argument(
+        "--syren-link",
+        choices=("pty", "tcp"),
+        default="pty",
+        help="the SyRen stages' line (with --power syren): a pty, or a loopback TCP port "
+        '("syren_port": socket://127.0.0.1:PORT, pyserial\'s URL), which real-time load '
+        "does not hold back as it does a pty's bytes",
+    )
+    ap.add_argument(
         "--drive-interface",
         default="hammer_tcp",
         metavar="NAME",
@@ -116,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--can-interface needs --can-channel")
     if args.power and not args.serial_pty:
         ap.error(f"--power {args.power}: the board is sensor-only on a pty (--serial-pty)")
+    if args.syren_link == "tcp" and (args.power != "syren" or args.syren_symlink):
+        ap.error("--syren-link tcp: with --power syren, and without --syren-symlink (a port)")
     ensure_writable_cache()  # before the board loads numba
     from firmware_sim.board import Board, Injection
     from firmware_sim.config_file import (
@@ -245,15 +255,16 @@ def _open(
 
         priority = min(args.rt_priority + 1, 99) if args.realtime else None  # above the loop
         try:
-            side = syren_stages(shell, args.syren_symlink, priority)
+            side = syren_stages(shell, args.syren_symlink, priority, args.syren_link)
         except OSError as err:
             link.remove()
-            raise OSError(f"cannot create the SyRen pty or --syren-symlink: {err}") from None
+            raise OSError(
+                f"cannot create the SyRen {args.syren_link} or --syren-symlink: {err}"
+            ) from None
         where["syren_port"] = str(args.syren_symlink) if args.syren_symlink else side.link.name
 
         def close() -> None:
             side.close()
-            side.link.remove()
             link.remove()
 
         return shell, where, close

@@ -12,6 +12,7 @@ import contextlib
 import errno
 import os
 import select
+import socket
 import sys
 import threading
 import tty
@@ -61,6 +62,64 @@ class PtyLink:
         if self.symlink is not None:
             with contextlib.suppress(FileNotFoundError):
                 self.symlink.unlink()
+
+
+class TcpLine:
+    """A serial line on a loopback TCP port instead of a pty (pyserial's `socket://` on the
+    host): one host at a time, a new connection taking the line over. A pty hands each write
+    to its reader through a kernel worker of the normal policy, which real-time load holds
+    back (measured beside a pty under two FIFO loads: its p99 0.7–0.9 ms, TCP's 0.05–0.06 ms);
+    a UART's bytes do not wait so."""
+
+    def __init__(self) -> None:
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        self.name = f"socket://127.0.0.1:{self._listener.getsockname()[1]}"
+        self._conn: socket.socket | None = None
+
+    def read(self, timeout_s: float) -> bytes:
+        """What came within timeout_s (b"": nothing, or the host connected or left)."""
+        ready = [self._listener] + ([self._conn] if self._conn is not None else [])
+        readable = select.select(ready, [], [], timeout_s)[0]
+        if self._listener in readable:
+            conn, _ = self._listener.accept()
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            if self._conn is not None:
+                self._conn.close()
+            self._conn = conn
+            return b""
+        if self._conn is None or self._conn not in readable:
+            return b""
+        try:
+            data = self._conn.recv(4096)
+        except OSError:
+            data = b""
+        if not data:  # the host left: its line is silent
+            self._conn.close()
+            self._conn = None
+        return data
+
+    def close(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+        self._listener.close()
+
+
+class _PtyReader:
+    """A pty's master end read as `TcpLine.read` is."""
+
+    def __init__(self, link: PtyLink) -> None:
+        self.link, self.name = link, link.name
+
+    def read(self, timeout_s: float) -> bytes:
+        if not select.select([self.link.master], [], [], timeout_s)[0]:
+            return b""
+        try:
+            return os.read(self.link.master, 4096)
+        except BlockingIOError:
+            return b""
+
+    def close(self) -> None:
+        self.link.remove()
 
 
 class SerialBoard(BoardShell):
@@ -115,16 +174,16 @@ class SerialBoard(BoardShell):
         return raw.tobytes()
 
 
-class SyrenPty(StagesSide):
-    """SyRen stages on their own pty (firmware_sim.syren.SyrenLine), one-way as on the bench:
-    nothing back. A reader thread stamps the bytes with the device time they arrive, so they
-    apply then however late the board's loop comes round (a stage on the bench acts on a
-    packet as it lands)."""
+class SyrenStages(StagesSide):
+    """SyRen stages on their own line (a pty, or a loopback TCP port: `TcpLine`), one-way as
+    on the bench: nothing back. A reader thread stamps the bytes with the device time they
+    arrive, so they apply then however late the board's loop comes round (a stage on the
+    bench acts on a packet as it lands)."""
 
     def __init__(
         self,
         line: SyrenLine,
-        link: PtyLink,
+        link: TcpLine | _PtyReader,
         board: Board,
         clock: Callable[[], int],
         rt_priority: int | None = None,
@@ -142,12 +201,8 @@ class SyrenPty(StagesSide):
             with contextlib.suppress(PermissionError):  # (the board's start says why)
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._rt_priority))
         while not self._stop.is_set():
-            if not select.select([self.link.master], [], [], 0.05)[0]:
-                continue
             try:
-                chunk = os.read(self.link.master, 4096)
-            except BlockingIOError:
-                continue
+                chunk = self.link.read(0.05)
             except OSError:  # closed under us
                 return
             if chunk:
@@ -167,27 +222,36 @@ class SyrenPty(StagesSide):
     def close(self) -> None:
         self._stop.set()
         self._reader.join(timeout=1.0)
+        self.link.close()
 
 
 WIRE_BAUD = 38400  # the SyRen's fastest packetized rate: a packet in 1.04 ms
 
 
 def syren_stages(
-    shell: SerialBoard, symlink: Path | None = None, rt_priority: int | None = None
-) -> SyrenPty:
-    """Two SyRen stages on a pty of their own beside the shell's (sensor-only) board, driving
-    its coils; OSError if the pty or the symlink cannot be made."""
+    shell: SerialBoard,
+    symlink: Path | None = None,
+    rt_priority: int | None = None,
+    link_kind: str = "pty",
+) -> SyrenStages:
+    """Two SyRen stages on a line of their own (`link_kind` "pty", or "tcp": a loopback port)
+    beside the shell's (sensor-only) board, driving its coils; OSError if the pty, the port or
+    the symlink cannot be made."""
     from estimator.bench_coils import Bench
     from firmware_sim.coils import CoilParams
 
-    link = PtyLink(symlink)
-    link.open()
+    if link_kind == "tcp":
+        link: TcpLine | _PtyReader = TcpLine()
+    else:
+        pty_link = PtyLink(symlink)
+        pty_link.open()
+        link = _PtyReader(pty_link)
     # the stages' reader stamps bytes as it gets the GIL: within 0.1 ms, not the 5 ms
     # default in which the board's loop would hold it
     sys.setswitchinterval(min(sys.getswitchinterval(), 1e-4))
     line = SyrenLine(CoilParams.from_bench(Bench()), baud=WIRE_BAUD)
     line.power_up(0)
-    side = SyrenPty(line, link, shell.board, shell.device_ns, rt_priority)
+    side = SyrenStages(line, link, shell.board, shell.device_ns, rt_priority)
     shell.side = side
     return side
 
@@ -222,8 +286,6 @@ def board_thread(
             drives, _ = cia402_stages(shell, "virtual", f"drives-{uuid.uuid4().hex[:8]}")
             stack.callback(drives.close)
         elif power:
-            syren = syren_stages(shell)
-            stack.callback(syren.link.remove)
-            stack.callback(syren.close)
+            stack.callback(syren_stages(shell).close)  # (its line too)
         with in_thread(shell):
             yield shell

@@ -247,12 +247,15 @@ def board_reflex(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 def test_the_daemon_drives_the_syren_stages_against_the_board_reflex(
     tmp_path: Path, board_reflex: dict[str, Any], host_stalls: Callable[[int, int], list[Stall]]
 ) -> None:
-    """`hammer run --hal direct` over two ptys (the sensor-only board, the SyRen stages),
-    the auto strategy, 8 s, against the board's own reflex: no fault, the stages confirmed by
-    the current they drove, the share of the board's v_avg_last100 above 0.8 (0.90–0.915
-    measured: see README), the switching delays within a few ticks: a posterior switch 10 ms
-    late in at most 1 % of the impacts, besides those the host's own stalls account for."""
-    stages = Board.start("serial", workdir=tmp_path, power="syren")
+    """`hammer run --hal direct` over the sensor-only board's pty and the SyRen stages' line
+    (a loopback TCP port: a pty's kernel worker held the stages' bytes back up to 13 ms under
+    the real-time load, and three of five such runs tripped: README), the auto strategy, 8 s,
+    against the board's own reflex: no fault, the stages confirmed by the current they drove,
+    the share of the board's v_avg_last100 above 0.8 (0.90–0.915 measured: see README), the
+    switching delays within a few ticks: a posterior switch 10 ms late in at most 1 % of the
+    impacts, besides those the host's own stalls account for. (The stages on their pty, with
+    the daemon: the SIGKILL test below; the contract suite.)"""
+    stages = Board.start("serial", workdir=tmp_path, power="syren", syren_link="tcp")
     daemon = None
     try:
         daemon = Daemon(board=stages, duration=8, strategy="auto")

@@ -167,14 +167,17 @@ while True:  # the posterior stage's drive every millisecond, until killed
 
 
 @pytest.mark.realtime
+@pytest.mark.parametrize("syren_link", ["pty", "tcp"])
 def test_a_host_killed_with_sigkill_leaves_the_stages_cutting_the_coils_within_their_timeout(
-    tmp_path: Path,
+    tmp_path: Path, syren_link: str
 ) -> None:
-    """`firmware_sim --serial-pty --power syren`: the board claims no coil outputs and reads
-    the current the stages drive; a host driving the posterior stage is killed with SIGKILL;
-    the stage's own timeout (100 ms, set at connect) cuts it, the coil current decays with the
-    coils' L/R, and no host is needed for any of it."""
-    board = Board.start("serial", workdir=tmp_path, power="syren")
+    """`firmware_sim --serial-pty --power syren [--syren-link tcp]`: the board claims no coil
+    outputs and reads the current the stages drive; a host driving the posterior stage (on
+    the pty, or on `socket://` as pyserial opens it) is killed with SIGKILL; the stage's own
+    timeout (100 ms, set at connect) cuts it, the coil current decays with the coils' L/R,
+    and no host is needed for any of it."""
+    board = Board.start("serial", workdir=tmp_path, power="syren", syren_link=syren_link)
+    assert board.syren_port.startswith("socket://127.0.0.1:") == (syren_link == "tcp")
     host = None
     try:
 
@@ -260,3 +263,54 @@ def test_the_port_sends_the_start_sequence_once_per_line_and_stops_every_stage_o
     assert port._serial is None
     with pytest.raises(ValueError, match="address"):
         s.SyrenPort("loop://", addresses=(128, 140))
+
+
+def test_the_stages_tcp_line_takes_one_host_at_a_time() -> None:
+    """`TcpLine` (`--syren-link tcp`): bytes from the host that connected; a second host
+    takes the line over (the first one's bytes no longer reach the stages); a host that
+    leaves leaves the line silent."""
+    import contextlib
+    import socket
+
+    from firmware_sim.serial_board import TcpLine
+
+    line = TcpLine()
+    host, port = line.name.removeprefix("socket://").split(":")
+
+    def read_all(n: int) -> bytes:
+        got = b""
+        for _ in range(50):  # (bounded: 50 reads of at most 20 ms)
+            got += line.read(0.02)
+            if len(got) >= n:
+                break
+        return got
+
+    try:
+        first = socket.create_connection((host, int(port)))
+        first.sendall(b"\xaa\x80")
+        assert read_all(2) == b"\xaa\x80"
+        second = socket.create_connection((host, int(port)))
+        assert read_all(0) == b""  # (its connection accepted)
+        with contextlib.suppress(OSError):  # (the stages closed its connection)
+            first.sendall(b"lost")
+        second.sendall(b"\x81\x06")
+        assert read_all(2) == b"\x81\x06"
+        second.close()
+        assert read_all(1) == b""
+    finally:
+        line.close()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--serial-pty", "--syren-link", "tcp"],  # no stages to put on it
+        ["--serial-pty", "--power", "syren", "--syren-link", "tcp", "--syren-symlink", "/tmp/x"],
+    ],
+)
+def test_a_tcp_line_without_stages_or_with_a_symlink_is_refused_naming_it(argv: list[str]) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "firmware_sim", *argv], **_PIPES, timeout=60, check=False
+    )
+    assert proc.returncode == 2 and "--syren-link tcp" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
