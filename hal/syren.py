@@ -102,9 +102,13 @@ class CurrentLoop:
         if not (math.isfinite(self.horizon_s) and self.horizon_s >= 0):
             raise ValueError(f"horizon_s = {self.horizon_s!r}: must be >= 0")
 
-    def duty(self, setpoint_A: float, measured_A: float) -> float:
+    def _gains(self) -> tuple[float, float]:
+        """(Kp V/A, Ki V/(A·s))."""
         omega = 2.0 * math.pi * self.bandwidth_Hz
-        kp, ki = self.inductance_H * omega, self.resistance_ohm * omega / 10.0
+        return self.inductance_H * omega, self.resistance_ohm * omega / 10.0
+
+    def duty(self, setpoint_A: float, measured_A: float) -> float:
+        kp, ki = self._gains()
         error = setpoint_A - measured_A
         r = self.resistance_ohm
         if self.horizon_s > 0:
@@ -125,8 +129,7 @@ class CurrentLoop:
     def steady_duty(self, setpoint_A: float) -> float:
         """The duty that holds the setpoint once there: I·R and what the integrator learned
         of the coil (a resistance off the model's)."""
-        omega = 2.0 * math.pi * self.bandwidth_Hz
-        ki = self.resistance_ohm * omega / 10.0
+        ki = self._gains()[1]
         return (setpoint_A * self.resistance_ohm + ki * self.integral_A_s) / self.supply_V
 
     def reset(self) -> None:

@@ -147,6 +147,22 @@ def test_the_hosts_current_loop_holds_15_A_through_the_7_bit_drive() -> None:
     assert ripple < 2 * (25 / 63) * 1e-3 / COIL.inductance_H + 0.2
 
 
+def test_the_loops_steady_duty_holds_a_coil_whose_resistance_is_off_the_model() -> None:
+    """A coil 10 % more resistive than the loop's model: once the PI has settled on it (the
+    exact RL step, no quantisation), the steady duty the trims' follower holds — I·R and the
+    integrator's share — keeps it at the setpoint, where I·R alone would leave it at
+    15/1.1 = 13.6 A."""
+    r_model, ind = COIL.resistance_ohm, COIL.inductance_H
+    r_coil = 1.1 * r_model
+    loop = s.CurrentLoop(r_model, ind, 25.0, 1e-3, bandwidth_Hz=20.0)
+    i = 0.0
+    for _ in range(3000):  # 3 s: the integrator's time constant is ~0.1 s
+        v = loop.duty(15.0, i) * 25.0
+        i = v / r_coil + (i - v / r_coil) * math.exp(-r_coil * 1e-3 / ind)
+    assert abs(i - 15.0) < 0.01
+    assert abs(loop.steady_duty(15.0) * 25.0 / r_coil - 15.0) < 0.05  # its current, held
+
+
 def test_the_current_loop_refuses_a_nonsense_constant() -> None:
     with pytest.raises(ValueError, match="supply_V"):
         s.CurrentLoop(0.16, 1.7e-3, 0.0, 1e-3)
