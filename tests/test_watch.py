@@ -275,6 +275,30 @@ def test_a_recorder_killed_loses_at_most_its_last_second(
     assert doc["impacts"] == len(recovered) and doc["exit_reason"].startswith("unknown")
 
 
+def _wait_until_replayed(endpoint: str, bench_id: str, timeout_s: float = 60.0) -> None:
+    """Until the replay at `endpoint` says it has sent every message (cmd/status)."""
+    from controller.telemetry import open_client, query
+
+    session = None
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:  # (bounded)
+            if session is None:
+                try:
+                    session = open_client(endpoint)
+                except Exception:  # (its listener not up yet)
+                    time.sleep(0.1)
+                    continue
+            reply = query(session, bench_id, "status", timeout_s=0.5)
+            if reply is not None and sum(reply["sent"].values()) == reply["of"]:
+                return
+            time.sleep(0.1)
+    finally:
+        if session is not None:
+            session.close()  # type: ignore[no-untyped-call]
+    raise AssertionError(f"the replay at {endpoint} did not finish within {timeout_s} s")
+
+
 def test_a_replay_into_a_second_recorder_gives_the_same_impact_records(
     tmp_path: Path, spawn: Callable[..., Process]
 ) -> None:
@@ -309,9 +333,15 @@ def test_a_replay_into_a_second_recorder_gives_the_same_impact_records(
             loopback(port),
             "--bench-id",
             "again",
+            "--linger",
+            "30",
         ],
         json_from="stdout",
     )
+    # the recorder joins once everything is published: a join mid-stream meets zenoh-ext's
+    # late-joiner race (declare_records_subscriber), which the recorder reports as
+    # impacts_missing; 2 of 4 suite runs here began at seq 143 of 150
+    _wait_until_replayed(loopback(port), "again")
     second = tmp_path / "second.mcap"
     recorder = spawn(
         "recorder",
@@ -330,8 +360,8 @@ def test_a_replay_into_a_second_recorder_gives_the_same_impact_records(
         json_from="stdout",
     )
     try:
-        assert replay.wait(timeout=120) == 0, replay.tail()
         assert recorder.wait(timeout=60) == 0, recorder.tail()
+        assert replay.terminate() == 0, replay.tail()  # (its linger cut short: a clean end)
     finally:
         replay.stop()
         recorder.stop()
