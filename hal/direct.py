@@ -209,8 +209,17 @@ class ReflexThread(ABC):
         return any(abs(a - b) > _SWITCH_A for a, b in zip(setpoints, before, strict=True))
 
     def _switch_due_ns(self) -> int | None:
-        """When (device ns) the reflex's pending anterior switch is to be written, if any."""
+        """When (device ns) the next change the plan holds is to be written, if any: the
+        reflex's pending anterior switch, or a time-tagged command's currents not yet due at
+        the last tick (each `direct_lead_ns` early)."""
         plan = self.plan
+        if plan.mode == "direct":
+            last = self._last_tick_ns
+            for at_ns, _ in plan.scheduled:
+                due = at_ns - self.direct_lead_ns
+                if last is None or due > last:
+                    return due
+            return None
         if plan.mode != "partial" or plan.switch_ns is None or plan.switch_ns == self._seen[1]:
             return None
         return plan.switch_ns - self.lead_ns

@@ -174,6 +174,22 @@ def test_the_reflex_switches_at_the_impact_and_t_s_later_and_times_its_delays() 
     assert stages.anterior_delays_ns[-1] == first_tick_ns + lead_ns - switch_ns
 
 
+def test_the_stage_thread_wakes_for_a_time_tagged_command_not_at_the_tick_after() -> None:
+    """The thread's next wake-up (`_switch_due_ns`) is a scheduled command's time less its
+    lead, until a tick has passed it; then the next one; then none (the anterior switch's
+    own time is the other case: test above)."""
+    stages = _stages(_LinePort())
+    lead = stages.direct_lead_ns
+    stages.plan = _Plan(
+        "direct", direct=(0.0, 0.0), scheduled=((5_300_000, (0.0, 15.0)), (9_700_000, (3.0, 0.0)))
+    )
+    assert stages._switch_due_ns() == 5_300_000 - lead
+    stages._time_tick(5_300_000 - lead)
+    assert stages._switch_due_ns() == 9_700_000 - lead
+    stages._time_tick(9_700_000)
+    assert stages._switch_due_ns() is None
+
+
 def test_time_tagged_open_loop_currents_apply_from_their_device_time() -> None:
     plan = _Plan(
         "direct", direct=(0.0, 0.0), scheduled=((5 * MS, (0.0, 15.0)), (9 * MS, (3.0, 0.0)))
