@@ -258,9 +258,8 @@ def _open(
             side = syren_stages(shell, args.syren_symlink, priority, args.syren_link)
         except OSError as err:
             link.remove()
-            raise OSError(
-                f"cannot create the SyRen {args.syren_link} or --syren-symlink: {err}"
-            ) from None
+            what = "port" if args.syren_link == "tcp" else "pty or --syren-symlink"
+            raise OSError(f"cannot create the SyRen {what}: {err}") from None
         where["syren_port"] = str(args.syren_symlink) if args.syren_symlink else side.link.name
 
         def close() -> None:
