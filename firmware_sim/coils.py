@@ -69,9 +69,8 @@ class CoilParams:
 
     @classmethod
     def from_bench(cls, bench: Bench, **overrides: float) -> CoilParams:
-        return cls(
-            bench.resistance, bench.self_inductance(), bench.mutual_inductance(), **overrides
-        )
+        c = bench.circuit()
+        return cls(c.resistance_ohm, c.self_inductance_H, c.mutual_H, **overrides)
 
     def packed(self) -> FloatArray:
         """The constants `_coil_rates` reads, in its order."""

@@ -57,6 +57,19 @@ class PtyLink:
                 os.close(fd)
         self.master = self.slave = -1
 
+    def read(self, timeout_s: float) -> bytes:
+        """What the host wrote within timeout_s (b"": nothing)."""
+        if not select.select([self.master], [], [], timeout_s)[0]:
+            return b""
+        try:
+            return os.read(self.master, 4096)
+        except BlockingIOError:
+            return b""
+        except OSError as err:  # EIO: no slave open (cannot happen while we hold it)
+            if err.errno != errno.EIO:
+                raise
+            return b""
+
     def remove(self) -> None:
         self.close()
         if self.symlink is not None:
@@ -66,10 +79,10 @@ class PtyLink:
 
 class TcpLine:
     """A serial line on a loopback TCP port instead of a pty (pyserial's `socket://` on the
-    host): one host at a time, a new connection taking the line over. A pty hands each write
-    to its reader through a kernel worker of the normal policy, which real-time load holds
-    back (measured beside a pty under two FIFO loads: its p99 0.7–0.9 ms, TCP's 0.05–0.06 ms);
-    a UART's bytes do not wait so."""
+    host), read as `PtyLink.read` is: one host at a time, a new connection taking the line
+    over. A pty hands each write to its reader through a kernel worker of the normal policy,
+    which real-time load holds back (measured beside a pty under two FIFO loads: its p99
+    0.7–0.9 ms, TCP's 0.05–0.06 ms); a UART's bytes do not wait so."""
 
     def __init__(self) -> None:
         self._listener = socket.create_server(("127.0.0.1", 0))
@@ -98,28 +111,11 @@ class TcpLine:
             self._conn = None
         return data
 
-    def close(self) -> None:
+    def remove(self) -> None:
+        """The port closed (as `PtyLink.remove` takes the pty and its name away)."""
         if self._conn is not None:
             self._conn.close()
         self._listener.close()
-
-
-class _PtyReader:
-    """A pty's master end read as `TcpLine.read` is."""
-
-    def __init__(self, link: PtyLink) -> None:
-        self.link, self.name = link, link.name
-
-    def read(self, timeout_s: float) -> bytes:
-        if not select.select([self.link.master], [], [], timeout_s)[0]:
-            return b""
-        try:
-            return os.read(self.link.master, 4096)
-        except BlockingIOError:
-            return b""
-
-    def close(self) -> None:
-        self.link.remove()
 
 
 class SerialBoard(BoardShell):
@@ -132,17 +128,8 @@ class SerialBoard(BoardShell):
         self.decoder = p.FrameDecoder()
 
     def receive(self, timeout_s: float) -> list[p.Message]:
-        if self.link.master not in select.select([self.link.master], [], [], timeout_s)[0]:
-            return []
-        try:
-            data = os.read(self.link.master, 4096)
-        except BlockingIOError:
-            return []
-        except OSError as err:  # EIO: no slave open (cannot happen while we hold it)
-            if err.errno != errno.EIO:
-                raise
-            return []
-        return self.decoder.feed(self._mangle(data))
+        data = self.link.read(timeout_s)
+        return self.decoder.feed(self._mangle(data)) if data else []
 
     def transmit(self, messages: list[p.Message]) -> None:
         data = self._mangle(b"".join(p.encode(m) for m in messages))
@@ -183,7 +170,7 @@ class SyrenStages(StagesSide):
     def __init__(
         self,
         line: SyrenLine,
-        link: TcpLine | _PtyReader,
+        link: TcpLine | PtyLink,
         board: Board,
         clock: Callable[[], int],
         rt_priority: int | None = None,
@@ -222,7 +209,7 @@ class SyrenStages(StagesSide):
     def close(self) -> None:
         self._stop.set()
         self._reader.join(timeout=1.0)
-        self.link.close()
+        self.link.remove()
 
 
 WIRE_BAUD = 38400  # the SyRen's fastest packetized rate: a packet in 1.04 ms
@@ -240,12 +227,12 @@ def syren_stages(
     from estimator.bench_coils import Bench
     from firmware_sim.coils import CoilParams
 
+    link: TcpLine | PtyLink
     if link_kind == "tcp":
-        link: TcpLine | _PtyReader = TcpLine()
+        link = TcpLine()
     else:
-        pty_link = PtyLink(symlink)
-        pty_link.open()
-        link = _PtyReader(pty_link)
+        link = PtyLink(symlink)
+        link.open()
     # the stages' reader stamps bytes as it gets the GIL: within 0.1 ms, not the 5 ms
     # default in which the board's loop would hold it
     sys.setswitchinterval(min(sys.getswitchinterval(), 1e-4))

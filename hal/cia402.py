@@ -31,7 +31,7 @@ import can
 import canopen
 from canopen import SdoAbortedError, SdoCommunicationError
 
-from estimator.bench_coils import I_MAX_A, Bench
+from estimator.bench_coils import I_MAX_A, Bench, CoilCircuit
 from hal.direct import ReflexThread
 
 NS = 1_000_000_000
@@ -305,11 +305,12 @@ class DriveLoop(ReflexThread):
         period_s: float,
         now_ns: Callable[[], int],
         rt_priority: int | None = None,
-        bench: Bench | None = None,
+        circuit: CoilCircuit | None = None,
     ) -> None:
         super().__init__(period_s, now_ns, rt_priority)
         self.port = port
-        inductance = (bench or Bench()).self_inductance()
+        # (the self-inductance alone: the mutual one would take another half second to start)
+        inductance = circuit.self_inductance_H if circuit else Bench().self_inductance()
         self.lead_ns = round(inductance * I_MAX_A / (2.0 * supply_V) * NS)
         self._sent: tuple[float, float] | None = None
         self._sent_ns = self._beat_ns = 0

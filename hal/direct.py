@@ -262,6 +262,7 @@ class StageLoop(ReflexThread):
         c = circuit or Bench().circuit()
         self.port, self.supply_V = port, supply_V
         self._r, self._l, self._m = c.resistance_ohm, c.self_inductance_H, c.mutual_H
+        self._held_band = self._r * I_MAX_A / supply_V  # |duty| safe to hold for good
         # the feed-forward lands each coil on its setpoint in 2 ms; the PI, near the
         # setpoint, takes what the observer's model misses
         self._loops = [
@@ -378,7 +379,7 @@ class StageLoop(ReflexThread):
         whose volts, held, would take the coil past ±I_max is followed on the line by the
         loop's steady one: the UART ends it after one packet's time, whatever the host does
         next (a stalled host no longer holds it)."""
-        band = self._r * I_MAX_A / self.supply_V
+        band = self._held_band
         for k in (self.ticks % 2, 1 - self.ticks % 2):
             i, v = float(self._model[k]), float(self._volts[k])
             loop = self._loops[k]

@@ -89,9 +89,14 @@ _ATTEMPT_STEAL = pytest.StashKey[float]()
 _RERUNS: list[str] = []  # this process's reruns, for its summary
 
 
+def _witness() -> StallWitness:
+    """The session's witness (its log, which xdist's workers read too)."""
+    return StallWitness(Path(os.environ[STALL_LOG_ENV]))
+
+
 def _attempt_stalls(item: pytest.Item) -> tuple[StallWitness, list[Stall]]:
     """The session's witness and the stalls it saw in this attempt of `item` so far."""
-    witness = StallWitness(Path(os.environ[STALL_LOG_ENV]))
+    witness = _witness()
     return witness, witness.stalls(item.stash.get(_ATTEMPT_T0, 0), time.monotonic_ns())
 
 
@@ -108,7 +113,7 @@ def host_stalls() -> Callable[[int, int], list[Stall]]:
     SCHED_FIFO (a normal witness's lateness is the tests' own load too: none then)."""
 
     def between(t0_ns: int, t1_ns: int) -> list[Stall]:
-        witness = StallWitness(Path(os.environ[STALL_LOG_ENV]))
+        witness = _witness()
         return witness.stalls(t0_ns, t1_ns) if witness.realtime else []
 
     return between

@@ -314,7 +314,7 @@ def test_the_stages_tcp_line_takes_one_host_at_a_time() -> None:
         second.close()
         assert read_all(1) == b""
     finally:
-        line.close()
+        line.remove()
 
 
 @pytest.mark.parametrize(
