@@ -52,7 +52,8 @@ PROFILE_TORQUE, CYCLIC_TORQUE = 4, 10
 EMCY_OVERCURRENT, EMCY_HEARTBEAT, EMCY_COMMUNICATION = 0x2310, 0x8130, 0x8100
 RATED_A = 15.0  # 0x6075 (and 0x6076): 1 per mille = 15 mA
 OVERCURRENT = 1.05  # of rated
-_OFF_A = 0.05  # a faulted drive's coil below this: off (logged as coil_off)
+_OFF_A = 0.05  # a faulted drive's coil below this: off (logged as coil_off)…
+_OFF_STEP_NS = 100_000  # …found to this
 _ABORT_RANGE = 0x06090030  # SDO abort: value range of parameter exceeded
 
 # statusword per state (bits 0–3, 5, 6); bit 4 voltage enabled and bit 9 remote are added
@@ -300,6 +301,10 @@ class Cia402Drives:
                     for a in self.axes.values()
                     if a.heard_ns is not None and a.heartbeat_ns and a.state != "fault"
                 ]
+                if any(a.state == "fault" and not a.off_told for a in self.axes.values()):
+                    # a faulted coil's fall in short steps: its coil_off is stamped when it
+                    # crossed, not when this thread next came round (6.4 ms late once, in CI)
+                    deadlines.append(self.now_ns + _OFF_STEP_NS)
                 step_to = min([t_ns, *[d for d in deadlines if d > self.now_ns]])
                 setpoints = np.array([0.0, 0.0])
                 for axis in self.axes.values():

@@ -231,6 +231,43 @@ def test_a_profile_torque_target_applies_as_its_rpdo_lands_and_a_cyclic_one_at_t
         assert abs(drives.currents_A[0]) < 0.1
 
 
+def test_a_faulted_coils_fall_is_stamped_when_it_crosses_not_when_the_drives_come_round() -> None:
+    """A drive at 15 A leaves operational (NMT pre-operational: a fault), and the drives'
+    thread next comes round 20 ms later: its `coil_off` is stamped within 2 ms of the fault,
+    when the current fell below 0.05 A, not at the 20 ms (the step it took then)."""
+    clock = _Clock()
+    with (
+        _drives(clock, stepped=True) as (drives, channel, _log),
+        _client(channel) as (
+            network,
+            node,
+        ),
+    ):
+        log: list[dict[str, Any]] = []
+
+        def settle(t_ns: int) -> None:
+            clock.ns = t_ns
+            assert _until(lambda: not drives._inbox or drives._inbox[-1][0] <= t_ns)
+            time.sleep(0.01)  # (a frame on its way is stamped with this time too)
+            log.extend(drives.run_to(t_ns))
+
+        network.nmt.send_command(0x01)
+        node.sdo[0x6060].raw = 4
+        for control in (0x06, 0x07, 0x0F):
+            node.sdo[0x6040].raw = control
+        settle(1 * MS)
+        network.send_message(0x20A, struct.pack("<Hh", 0x0F, 1000))
+        settle(10 * MS)
+        log.extend(drives.run_to(20 * MS))
+        assert drives.currents_A[0] > 14.9
+        network.nmt.send_command(0x80)
+        settle(21 * MS)
+        log.extend(drives.run_to(41 * MS))  # (the thread 20 ms late)
+        fault = next(r for r in log if r.get("event") == "fault" and r["node"] == 10)
+        off = next(r for r in log if r.get("event") == "coil_off" and r["node"] == 10)
+        assert 0 < off["t"] - fault["t"] < 2e-3, (fault, off)
+
+
 # --- the dead-man -------------------------------------------------------------------------------
 
 
