@@ -349,8 +349,9 @@ def virtual_1000_impacts_s() -> None:
 
 def loop_1khz() -> None:
     """A 20 s real-time run of the daemon with the auto tuner, telemetry on (its own summary:
-    lateness and whole-process CPU), beside a plain C clock_nanosleep loop measured right
-    after it under the same scheduling; one line per mode (normal, then SCHED_FIFO)."""
+    lateness and whole-process CPU), beside a plain C clock_nanosleep loop and the daemon's
+    bare Python wake-up, each measured right after it under the same scheduling; one line
+    per mode (normal, then SCHED_FIFO)."""
     import subprocess
 
     from bench.wakeup import floor
@@ -377,6 +378,7 @@ def loop_1khz() -> None:
         )
         loop = json.loads(out.stdout)["loop"]
         c = floor(seconds, rt_priority=rt_priority if realtime else 0)
+        py = _python_floor(seconds, rt_priority if realtime else 0)
         stolen = steal_ms() - stolen0
         lat = loop["lateness_us"]
         c_cpu = c.get("cpu_percent")
@@ -400,9 +402,27 @@ def loop_1khz() -> None:
             c_floor_us={k: c.get(k) for k in ("p50", "p99", "p999", "max")},
             c_floor_cpu_percent=c_cpu,
             c_floor_error=c.get("error"),
+            py_floor_us={k: py[k] for k in ("p50", "p99", "p999", "max")},
+            py_floor_cpu_percent=py["cpu_percent"],
+            cpu_ratio_to_py_floor=loop["cpu_percent"] / py["cpu_percent"],
             steal_ms=stolen,  # the hypervisor's share over both runs (both CPUs)
             goal=goal,
         )
+
+
+def _python_floor(seconds: float, rt_priority: int) -> dict[str, Any]:
+    """The daemon's own wake-up with nothing in the tick (bench.wakeup's
+    `clock_nanosleep_slack1us`: RealClock's two event-loop passes, then clock_nanosleep), in
+    a process of its own, under SCHED_FIFO at rt_priority when > 0 (`chrt`)."""
+    import subprocess
+
+    argv = [sys.executable, "-m", "bench.wakeup", "--one", "clock_nanosleep_slack1us"]
+    argv.append(str(seconds))
+    if rt_priority > 0:
+        argv = ["chrt", "-f", str(rt_priority), *argv]
+    out = subprocess.run(argv, check=True, capture_output=True, text=True)
+    row: dict[str, Any] = json.loads(out.stdout)
+    return row
 
 
 def _free_port() -> int:
@@ -510,6 +530,7 @@ BENCHMARKS = {
     "soak_faults": lambda: _emit(**soak.soak_faults()),
     "client_start_s": lambda: _emit(**start.client_start_s()),
     "daemon_start_s": lambda: _emit(**start.daemon_start_s()),
+    "cli_virtual_1000_s": lambda: _emit(**start.cli_virtual_1000_s()),
     "cmd_calls_overruns": lambda: _emit(**start.cmd_calls_overruns()),
     "impact_to_armed": lambda: [_emit(**row) for row in armed.impact_to_armed()],
     "detector_table": lambda: [_emit(**row) for row in sensing.detector_table()],

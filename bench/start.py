@@ -113,6 +113,36 @@ def daemon_start_s(repeats: int = 3) -> dict[str, Any]:
     }
 
 
+def cli_virtual_1000_s(repeats: int = 3) -> dict[str, Any]:
+    """`hammer run --clock virtual --impacts 1000` as a user types it (the default config:
+    auto tuner, the microphone detector, telemetry on a loopback port), and with
+    `--no-telemetry`; beside numba's floor and the same run's loop in process (what the
+    command adds to them is its start-up and its exit), all measured in this run."""
+    from bench.virtual import in_process_run_s
+
+    argv = [*HAMMER, "run", "--clock", "virtual", "--impacts", "1000"]
+    tel = [*argv, "--zenoh-listen", loopback(free_port()), "--bench-id", f"cli{os.getpid()}"]
+    wall = _wall(tel, repeats)
+    no_tel = _wall([*argv, "--no-telemetry"], repeats)
+    numba_floor = _wall([sys.executable, "-c", _NUMBA_FLOOR], repeats)
+    loop_s = in_process_run_s("microphone", repeats)
+    return {
+        "name": "cli_virtual_1000_s",
+        "value": wall,
+        "unit": "s (median wall, process start to exit)",
+        "baseline": numba_floor,
+        "ratio": wall / numba_floor,
+        "no_telemetry_s": no_tel,
+        "numba_floor_s": numba_floor,
+        "in_process_loop_s": loop_s,
+        "start_and_exit_s": no_tel - loop_s,
+        "detail": "baseline: numba's floor (a process that loads the plant's cached kernel and "
+        "runs it once); in_process_loop_s: the same loop (auto tuner, microphone detector, "
+        "no telemetry) in this process, warm; start_and_exit_s: no_telemetry_s minus it",
+        "goal": "value <= 2 s",
+    }
+
+
 # the least a process that runs the plant pays: numba, and one cached kernel loaded
 _NUMBA_FLOOR = (
     "from estimator.params import HammerParams; "
