@@ -142,6 +142,9 @@ class LoopConfig(BaseModel):
     realtime: bool = False
     rt_priority: Annotated[int, Field(ge=1, le=99)] = 50
     cpu: Annotated[int | None, Field(ge=0)] = None
+    # real-time: the interpreter's switch interval, µs: a thread holding the GIL when the loop
+    # wakes hands it over within this (Python's own is 5000: five periods at 1 kHz)
+    rt_switch_interval_us: Annotated[float, Field(ge=10, le=5000)] = 100.0
 
 
 class SafetyConfig(BaseModel):

@@ -21,7 +21,7 @@ import structlog
 
 from controller import package_version
 from controller.commands import Command, preview
-from controller.config import DaemonConfig, TelemetryConfig
+from controller.config import DaemonConfig, LoopConfig, TelemetryConfig
 from controller.loop import BenchLoop, FanOut, Sink
 from controller.network import (
     Credentials,
@@ -86,11 +86,7 @@ async def run_daemon(
     log = configure_logging(status)
     if cfg.loop.realtime:  # refused before anything starts, naming the missing privilege
         probe_realtime(cfg.loop.rt_priority, cfg.loop.cpu)
-    clock: VirtualClock | RealClock = (
-        VirtualClock()
-        if cfg.loop.clock == "virtual"
-        else RealClock(wake=cfg.loop.wake, spin_ns=round(cfg.loop.spin_us * 1e3))
-    )
+    clock = loop_clock(cfg.loop)
     telemetry: Telemetry | None = None
     server: CommandServer | None = None
     session = None
@@ -241,6 +237,19 @@ async def run_daemon(
         coils_off=doc["coils_off_at_exit"],
     )
     return doc
+
+
+def loop_clock(cfg: LoopConfig) -> VirtualClock | RealClock:
+    """The loop's clock from `[loop]`; in real-time mode with the interpreter's switch interval
+    at `rt_switch_interval_us` (a normal-mode loop keeps Python's 5 ms: beside other busy
+    processes a shorter one made more overruns, the GIL handed to workers within the ticks)."""
+    if cfg.clock == "virtual":
+        return VirtualClock()
+    return RealClock(
+        wake=cfg.wake,
+        spin_ns=round(cfg.spin_us * 1e3),
+        switch_interval_s=cfg.rt_switch_interval_us / 1e6 if cfg.realtime else None,
+    )
 
 
 def compose_loop(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import sys
 import time
 from typing import Literal, Protocol
 
@@ -57,7 +58,10 @@ class RealClock:
       timeout up to whole ms, and are 0.5–1 ms late at 1 kHz on these machines.
     - "asyncio": asyncio.sleep.
 
-    The process's timer slack is taken down to `slack_ns` while the clock is in use. `spin_ns`
+    The process's timer slack is taken down to `slack_ns` while the clock is in use, and, if
+    given, the interpreter's switch interval to `switch_interval_s`: a thread holding the GIL
+    when the loop wakes (the tuner's fit, telemetry's writer, a command's handler) hands it
+    over within that, where Python's default (5 ms) is five periods of a 1 kHz loop. `spin_ns`
     spins the last stretch before each deadline (costs that share of a core). Off Linux,
     "timerfd" falls back to "asyncio"."""
 
@@ -67,6 +71,7 @@ class RealClock:
         spin_ns: int = 0,
         slack_ns: int | None = 1000,
         block_ns: int = 2_000_000,
+        switch_interval_s: float | None = None,
     ) -> None:
         if wake not in ("sleep", "timerfd", "asyncio"):
             raise ValueError(f"wake = {wake!r}: choose sleep, timerfd or asyncio")
@@ -77,6 +82,11 @@ class RealClock:
         # None: leave the process's timer slack as it is
         wants_slack = self.wake != "asyncio" and slack_ns is not None
         self._slack_before = set_timer_slack(slack_ns) if wants_slack and slack_ns else -1
+        # None: leave the interpreter's switch interval as it is
+        self._switch_before: float | None = None
+        if switch_interval_s is not None:
+            self._switch_before = sys.getswitchinterval()
+            sys.setswitchinterval(switch_interval_s)
         self._waiter: asyncio.Future[None] | None = None
         self._reader_on: asyncio.AbstractEventLoop | None = None
         self._last_target = 0  # monotonic ns
@@ -135,7 +145,7 @@ class RealClock:
             await self._waiter
 
     def close(self) -> None:
-        """Give back the timer and the timer slack."""
+        """Give back the timer, the timer slack and the switch interval."""
         if self._timer is not None:
             if self._reader_on is not None and not self._reader_on.is_closed():
                 self._reader_on.remove_reader(self._timer.fd)
@@ -144,3 +154,6 @@ class RealClock:
         if self._slack_before > 0:
             set_timer_slack(self._slack_before)
             self._slack_before = -1
+        if self._switch_before is not None:
+            sys.setswitchinterval(self._switch_before)
+            self._switch_before = None

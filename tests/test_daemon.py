@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from controller.cli import main
-from controller.config import DaemonConfig, load_config
+from controller.config import DaemonConfig, LoopConfig, load_config
+from controller.daemon import loop_clock
 from controller.loop import BenchLoop
 from controller.simulation import default_t_s
 from controller.strategies.online import AutoStrategy, FixedReflex, OpenLoop
@@ -498,6 +499,59 @@ def test_real_clock_never_wakes_early_on_or_off_its_grid(wake: Wake) -> None:
 
     early = asyncio.run(asyncio.wait_for(go(), timeout=10))
     assert max(early) <= 0
+
+
+def _lateness_beside_a_busy_thread(switch_interval_s: float | None) -> float:
+    """The median lateness (ns) of 200 ticks at 1 kHz on the real clock while another thread
+    runs pure Python all the time (holding the GIL but at its switch points)."""
+    stop = threading.Event()
+
+    def busy() -> None:
+        n = 0
+        while not stop.is_set():
+            n += 1
+
+    async def ticks(clock: RealClock) -> list[int]:
+        t0 = clock.now_ns() + 1_000_000
+        late = []
+        for n in range(200):
+            due = t0 + n * 1_000_000
+            await clock.sleep_until(due)
+            late.append(clock.now_ns() - due)
+        return late
+
+    clock = RealClock(wake="sleep", switch_interval_s=switch_interval_s)
+    worker = threading.Thread(target=busy)
+    worker.start()
+    try:
+        late = asyncio.run(asyncio.wait_for(ticks(clock), timeout=20))
+    finally:
+        stop.set()
+        worker.join(timeout=5)
+        clock.close()
+    return float(np.median(late))
+
+
+def test_a_thread_holding_the_gil_hands_it_to_the_waking_loop_within_the_switch_interval() -> None:
+    """A real-time loop's clock takes the interpreter's switch interval down to
+    `rt_switch_interval_us` (0.1 ms) while it runs: a thread busy in Python when the loop
+    wakes gives up the GIL within that, not within Python's 5 ms (five periods); the clock
+    gives the interval back when it closes. A normal-mode loop's clock leaves it."""
+    before = sys.getswitchinterval()
+    realtime = loop_clock(LoopConfig(realtime=True))
+    assert sys.getswitchinterval() == pytest.approx(1e-4)
+    realtime.close()
+    assert sys.getswitchinterval() == before
+    normal = loop_clock(LoopConfig())
+    assert isinstance(normal, RealClock) and sys.getswitchinterval() == before
+    normal.close()
+    assert isinstance(loop_clock(LoopConfig(clock="virtual")), VirtualClock)
+
+    default_ns = _lateness_beside_a_busy_thread(5e-3)  # Python's own
+    ours_ns = _lateness_beside_a_busy_thread(1e-4)
+    # measured here: 3.2 ms at the default, 0.18 ms at 0.1 ms
+    assert ours_ns <= 1e6, f"median lateness {ours_ns / 1e3:.0f} µs beside a busy thread"
+    assert 4 * ours_ns < default_ns, (ours_ns, default_ns)
 
 
 def test_a_blocking_clock_still_gives_the_event_loop_its_turn() -> None:
