@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from bench import armed, link, power, sensing, soak, start, watch
+from bench import armed, gil, link, power, sensing, soak, start, watch
 from bench.thesis_method import ideal_impact_speeds
 from controller.simulation import linspace, run_strategy, sweep
 from controller.strategies import PartiallyClosedLoop
@@ -532,6 +532,7 @@ BENCHMARKS = {
     "daemon_start_s": lambda: _emit(**start.daemon_start_s()),
     "cli_virtual_1000_s": lambda: _emit(**start.cli_virtual_1000_s()),
     "cmd_calls_overruns": lambda: _emit(**start.cmd_calls_overruns()),
+    "loop_gil_wait": lambda: _emit(**gil.loop_gil_wait()),
     "impact_to_armed": lambda: [_emit(**row) for row in armed.impact_to_armed()],
     "detector_table": lambda: [_emit(**row) for row in sensing.detector_table()],
     "direct_share": lambda: [_emit(**row) for row in power.direct_share()],
