@@ -468,6 +468,7 @@ class Telemetry:
 
         self.bench_id = bench_id
         connect = list(connect)
+        known = set(threading.enumerate())
         self.endpoint = listen or (None if connect else loopback(free_port()))
         self.session = open_session([self.endpoint] if self.endpoint else [], connect)
         self._lock = threading.Lock()
@@ -488,6 +489,11 @@ class Telemetry:
         self._live = self.session.liveliness().declare_subscriber(
             prefix + "alive", self._on_alive, history=True
         )
+        # each callback runs on a Python thread of its own (not daemonic), which ends a moment
+        # after its subscriber is undeclared: joined on close, so none outlives it
+        self._callback_threads = [
+            t for t in threading.enumerate() if t not in known and not t.daemon
+        ]
 
     def _records_subscriber(self, key: str, daemon_there: bool) -> Any:
         from controller.telemetry import declare_records_subscriber
@@ -566,8 +572,9 @@ class Telemetry:
                 )
             time.sleep(0.01)
 
-    def close(self) -> None:
-        """Undeclare and close the session (once: a second call does nothing)."""
+    def close(self, timeout: float = 5.0) -> None:
+        """Undeclare and close the session, and wait (at most `timeout`) for the callbacks'
+        threads to end (once: a second call does nothing)."""
         if self._closed:
             return
         self._closed = True
@@ -579,6 +586,9 @@ class Telemetry:
             self._live.undeclare()  # type: ignore[no-untyped-call]
         finally:
             self.session.close()  # type: ignore[no-untyped-call]
+            deadline = time.monotonic() + timeout
+            for thread in self._callback_threads:
+                thread.join(max(0.0, deadline - time.monotonic()))
 
 
 def _run_flags() -> dict[str, tuple[str, Any]]:
