@@ -489,10 +489,13 @@ class Telemetry:
         self._live = self.session.liveliness().declare_subscriber(
             prefix + "alive", self._on_alive, history=True
         )
-        # each callback runs on a Python thread of its own (not daemonic), which ends a moment
-        # after its subscriber is undeclared: joined on close, so none outlives it
+        # zenoh-python runs each callback on a Python thread of its own (not daemonic, named
+        # for its pyo3 closure), which ends a moment after its subscriber is undeclared:
+        # joined on close, so none outlives it (other threads started meanwhile are not ours)
         self._callback_threads = [
-            t for t in threading.enumerate() if t not in known and not t.daemon
+            t
+            for t in threading.enumerate()
+            if t not in known and not t.daemon and "pyo3-closure" in t.name
         ]
 
     def _records_subscriber(self, key: str, daemon_there: bool) -> Any:
