@@ -64,7 +64,9 @@ def _traced_run(switch_interval_us: float, seconds: float) -> dict[str, Any]:
             calls, t0 = 0, time.monotonic()
             while time.monotonic() - t0 < seconds - 0.5:
                 argv = [*HAMMER, "cmd", "status", "--connect", daemon.endpoint]
-                subprocess.run([*argv, "--bench-id", daemon.bench_id], capture_output=True)
+                subprocess.run(
+                    [*argv, "--bench-id", daemon.bench_id], capture_output=True, timeout=60
+                )
                 calls += 1
             _, err = trace.communicate(timeout=seconds + 30)
             if trace.returncode != 0:
