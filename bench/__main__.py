@@ -531,7 +531,7 @@ BENCHMARKS = {
     "client_start_s": lambda: _emit(**start.client_start_s()),
     "daemon_start_s": lambda: _emit(**start.daemon_start_s()),
     "cli_virtual_1000_s": lambda: _emit(**start.cli_virtual_1000_s()),
-    "cmd_calls_overruns": lambda: _emit(**start.cmd_calls_overruns()),
+    "cmd_calls_overruns": lambda: [_emit(**row) for row in start.cmd_calls_overruns()],
     "loop_gil_wait": lambda: _emit(**gil.loop_gil_wait()),
     "impact_to_armed": lambda: [_emit(**row) for row in armed.impact_to_armed()],
     "detector_table": lambda: [_emit(**row) for row in sensing.detector_table()],

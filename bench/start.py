@@ -152,13 +152,15 @@ _NUMBA_FLOOR = (
 )
 
 
-def _overruns_with_calls(calls: int, seconds: float) -> dict[str, Any]:
-    """A real-time daemon (sim backend, auto tuner, telemetry on) for `seconds`; from its
-    ready record on, `calls` `hammer cmd status` processes one after the other, as a shell
-    loop runs them (none with calls=0); its summary's overruns and lateness."""
+def _overruns_with_calls(calls: int, seconds: float, realtime: bool) -> dict[str, Any]:
+    """A real-clock daemon (sim backend, auto tuner, telemetry on; `--realtime` if asked) for
+    `seconds`; from its ready record on, `calls` `hammer cmd status` processes one after the
+    other, as a shell loop runs them (none with calls=0); its summary's overruns and
+    lateness."""
     from controller.hil import Daemon
 
-    daemon = Daemon(clock="real", strategy="auto", duration=seconds)
+    flags = {"realtime": True} if realtime else {}
+    daemon = Daemon(clock="real", strategy="auto", duration=seconds, **flags)
     stolen0 = steal_ms()
     try:
         daemon.ready()
@@ -184,20 +186,38 @@ def _overruns_with_calls(calls: int, seconds: float) -> dict[str, Any]:
     }
 
 
-def cmd_calls_overruns(calls: int = 40, seconds: float = 20.0) -> dict[str, Any]:
+def cmd_calls_overruns(calls: int = 40, seconds: float = 20.0) -> list[dict[str, Any]]:
     """40 `hammer cmd status` calls in a shell loop against a running daemon: its overruns,
-    beside the same daemon's run with no calls measured right before (the baseline)."""
-    quiet = _overruns_with_calls(0, seconds)
-    busy = _overruns_with_calls(calls, seconds)
-    return {
-        "name": "cmd_calls_overruns",
-        "value": busy["overruns"],
-        "unit": f"overruns in {seconds:g} s with {calls} hammer cmd calls",
-        "baseline": quiet["overruns"],
-        "ratio": None,
-        "with_calls": busy,
-        "without_calls": quiet,
-        "detail": "hammer run --clock real --strategy auto (sim backend, telemetry on); "
-        "baseline: the same run with no calls, right before",
-        "goal": "value == 0 (no more than the baseline)",
-    }
+    beside the same daemon's run with no calls measured right before (the baseline); one
+    row per mode (normal, then `--realtime`, skipped with the reason without the
+    privilege)."""
+    from controller.config import LoopConfig
+    from firmware_sim.realtime import RealtimeError, probe_realtime
+
+    rows: list[dict[str, Any]] = []
+    for realtime in (False, True):
+        if realtime:
+            try:
+                probe_realtime(LoopConfig().rt_priority, None)
+            except RealtimeError as exc:
+                rows.append({"name": "cmd_calls_overruns", "realtime": True, "skipped": str(exc)})
+                continue
+        quiet = _overruns_with_calls(0, seconds, realtime)
+        busy = _overruns_with_calls(calls, seconds, realtime)
+        rows.append(
+            {
+                "name": "cmd_calls_overruns",
+                "realtime": realtime,
+                "value": busy["overruns"],
+                "unit": f"overruns in {seconds:g} s with {calls} hammer cmd calls",
+                "baseline": quiet["overruns"],
+                "ratio": None,
+                "with_calls": busy,
+                "without_calls": quiet,
+                "detail": "hammer run --clock real --strategy auto (sim backend, telemetry on"
+                "; --realtime in the realtime row); baseline: the same run with no calls, "
+                "right before",
+                "goal": "value == 0 (no more than the baseline)",
+            }
+        )
+    return rows
