@@ -200,7 +200,8 @@ def cmd_calls_overruns(calls: int = 40, seconds: float = 20.0) -> list[dict[str,
             try:
                 probe_realtime(LoopConfig().rt_priority, None)
             except RealtimeError as exc:
-                rows.append({"name": "cmd_calls_overruns", "realtime": True, "skipped": str(exc)})
+                skipped = {"realtime": True, "value": None, "skipped": str(exc)}
+                rows.append({"name": "cmd_calls_overruns", **skipped})
                 continue
         quiet = _overruns_with_calls(0, seconds, realtime)
         busy = _overruns_with_calls(calls, seconds, realtime)
