@@ -7,6 +7,7 @@ span of the stream can be generated again and comes out the same."""
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -25,6 +26,7 @@ _RING_MODES = ((4200.0, 1.0, 8e-3), (7300.0, 0.6, 5e-3), (11800.0, 0.35, 3e-3))
 _CLICK_MODE = (2500.0, 1e-3)
 _SWITCH_DECAY_S = 3e-4
 _SOURCE_SPAN = 6  # a source is heard for this many of its longest decay times
+_LONGEST_DECAY_S = (_RING_MODES[0][2], _CLICK_MODE[1], _SWITCH_DECAY_S)  # by kind
 
 
 class Microphone:
@@ -37,6 +39,7 @@ class Microphone:
         self._times: list[float] = []  # sources, in time order
         self._amps: list[float] = []
         self._kinds: list[int] = []
+        self._sources: tuple[Floats, Floats, npt.NDArray[np.int64]] | None = None  # as arrays
         self._blocks: dict[int, Floats] = {}
 
     def add(self, t_s: float, amplitude: float, kind: int) -> None:
@@ -47,6 +50,7 @@ class Microphone:
         self._times.insert(k, t_s)
         self._amps.insert(k, amplitude)
         self._kinds.insert(k, kind)
+        self._sources = None
 
     def impact(self, t_s: float, speed_m_s: float) -> None:
         self.add(t_s, self.sensors.ring_per_m_s * speed_m_s, RING)
@@ -62,15 +66,16 @@ class Microphone:
         k = len(self._times)
         while k and self._times[k - 1] > t_s:
             k -= 1
-        del self._times[k:], self._amps[k:], self._kinds[k:]
+        if k < len(self._times):
+            del self._times[k:], self._amps[k:], self._kinds[k:]
+            self._sources = None
 
     def forget_before(self, t_s: float) -> None:
         """Drop the sources no longer heard at t_s and the noise blocks before it."""
-        horizon = t_s - _SOURCE_SPAN * _RING_MODES[0][2]
-        k = 0
-        while k < len(self._times) and self._times[k] < horizon:
-            k += 1
-        del self._times[:k], self._amps[:k], self._kinds[:k]
+        k = bisect.bisect_left(self._times, t_s - _SOURCE_SPAN * max(_LONGEST_DECAY_S))
+        if k:
+            del self._times[:k], self._amps[:k], self._kinds[:k]
+            self._sources = None
         first = int(t_s * self.rate) // _BLOCK
         for b in [b for b in self._blocks if b < first - 1]:
             del self._blocks[b]
@@ -103,12 +108,16 @@ class Microphone:
             return np.zeros(0)
         s = self.sensors
         background, bursts = self._noise(n0, n1)
+        if self._sources is None:
+            self._sources = (
+                np.array(self._times),
+                np.array(self._amps),
+                np.array(self._kinds, np.int64),
+            )
         return _synthesise(
             n0,
             self.rate,
-            np.array(self._times),
-            np.array(self._amps),
-            np.array(self._kinds, np.int64),
+            *self._sources,
             background,
             bursts,
             s.noise_rms,
@@ -157,7 +166,7 @@ def _synthesise(
         _decaying_sine(x, 0, n, t0, rate, hum, f, math.inf)
         _decaying_sine(x, 0, n, t0 + 0.7 / (3.0 * hum_w), rate, 0.3 * hum, 3.0 * f, math.inf)
     t_hi = (n0 + n - 1) / rate
-    span = _SOURCE_SPAN * _MODES[0, 2]
+    spans = _SOURCE_SPAN * np.array(_LONGEST_DECAY_S)
     for j in range(times.size):
         t0, amp, kind = times[j], amps[j], kinds[j]
         if t0 > t_hi:
@@ -166,7 +175,7 @@ def _synthesise(
             continue
         k0 = max(0, math.ceil(t0 * rate) - n0)
         # cut per sample at the span: any chunking gives the same stream
-        k1 = min(n, math.floor((t0 + span) * rate) - n0 + 1)
+        k1 = min(n, math.floor((t0 + spans[kind]) * rate) - n0 + 1)
         if k1 <= k0:
             continue
         tau0 = (n0 + k0) / rate - t0
