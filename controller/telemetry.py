@@ -81,8 +81,13 @@ def open_client(connect: str, settings: Mapping[str, Any] | None = None) -> zeno
     return open_session([], [connect], settings)
 
 
+# json.dumps given options builds an encoder for every call: 5 µs of a samples document's 12
+_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
+
+
 def encode(doc: dict[str, Any]) -> bytes:
-    return json.dumps({"schema": SCHEMA, **doc}, allow_nan=False, separators=(",", ":")).encode()
+    """The payload of a document: compact JSON with "schema" first; NaN and ±inf refused."""
+    return _ENCODER.encode({"schema": SCHEMA, **doc}).encode()
 
 
 Tap = Callable[[str, bytes, dict[str, Any]], None]  # (kind, payload, its document)

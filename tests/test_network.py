@@ -5,6 +5,7 @@ starts the daemon as a separate process on its own ports."""
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import signal
 import socket
@@ -21,7 +22,7 @@ import pytest
 from controller.cli import main
 from controller.config import LoopConfig
 from controller.hil import Daemon, HilError, free_port, loopback
-from controller.telemetry import Telemetry
+from controller.telemetry import Telemetry, encode
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -214,6 +215,16 @@ def test_telemetry_queues_records_and_drops_only_state_when_the_network_blocks()
     impacts = [json.loads(p)["seq"] for p in fake.pubs["hammer/t/impact"].payloads]
     assert impacts == list(range(500))  # none lost, in order
     assert len(fake.pubs["hammer/t/state"].payloads) <= 10
+
+
+def test_a_payload_is_compact_json_with_its_schema_first_and_refuses_nan() -> None:
+    doc = {"t0_ns": 7, "i_ant_A": [15.0, 0.1, -2.5e-7], "mode": "auto", "v": None, "ok": True}
+    payload = encode(doc)
+    assert payload == json.dumps({"schema": 1, **doc}, separators=(",", ":")).encode()
+    assert payload.startswith(b'{"schema":1,"t0_ns":7,') and b" " not in payload
+    for bad in (math.nan, math.inf, -math.inf):
+        with pytest.raises(ValueError, match="not JSON compliant"):
+            encode({"v_last": bad})
 
 
 # --- systemd ---------------------------------------------------------------------------------
