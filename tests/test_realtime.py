@@ -109,9 +109,11 @@ def test_the_loop_thread_runs_fifo_with_locked_memory_and_the_rest_stays_normal(
         rc = daemon.wait(30.0)
     finally:
         daemon.stop()
-    assert policies[0] == 1 and policies[-1] == 0, policies
     main = threads[daemon.proc.pid]
-    assert main[1:] == (1, 50), threads  # the loop: SCHED_FIFO at 50
+    assert main[1:] == (1, 50), threads  # the loop: SCHED_FIFO at 50, up to the signal
+    # normal before it exits (the first look may already find it so: the FIFO daemon ends its
+    # loop within a tick of the signal, and this niced process may look later than that)
+    assert policies and policies[-1] == 0, policies
     others = [t for tid, t in threads.items() if tid != daemon.proc.pid]
     assert others and all(policy == 0 for _, policy, _ in others), threads  # zenoh, writer
     assert locked_kB > 50_000, status  # the resident pages (numba, numpy, zenoh) are locked
