@@ -26,7 +26,6 @@ _RING_MODES = ((4200.0, 1.0, 8e-3), (7300.0, 0.6, 5e-3), (11800.0, 0.35, 3e-3))
 _CLICK_MODE = (2500.0, 1e-3)
 _SWITCH_DECAY_S = 3e-4
 _SOURCE_SPAN = 6  # a source is heard for this many of its longest decay times
-_LONGEST_DECAY_S = (_RING_MODES[0][2], _CLICK_MODE[1], _SWITCH_DECAY_S)  # by kind
 
 
 class Microphone:
@@ -72,7 +71,7 @@ class Microphone:
 
     def forget_before(self, t_s: float) -> None:
         """Drop the sources no longer heard at t_s and the noise blocks before it."""
-        k = bisect.bisect_left(self._times, t_s - _SOURCE_SPAN * max(_LONGEST_DECAY_S))
+        k = bisect.bisect_left(self._times, t_s - _SOURCE_SPAN * _RING_MODES[0][2])
         if k:
             del self._times[:k], self._amps[:k], self._kinds[:k]
             self._sources = None
@@ -166,7 +165,7 @@ def _synthesise(
         _decaying_sine(x, 0, n, t0, rate, hum, f, math.inf)
         _decaying_sine(x, 0, n, t0 + 0.7 / (3.0 * hum_w), rate, 0.3 * hum, 3.0 * f, math.inf)
     t_hi = (n0 + n - 1) / rate
-    spans = _SOURCE_SPAN * np.array(_LONGEST_DECAY_S)
+    span = _SOURCE_SPAN * _MODES[0, 2]
     for j in range(times.size):
         t0, amp, kind = times[j], amps[j], kinds[j]
         if t0 > t_hi:
@@ -175,7 +174,7 @@ def _synthesise(
             continue
         k0 = max(0, math.ceil(t0 * rate) - n0)
         # cut per sample at the span: any chunking gives the same stream
-        k1 = min(n, math.floor((t0 + spans[kind]) * rate) - n0 + 1)
+        k1 = min(n, math.floor((t0 + span) * rate) - n0 + 1)
         if k1 <= k0:
             continue
         tau0 = (n0 + k0) / rate - t0

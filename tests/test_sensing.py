@@ -115,15 +115,16 @@ def test_a_span_of_the_stream_comes_out_the_same_when_made_again() -> None:
     tau = np.arange(480, 960) / 48_000 - 0.01
     ring = sum(a * np.exp(-tau / d) * np.sin(2 * np.pi * f * tau) for f, a, d in _RING_MODES)
     assert np.max(np.abs(lone.samples(480, 960) - 0.3 * ring)) < 1e-12
-    # a coil switch's burst: its noise under its decay, heard for six of its decay times
+    # a coil switch's burst: its noise under its decay, cut with the ring's span (48 ms)
     lone = Microphone(SensorSettings(noise_rms=0.0, hum=0.0))
     lone.coil_switch(0.01)
-    k = np.arange(480, 960)
+    k = np.arange(480, 3360)
     tau = k / 48_000 - 0.01
     bursts = np.random.default_rng((SensorSettings().seed, 0)).standard_normal((2, 4096))[1]
-    burst = np.where(tau <= 6 * 3e-4, 0.01 * np.exp(-tau / 3e-4) * bursts[k], 0.0)
-    assert np.max(np.abs(lone.samples(480, 960) - burst)) < 1e-15
-    assert np.count_nonzero(burst) == 87
+    burst = np.where(tau <= 6 * 8e-3, 0.01 * np.exp(-tau / 3e-4) * bursts[k], 0.0)
+    heard = lone.samples(480, 3360)
+    assert np.max(np.abs(heard - burst)) < 1e-15
+    assert np.count_nonzero(heard) == np.count_nonzero(burst) == 2305  # (e^-160 of it at the end)
 
 
 def test_beam_geometry_that_breaks_the_thesis_rules_is_refused_with_the_rule(
