@@ -70,12 +70,10 @@ def _onsets(
     min_threshold: float,
     refractory_n: int,
     arm_n: int,
-    first: bool,
 ) -> Ints:
     """Onset sample numbers in the chunk x (its first sample is n0), band-passed by the
     sections sos (their state zi, transposed direct form II). state: [envelope, floor, last
-    onset's sample number, 1.0 while above the threshold]. `first`: stop just after the first
-    onset, the state left as if the chunk had ended there."""
+    onset's sample number, 1.0 while above the threshold]."""
     env, floor, last, above = state[0], state[1], state[2], state[3]
     out = np.empty(x.size, np.int64)
     k = 0
@@ -104,8 +102,6 @@ def _onsets(
             floor += 0.02 * a_floor * (env - floor)  # a louder room, followed slowly
         else:
             floor += a_floor * (env - floor)
-        if first and k:
-            break
     state[0], state[1], state[2], state[3] = env, floor, last, above
     return out[:k]
 
@@ -139,16 +135,6 @@ class OnsetDetector:
 
     def feed(self, x: Floats) -> Ints:
         """Onsets (sample numbers) in the next len(x) samples of the stream."""
-        return self._feed(x, False)
-
-    def feed_to_first(self, x: Floats) -> int | None:
-        """The first onset's sample number in the next len(x) samples, the detector left just
-        after it (None: none, all of x fed). The same onsets and state as `feed` of the
-        samples up to it, without feeding past it and taking that back."""
-        onsets = self._feed(x, True)
-        return int(onsets[0]) if onsets.size else None
-
-    def _feed(self, x: Floats, first: bool) -> Ints:
         if x.size == 0:
             return np.zeros(0, np.int64)
         onsets = _onsets(
@@ -163,9 +149,8 @@ class OnsetDetector:
             self._min,
             self._refractory,
             self._arm_n,
-            first,
         )
-        self.next_n = int(onsets[0]) + 1 if first and onsets.size else self.next_n + x.size
+        self.next_n += x.size
         return onsets
 
     def snapshot(self) -> tuple[Floats, Floats, int]:

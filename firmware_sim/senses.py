@@ -120,19 +120,17 @@ class Senses:
 
     def _first(self, t_s: float) -> Detection | None:
         heard: Detection | None = None
-        onset, mic = self.onset, self.mic
-        snap, x = None, None
-        if onset is not None and mic is not None:
-            n0 = onset.next_n
-            n1 = math.floor(t_s * onset.rate) + 1
+        snap = None
+        if self.onset is not None and self.mic is not None:
+            n0 = self.onset.next_n
+            n1 = math.floor(t_s * self.onset.rate) + 1
             if n1 > n0:
-                if self.sees:  # the beam may come first: then hear only up to it
-                    snap = onset.snapshot()
-                x = mic.samples(n0, n1)
-                n_on = onset.feed_to_first(x)  # up to the onset only: the drive changes there
-                if n_on is not None:
-                    heard = Detection(n_on / onset.rate, "microphone")
-                mic.forget_before(t_s - _RING_SPAN_S)
+                snap = self.onset.snapshot()
+                x = self.mic.samples(n0, n1)
+                onsets = self.onset.feed(x)
+                if onsets.size:
+                    heard = Detection(float(onsets[0]) / self.onset.rate, "microphone")
+                self.mic.forget_before(t_s - _RING_SPAN_S)
         seen: Detection | None = None
         upto = t_s if heard is None else heard.t_s
         while self._edges and self._edges[0][0] <= upto:
@@ -149,11 +147,16 @@ class Senses:
         if seen is not None and not self.hears:
             return seen
         if heard is None and seen is not None:  # the beam first: hear only up to it
-            if snap is not None and x is not None and onset is not None:
-                onset.restore(snap)
-                n1 = math.floor(seen.t_s * onset.rate) + 1
-                onset.feed(x[: max(0, n1 - snap[2])])
+            if snap is not None and self.onset is not None and self.mic is not None:
+                self.onset.restore(snap)
+                n1 = math.floor(seen.t_s * self.onset.rate) + 1
+                self.onset.feed(self.mic.samples(self.onset.next_n, n1))
             return seen
+        if heard is not None and snap is not None and self.onset is not None:
+            assert self.mic is not None
+            self.onset.restore(snap)  # up to the onset only: the drive changes there
+            n_on = round(heard.t_s * self.onset.rate)
+            self.onset.feed(self.mic.samples(self.onset.next_n, n_on + 1))
         return heard if self.hears else None
 
     def spring_contact_time(self, radius: float) -> float | None:

@@ -49,7 +49,7 @@ def test_the_band_pass_is_scipys_butterworth(
     x = np.random.default_rng(1).standard_normal(2000)
     zi = np.zeros((ours.shape[0], 2))
     state = np.array([0.0, -1.0, 0.0, 0.0])
-    _onsets(x, ours, zi, 0, state, 0.5, 0.5, 1e9, 1e9, 10**9, 0, False)
+    _onsets(x, ours, zi, 0, state, 0.5, 0.5, 1e9, 1e9, 10**9, 0)
     _, zf = scipy.signal.sosfilt(ours, x, zi=np.zeros((ours.shape[0], 2)))
     assert np.allclose(zi, zf, rtol=1e-10, atol=1e-13)
 
@@ -79,28 +79,6 @@ def test_onsets_are_the_same_in_chunks_of_any_length() -> None:
     latencies, misses, false = match_detections(times, whole / rate, 5e-3)
     assert misses == 0 and false == 0  # the clicks and the switch bursts stay under
     assert 0 < float(np.max(latencies)) < 2e-4
-
-
-def test_feeding_to_the_first_onset_stops_just_after_it_as_a_feed_up_to_it_would() -> None:
-    times, mic, rate = _impacts_stream(12)
-    n = int((times[-1] + 0.05) * rate)
-    whole = OnsetDetector(rate).feed(mic.samples(0, n)).tolist()
-    first, rng, found = OnsetDetector(rate), np.random.default_rng(5), []
-    while first.next_n < n:  # (bounded: each call feeds at least one sample)
-        n0 = first.next_n
-        x = mic.samples(n0, min(n, n0 + int(rng.integers(1, 3000))))
-        reference = OnsetDetector(rate)
-        reference.restore(first.snapshot())
-        onset = first.feed_to_first(x)
-        if onset is None:
-            assert first.next_n == n0 + x.size
-            continue
-        found.append(onset)
-        assert reference.feed(x[: onset - n0 + 1]).tolist() == [onset]
-        assert first.next_n == reference.next_n == onset + 1
-        for mine, theirs in zip(first.snapshot()[:2], reference.snapshot()[:2], strict=True):
-            assert np.array_equal(mine, theirs)
-    assert found == whole and len(found) == 12
 
 
 def test_a_span_of_the_stream_comes_out_the_same_when_made_again() -> None:
