@@ -95,6 +95,7 @@ def test_a_span_of_the_stream_comes_out_the_same_when_made_again() -> None:
     assert np.max(np.abs(lone.samples(480, 960) - 0.3 * ring)) < 1e-12
     # a coil switch's burst: its noise under its decay, cut with the ring's span (48 ms)
     lone = Microphone(SensorSettings(noise_rms=0.0, hum=0.0))
+    assert not np.any(lone.samples(0, 960))  # (silence heard before the switch is added)
     lone.coil_switch(0.01)
     k = np.arange(480, 3360)
     tau = k / 48_000 - 0.01
@@ -103,6 +104,8 @@ def test_a_span_of_the_stream_comes_out_the_same_when_made_again() -> None:
     heard = lone.samples(480, 3360)
     assert np.max(np.abs(heard - burst)) < 1e-15
     assert np.count_nonzero(heard) == np.count_nonzero(burst) == 2305  # (e^-160 of it at the end)
+    lone.forget_after(0.005)  # and gone once forgotten
+    assert not np.any(lone.samples(480, 3360))
 
 
 def test_beam_geometry_that_breaks_the_thesis_rules_is_refused_with_the_rule(
