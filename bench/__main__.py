@@ -354,7 +354,7 @@ def loop_1khz() -> None:
     per mode (normal, then SCHED_FIFO)."""
     import subprocess
 
-    from bench.wakeup import floor
+    from bench.wakeup import floor, run_in_own_process
     from controller.stall_witness import steal_ms
     from firmware_sim.realtime import RealtimeError, probe_realtime
 
@@ -378,7 +378,9 @@ def loop_1khz() -> None:
         )
         loop = json.loads(out.stdout)["loop"]
         c = floor(seconds, rt_priority=rt_priority if realtime else 0)
-        py = _python_floor(seconds, rt_priority if realtime else 0)
+        # the daemon's own wake-up with nothing in the tick: RealClock's two event-loop
+        # passes, then clock_nanosleep
+        py = run_in_own_process("clock_nanosleep_slack1us", seconds, rt_priority if realtime else 0)
         stolen = steal_ms() - stolen0
         lat = loop["lateness_us"]
         c_cpu = c.get("cpu_percent")
@@ -408,21 +410,6 @@ def loop_1khz() -> None:
             steal_ms=stolen,  # the hypervisor's share over both runs (both CPUs)
             goal=goal,
         )
-
-
-def _python_floor(seconds: float, rt_priority: int) -> dict[str, Any]:
-    """The daemon's own wake-up with nothing in the tick (bench.wakeup's
-    `clock_nanosleep_slack1us`: RealClock's two event-loop passes, then clock_nanosleep), in
-    a process of its own, under SCHED_FIFO at rt_priority when > 0 (`chrt`)."""
-    import subprocess
-
-    argv = [sys.executable, "-m", "bench.wakeup", "--one", "clock_nanosleep_slack1us"]
-    argv.append(str(seconds))
-    if rt_priority > 0:
-        argv = ["chrt", "-f", str(rt_priority), *argv]
-    out = subprocess.run(argv, check=True, capture_output=True, text=True)
-    row: dict[str, Any] = json.loads(out.stdout)
-    return row
 
 
 def _free_port() -> int:

@@ -161,17 +161,27 @@ def study(seconds: float) -> list[dict[str, Any]]:
             except ImportError:
                 rows.append({"variant": name, "error": "uvloop not installed"})
                 continue
-        out = subprocess.run(
-            [sys.executable, "-m", "bench.wakeup", "--one", name, str(seconds)],
-            check=True,
-            capture_output=True,
-            text=True,
-            cwd=HERE.parent,
-            env={**os.environ, "PYTHONPATH": str(HERE.parent)},
-        )
-        rows.append(json.loads(out.stdout))
+        rows.append(run_in_own_process(name, seconds))
     rows.append(floor(seconds))
     return rows
+
+
+def run_in_own_process(name: str, seconds: float, rt_priority: int = 0) -> dict[str, Any]:
+    """One variant in a process of its own (timer slack and event-loop policy are per
+    process), under SCHED_FIFO at rt_priority when > 0 (`chrt`)."""
+    argv = [sys.executable, "-m", "bench.wakeup", "--one", name, str(seconds)]
+    if rt_priority > 0:
+        argv = ["chrt", "-f", str(rt_priority), *argv]
+    out = subprocess.run(
+        argv,
+        check=True,
+        capture_output=True,
+        text=True,
+        cwd=HERE.parent,
+        env={**os.environ, "PYTHONPATH": str(HERE.parent)},
+    )
+    row: dict[str, Any] = json.loads(out.stdout)
+    return row
 
 
 def main(argv: list[str]) -> int:
