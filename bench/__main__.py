@@ -14,8 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from bench import armed, gil, link, power, sensing, soak, start, watch
+from bench import armed, gil, link, power, realtime_refused, sensing, soak, start, watch
 from bench.thesis_method import ideal_impact_speeds
+from controller.config import LoopConfig
 from controller.simulation import linspace, run_strategy, sweep
 from controller.strategies import PartiallyClosedLoop
 from estimator.params import HammerParams
@@ -356,16 +357,13 @@ def loop_1khz() -> None:
 
     from bench.wakeup import floor, run_in_own_process
     from controller.stall_witness import steal_ms
-    from firmware_sim.realtime import RealtimeError, probe_realtime
 
-    seconds, rate_hz, rt_priority = 20.0, 1000.0, 50
+    seconds, rate_hz, rt_priority = 20.0, 1000.0, LoopConfig().rt_priority
     for realtime in (False, True):
-        if realtime:
-            try:
-                probe_realtime(rt_priority, None)
-            except RealtimeError as exc:
-                _emit(name="loop_1khz", realtime=True, value=None, skipped=str(exc))
-                continue
+        refused = realtime_refused("loop_1khz") if realtime else None
+        if refused is not None:
+            _emit(**refused)
+            continue
         argv = [sys.executable, "-m", "controller.cli", "run", "--clock", "real"]
         argv += ["--strategy", "auto", "--duration", str(seconds), "--summary-json", "-"]
         argv += ["--zenoh-listen", f"tcp/127.0.0.1:{_free_port()}", "--bench-id", "bench1k"]

@@ -13,6 +13,7 @@ import os
 from collections.abc import Iterator
 from typing import Any
 
+from bench import realtime_refused
 from controller.hil import REALTIME_ENV, Board, Daemon
 from controller.loop import armed_summary
 from controller.stall_witness import steal_ms
@@ -55,22 +56,13 @@ def _bare_host(board: Board, impacts: int) -> dict[str, Any]:
 def impact_to_armed(impacts: int = 1000, bare_impacts: int = 300) -> Iterator[dict[str, Any]]:
     """One line per link and mode (normal, then real-time where the privilege allows), each
     as soon as it is measured (a run of 1,000 impacts takes about a minute)."""
-    from firmware_sim.realtime import RealtimeError, probe_realtime
-
     before = os.environ.get(REALTIME_ENV)
     try:
         for realtime in (False, True):
-            if realtime:
-                try:
-                    probe_realtime(50, None)
-                except RealtimeError as exc:
-                    yield {
-                        "name": "impact_to_armed",
-                        "realtime": True,
-                        "value": None,
-                        "skipped": str(exc),
-                    }
-                    continue
+            refused = realtime_refused("impact_to_armed") if realtime else None
+            if refused is not None:
+                yield refused
+                continue
             os.environ[REALTIME_ENV] = "1" if realtime else "0"  # the kit's boards and daemons
             for link in ("serial", "can"):
                 yield _one(link, realtime, impacts, bare_impacts)

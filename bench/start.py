@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench import realtime_refused
 from controller.hil import Process, free_port, loopback
 from controller.stall_witness import steal_ms
 from controller.telemetry import open_session
@@ -191,18 +192,12 @@ def cmd_calls_overruns(calls: int = 40, seconds: float = 20.0) -> list[dict[str,
     beside the same daemon's run with no calls measured right before (the baseline); one
     row per mode (normal, then `--realtime`, skipped with the reason without the
     privilege)."""
-    from controller.config import LoopConfig
-    from firmware_sim.realtime import RealtimeError, probe_realtime
-
     rows: list[dict[str, Any]] = []
     for realtime in (False, True):
-        if realtime:
-            try:
-                probe_realtime(LoopConfig().rt_priority, None)
-            except RealtimeError as exc:
-                skipped = {"realtime": True, "value": None, "skipped": str(exc)}
-                rows.append({"name": "cmd_calls_overruns", **skipped})
-                continue
+        refused = realtime_refused("cmd_calls_overruns") if realtime else None
+        if refused is not None:
+            rows.append(refused)
+            continue
         quiet = _overruns_with_calls(0, seconds, realtime)
         busy = _overruns_with_calls(calls, seconds, realtime)
         rows.append(
