@@ -5,6 +5,8 @@ per channel; `log_time` is the host's wall clock when the record was received (o
 the daemon), `publish_time` its device time. A metadata record `hammer` at the start (the
 daemon's validated config, the package version, the git commit when there is one, the bench
 id, the start time) and `hammer.end` at the end (end time, exit reason, what was dropped).
+The daemon's documents are encoded as telemetry encodes them (the same bytes, NaN and ±inf
+refused: such a document is not written, and `hammer.end` counts it in `refused_records`).
 
 The recorder writes from its own thread: `record()` only queues. Impact, fault and summary
 records are never dropped; state, samples and loop records give way under overload (the
@@ -30,6 +32,8 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
+
+from controller.telemetry import encode
 
 RECORDS = ("impact", "fault", "summary", "audit")  # never dropped
 STREAMS = ("state", "samples/current", "samples/position", "loop")  # may give way
@@ -215,6 +219,7 @@ class Recorder:
         self._writer.flush()  # type: ignore[no-untyped-call]
         self.drops = Drops()
         self.written = collections.Counter[str]()
+        self.refused = collections.Counter[str]()  # documents that were not JSON (NaN, ±inf)
         self._records: collections.deque[_Item] = collections.deque()
         self._streams: collections.deque[_Item] = collections.deque(maxlen=stream_queue)
         self._wake = threading.Event()
@@ -258,7 +263,11 @@ class Recorder:
             self._writer.add_metadata(payload["name"], payload["values"])
             return
         if isinstance(payload, dict):
-            payload = json.dumps({"schema": 1, **payload}, separators=(",", ":")).encode()
+            try:
+                payload = encode(payload)
+            except ValueError:  # (a number JSON has not: counted, and the thread goes on)
+                self.refused[kind] += 1
+                return
         self._writer.add_message(
             channel_id=self._channels[kind],
             log_time=log_ns,
@@ -304,6 +313,7 @@ class Recorder:
                 "dropped_state": str(self.drops.state),
                 "dropped_samples": str(self.drops.samples),
                 "dropped_loop": str(self.drops.loop),
+                "refused_records": str(self.refused.total()),
                 **end,
             },
         )

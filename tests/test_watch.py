@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import os
 import re
 import struct
@@ -236,6 +237,31 @@ def test_a_recording_with_missing_impacts_says_how_many(tmp_path: Path) -> None:
     remote.close("test")
     assert remote.impact_seqs == {79, 80, 81, 83} and missing_impacts(remote.impact_seqs) == 79
     assert [d["seq"] for d in read(tmp_path / "r.mcap").docs("impact")][:4] == [79, 80, 81, 83]
+
+
+def test_the_daemons_documents_are_recorded_as_telemetry_encodes_them_and_nan_is_refused(
+    tmp_path: Path,
+) -> None:
+    from mcap.reader import make_reader
+
+    from controller.recording import Recorder, RecorderSink
+    from controller.telemetry import encode
+
+    path = tmp_path / "docs.mcap"
+    recorder = Recorder(path, "nan", batch_s=0.01)
+    sink = RecorderSink(recorder)
+    good = [{"seq": k, "t": k * 0.05, "v_pre": 0.1 * k, "v0_est": None} for k in (1, 2, 4)]
+    sink.impact(good[0])
+    sink.impact(good[1])
+    sink.impact({"seq": 3, "t": 0.15, "v_pre": math.nan})  # not JSON: refused
+    sink.state({"t": 0.16, "v_last": math.inf})
+    sink.impact(good[2])  # the writer lives on past a refused document
+    recorder.close("test")
+    with path.open("rb") as f:
+        written = [(c.topic, m.data) for _, c, m in make_reader(f).iter_messages()]
+    assert written == [("hammer/nan/impact", encode(d)) for d in good]
+    assert read(path).metadata["hammer.end"]["refused_records"] == "2"
+    assert recorder.refused == {"impact": 1, "state": 1}
 
 
 def test_a_recorder_killed_loses_at_most_its_last_second(
