@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -430,6 +431,53 @@ def test_the_old_flag_names_still_work(capsys: pytest.CaptureFixture[str]) -> No
     _, old, _ = run(capsys, *args, "--ts", "0.03")
     _, new, _ = run(capsys, *args, "--t-s", "0.03")
     assert json.loads(old) == json.loads(new) and json.loads(new)["t_s"] == 0.03
+
+
+def _policy_at_exit(argv: list[str]) -> tuple[int, int]:
+    """(the scheduling policy a `hammer` command ended under, its exit code), read from
+    /proc while the exited child is still unreaped."""
+    proc = subprocess.Popen([sys.executable, "-m", "controller.cli", *argv])
+    try:
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:  # (bounded)
+            if os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOWAIT | os.WNOHANG):
+                break
+            time.sleep(0.01)
+        stat = Path(f"/proc/{proc.pid}/stat").read_text()
+        policy = int(stat[stat.rindex(")") + 2 :].split()[38])  # field 41, after the name
+    finally:
+        proc.kill()
+        code = proc.wait(timeout=10)
+    return policy, code
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux's")
+def test_commands_that_only_ask_run_idle_and_those_that_act_keep_normal_priority() -> None:
+    from controller.cli.client import EXIT_NO_DAEMON
+    from controller.hil import free_port, loopback
+    from controller.telemetry import open_session
+
+    endpoint = loopback(free_port())
+    listener = open_session([endpoint], [])  # no daemon behind it: each ends with exit 3
+    try:
+        flags = ["--connect", endpoint, "--timeout", "0.2"]
+        cases = {
+            ("status",): os.SCHED_IDLE,
+            ("cmd", "status"): os.SCHED_IDLE,
+            ("cmd", "config"): os.SCHED_IDLE,
+            ("cmd", "stop"): os.SCHED_OTHER,
+            ("cmd", "estop"): os.SCHED_OTHER,
+            ("cmd", "t_s", "0.03"): os.SCHED_OTHER,
+            ("status", "--normal-priority"): os.SCHED_OTHER,
+            ("cmd", "status", "--normal-priority"): os.SCHED_OTHER,
+        }
+        for words, expected in cases.items():
+            assert _policy_at_exit([*words, *flags]) == (expected, EXIT_NO_DAEMON), words
+        # a name after a flag is not looked for: taken to act (the flag's value may be "status")
+        late = ["cmd", "--bench-id", "status", "stop", *flags]
+        assert _policy_at_exit(late) == (os.SCHED_OTHER, EXIT_NO_DAEMON)
+    finally:
+        listener.close()  # type: ignore[no-untyped-call]
 
 
 def test_status_rounds_to_sensible_digits() -> None:

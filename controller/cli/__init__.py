@@ -4,6 +4,8 @@ the command line itself is `controller/cli/app.py`."""
 
 from __future__ import annotations
 
+import contextlib
+import os
 import signal
 import sys
 from typing import TYPE_CHECKING, Any
@@ -13,6 +15,27 @@ if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
 
 EXIT_INTERRUPTED = 130
+NORMAL_PRIORITY_FLAG = "--normal-priority"
+ASKING = (["status"], ["config"])  # the `cmd` names that only ask
+
+
+def asks_only(argv: Sequence[str]) -> bool:
+    """`hammer status` or `hammer cmd status|config` (the name right after `cmd`: where it
+    stands elsewhere, the command may act, and is taken to)."""
+    words = list(argv)
+    if NORMAL_PRIORITY_FLAG in words:
+        return False
+    return words[:1] == ["status"] or (words[:1] == ["cmd"] and words[1:2] in ASKING)
+
+
+def yield_to_the_bench(argv: Sequence[str]) -> None:
+    """A command that only asks runs under SCHED_IDLE, from before the rest loads, so that a
+    shell loop of them never takes a core from a normal-mode daemon's loop (docs/loop.md: a
+    daemon's overruns with 60 calls in 12 s); a command that acts (a stop above all) keeps
+    normal priority, never behind anything."""
+    if asks_only(argv) and hasattr(os, "sched_setscheduler"):
+        with contextlib.suppress(OSError):  # (a kernel without it: the call runs as it is)
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
 
 
 class _Interrupts:
@@ -41,6 +64,8 @@ def _guarded(name: str, run: Callable[[], int]) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    yield_to_the_bench(sys.argv[1:] if argv is None else argv)
+
     def run() -> int:
         from controller.cli.app import dispatch
 

@@ -9,6 +9,7 @@ import re
 import sys
 from typing import Any
 
+from controller.cli import NORMAL_PRIORITY_FLAG
 from controller.cli.common import (
     EXIT_OK,
     POSITIVE,
@@ -47,6 +48,12 @@ def _add_client_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bench-id", default="bench0", metavar="ID", help="the daemon's bench id")
     p.add_argument(
         "--timeout", type=POSITIVE, default=3.0, metavar="S", help="how long to wait for a reply"
+    )
+    p.add_argument(
+        NORMAL_PRIORITY_FLAG,
+        action="store_true",
+        help="run at normal CPU priority (status and cmd status|config otherwise run "
+        "SCHED_IDLE, so that polling never takes a core from a daemon's loop)",
     )
     add_credential_flags(p)
 
