@@ -256,6 +256,7 @@ def _refuse_contradictions(args: argparse.Namespace) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     import asyncio
+    import gc
 
     from controller import daemon
     from controller.config import RUN_FLAGS, load_config
@@ -272,6 +273,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     latch = cfg.safety.latch_file
     if latch is not None and not latch.exists():  # (one that exists is a stop to honour)
         output_file(args, "safety.latch_file", latch)
+    # what the imports made lives as long as this process: out of the collector's sight, so
+    # that the loop's full collection before it drives walks only what composing it made
+    # (17 ms, not 61: the imports' 74,000 objects hold 7 of garbage; a compile's is collected)
+    gc.freeze()
     try:
         doc = asyncio.run(
             daemon.run_daemon(
