@@ -5,8 +5,9 @@ per channel; `log_time` is the host's wall clock when the record was received (o
 the daemon), `publish_time` its device time. A metadata record `hammer` at the start (the
 daemon's validated config, the package version, the git commit when there is one, the bench
 id, the start time) and `hammer.end` at the end (end time, exit reason, what was dropped).
-The daemon's documents are encoded as telemetry encodes them (the same bytes, NaN and ±inf
-refused: such a document is not written, and `hammer.end` counts it in `refused_records`).
+The daemon's documents are encoded as telemetry encodes them (the same bytes; NaN, ±inf or a
+value JSON has no form for refused: such a document is not written, and `hammer.end` counts it
+in `refused_records`).
 
 The recorder writes from its own thread: `record()` only queues. Impact, fault and summary
 records are never dropped; state, samples and loop records give way under overload (the
@@ -219,7 +220,7 @@ class Recorder:
         self._writer.flush()  # type: ignore[no-untyped-call]
         self.drops = Drops()
         self.written = collections.Counter[str]()
-        self.refused = collections.Counter[str]()  # documents that were not JSON (NaN, ±inf)
+        self.refused = collections.Counter[str]()  # documents that are not JSON (NaN, ±inf, …)
         self._records: collections.deque[_Item] = collections.deque()
         self._streams: collections.deque[_Item] = collections.deque(maxlen=stream_queue)
         self._wake = threading.Event()
@@ -265,7 +266,7 @@ class Recorder:
         if isinstance(payload, dict):
             try:
                 payload = encode(payload)
-            except ValueError:  # (a number JSON has not: counted, and the thread goes on)
+            except (ValueError, TypeError):  # not JSON (NaN, an object): counted, and on
                 self.refused[kind] += 1
                 return
         self._writer.add_message(

@@ -255,13 +255,14 @@ def test_the_daemons_documents_are_recorded_as_telemetry_encodes_them_and_nan_is
     sink.impact(good[1])
     sink.impact({"seq": 3, "t": 0.15, "v_pre": math.nan})  # not JSON: refused
     sink.state({"t": 0.16, "v_last": math.inf})
+    sink.fault({"t": 0.17, "code": {"a set"}})  # (no JSON for it either)
     sink.impact(good[2])  # the writer lives on past a refused document
     recorder.close("test")
     with path.open("rb") as f:
         written = [(c.topic, m.data) for _, c, m in make_reader(f).iter_messages()]
     assert written == [("hammer/nan/impact", encode(d)) for d in good]
-    assert read(path).metadata["hammer.end"]["refused_records"] == "2"
-    assert recorder.refused == {"impact": 1, "state": 1}
+    assert read(path).metadata["hammer.end"]["refused_records"] == "3"
+    assert recorder.refused == {"impact": 1, "state": 1, "fault": 1}
 
 
 def test_a_recorder_killed_loses_at_most_its_last_second(
