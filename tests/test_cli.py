@@ -476,6 +476,11 @@ def test_commands_that_only_ask_run_idle_and_those_that_act_keep_normal_priority
         # a name after a flag is not looked for: taken to act (the flag's value may be "status")
         late = ["cmd", "--bench-id", "status", "stop", *flags]
         assert _policy_at_exit(late) == (os.SCHED_OTHER, EXIT_NO_DAEMON)
+        # main() given its argv by a caller (a test, a tool) leaves the caller's scheduling be
+        code = f"from controller.cli import main; main(['status', *{flags!r}]); import os; "
+        code += "print(os.sched_getscheduler(0))"
+        done = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60)
+        assert done.stdout.split() == [str(os.SCHED_OTHER).encode()], done
     finally:
         listener.close()  # type: ignore[no-untyped-call]
 

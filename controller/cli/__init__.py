@@ -64,7 +64,11 @@ def _guarded(name: str, run: Callable[[], int]) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    yield_to_the_bench(sys.argv[1:] if argv is None else argv)
+    """The `hammer` command line; argv None: this process's own, which may then yield to the
+    bench (a caller passing its argv, a test, keeps its scheduling: threads and processes it
+    starts later would inherit SCHED_IDLE)."""
+    if argv is None:
+        yield_to_the_bench(sys.argv[1:])
 
     def run() -> int:
         from controller.cli.app import dispatch
