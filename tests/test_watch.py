@@ -240,7 +240,7 @@ def test_a_recording_with_missing_impacts_says_how_many(tmp_path: Path) -> None:
 
 
 def test_the_daemons_documents_are_recorded_as_telemetry_encodes_them_and_nan_is_refused(
-    tmp_path: Path,
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from mcap.reader import make_reader
 
@@ -263,6 +263,13 @@ def test_the_daemons_documents_are_recorded_as_telemetry_encodes_them_and_nan_is
     assert written == [("hammer/nan/impact", encode(d)) for d in good]
     assert read(path).metadata["hammer.end"]["refused_records"] == "3"
     assert recorder.refused == {"impact": 1, "state": 1, "fault": 1}
+    # and the report says so, beside the streams that gave way (none here)
+    assert main(["report", str(path), "--out", str(tmp_path / "r"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["refused_records"] == 3 and doc["dropped"] == {"state": 0, "samples": 0, "loop": 0}
+    assert doc["impacts"] == 3
+    assert main(["report", str(path), "--out", str(tmp_path / "r")]) == 0
+    assert re.search(r"refused +3 \(not JSON", capsys.readouterr().out)
 
 
 def test_a_recorder_killed_loses_at_most_its_last_second(
@@ -300,6 +307,7 @@ def test_a_recorder_killed_loses_at_most_its_last_second(
     older = [d["seq"] for d in seen if d["_host_ns"] < killed_ns - 1_000_000_000]
     assert older and set(older) <= recovered  # all but the last second is there
     assert doc["impacts"] == len(recovered) and doc["exit_reason"].startswith("unknown")
+    assert doc["refused_records"] is None and set(doc["dropped"].values()) == {None}  # no end
 
 
 def _wait_until_replayed(endpoint: str, bench_id: str, timeout_s: float = 60.0) -> None:

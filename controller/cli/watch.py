@@ -439,8 +439,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     output_dir(args, "--out", args.out)
     doc = report.summary(recording)
     paths = report.write(recording, args.out, window)
+    lost = report.losses(recording)
     doc_out = {
         **doc,
+        **lost,
         "recovered": recording.recovered,
         "complete": recording.complete,
         "bench_id": recording.bench_id,
@@ -454,6 +456,11 @@ def cmd_report(args: argparse.Namespace) -> int:
     for key in ("impacts", "v_avg_last100", "t_s_final", "exit_reason"):
         print(f"  {key:<14} {doc[key]}")
     print(f"  {'faults':<14} {len(doc['faults'])}")
+    dropped = [f"{kind} {n}" for kind, n in lost["dropped"].items() if n]
+    if dropped:  # (what gave way under overload: the streams only, never a record)
+        print(f"  {'dropped':<14} {', '.join(dropped)}")
+    if lost["refused_records"]:
+        print(f"  {'refused':<14} {lost['refused_records']} (not JSON: NaN, ±inf)")
     for path in paths:
         print(path)
     return EXIT_OK

@@ -44,6 +44,22 @@ def summary(recording: Recording) -> dict[str, Any]:
     }
 
 
+def losses(recording: Recording) -> dict[str, Any]:
+    """What the recorder did not write, from its `hammer.end` (None each where the file has
+    none: a recorder killed, or one older than the key): `dropped` {state, samples, loop}
+    (streams that gave way under overload) and `refused_records` (not JSON: NaN, ±inf)."""
+    end = recording.metadata.get("hammer.end", {})
+
+    def count(key: str) -> int | None:
+        value = end.get(key)
+        return int(value) if value is not None and value.isdigit() else None
+
+    return {
+        "dropped": {kind: count(f"dropped_{kind}") for kind in ("state", "samples", "loop")},
+        "refused_records": count("refused_records"),
+    }
+
+
 def _impacts_figure(recording: Recording, path: Path) -> Path:
     from controller.figures import save_png, subplots
 
