@@ -451,7 +451,6 @@ def _policy_at_exit(argv: list[str]) -> tuple[int, int]:
     return policy, code
 
 
-@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux's")
 def test_commands_that_only_ask_run_idle_and_those_that_act_keep_normal_priority() -> None:
     from controller.cli.client import EXIT_NO_DAEMON
     from controller.hil import free_port, loopback
