@@ -43,9 +43,7 @@ class Microphone:
 
     def add(self, t_s: float, amplitude: float, kind: int) -> None:
         """A sound at device time t_s (impacts: ring_per_m_s × speed, and so on)."""
-        k = len(self._times)
-        while k and self._times[k - 1] > t_s:
-            k -= 1
+        k = bisect.bisect_right(self._times, t_s)  # after any at the same time
         self._times.insert(k, t_s)
         self._amps.insert(k, amplitude)
         self._kinds.insert(k, kind)
@@ -62,9 +60,7 @@ class Microphone:
 
     def forget_after(self, t_s: float) -> None:
         """Drop the sources after t_s (a plan that no longer holds made them)."""
-        k = len(self._times)
-        while k and self._times[k - 1] > t_s:
-            k -= 1
+        k = bisect.bisect_right(self._times, t_s)
         if k < len(self._times):
             del self._times[k:], self._amps[k:], self._kinds[k:]
             self._sources = None
