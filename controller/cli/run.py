@@ -262,10 +262,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     from controller.config import RUN_FLAGS, load_config
     from controller.network import NetworkConfigError
 
-    # what the imports made lives as long as this process: out of the collector's sight, so
-    # that the loop's full collection before it drives walks only what came after (the config,
-    # a compile on a cold start: collected) and not the imports' 74,000 objects (7 garbage)
-    gc.freeze()
     _refuse_contradictions(args)
     cfg = load_config(args.config, {dest: getattr(args, dest) for dest in RUN_FLAGS})
     if args.summary_json not in (None, "-"):
@@ -277,6 +273,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     latch = cfg.safety.latch_file
     if latch is not None and not latch.exists():  # (one that exists is a stop to honour)
         output_file(args, "safety.latch_file", latch)
+    # what start-up made so far lives as long as this process: out of the collector's sight,
+    # so that the loop's full collection before it drives walks only what came after (a
+    # compile on a cold start: collected) and not the imports' 74,000 objects (7 garbage); here,
+    # past every check, so that a command refused in a caller's process leaves its heap be
+    gc.freeze()
     try:
         doc = asyncio.run(
             daemon.run_daemon(
