@@ -585,9 +585,10 @@ def test_an_import_that_a_ctrl_c_broke_is_the_interrupt_not_a_traceback() -> Non
 
 def test_the_command_line_loads_no_numerics_before_a_command_needs_them() -> None:
     """`hammer status` and `hammer cmd` start in tenths of a second (bench client_start_s):
-    the parsers of every family load without numpy, scipy, numba or zenoh."""
+    the parsers of every family load without numpy, scipy, numba or zenoh, nor the package's
+    metadata (importlib.metadata, 20-40 ms: `--version` looks it up when asked)."""
     probe = "import sys, controller.cli.app as a; a.build_parser(); print(sorted(sys.modules))"
     run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
     assert run.returncode == 0, run.stderr
     loaded = set(json.loads(run.stdout.replace("'", '"')))
-    assert not {"numpy", "scipy", "numba", "zenoh", "matplotlib"} & loaded
+    assert not {"numpy", "scipy", "numba", "zenoh", "matplotlib", "importlib.metadata"} & loaded

@@ -32,7 +32,7 @@ from controller.cli import (
     tune,
     watch,
 )
-from controller.cli.common import EXIT_OK, EXIT_USAGE, Parser, UsageError, version
+from controller.cli.common import EXIT_OK, EXIT_USAGE, Parser, UsageError, VersionAction
 from firmware_sim.numba_cache import ensure_writable_cache
 
 FAMILIES = (simulate, model, tune, magnets, figures, run, client, watch, experiment, cor, hall)
@@ -40,7 +40,7 @@ FAMILIES = (simulate, model, tune, magnets, figures, run, client, watch, experim
 
 def build_parser() -> Parser:
     parser = Parser(prog="hammer", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--version", action="version", version=f"hammer {version()}")
+    parser.add_argument("--version", action=VersionAction)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for family in FAMILIES:
         family.add_parsers(sub)
@@ -50,7 +50,7 @@ def build_parser() -> Parser:
 def run_daemon_parser() -> Parser:
     """`hammerd`: `hammer run` under its own name."""
     parser = Parser(prog="hammerd", description="The bench daemon (the same as `hammer run`).")
-    parser.add_argument("--version", action="version", version=f"hammerd {version()}")
+    parser.add_argument("--version", action=VersionAction)
     run.add_run_arguments(parser)
     return parser
 

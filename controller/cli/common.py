@@ -11,7 +11,7 @@ import os
 import sys
 import tempfile
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
 
@@ -28,8 +28,23 @@ class UsageError(Exception):
     command's prefix (`hammer sim: error: …`)."""
 
 
-def version() -> str:
-    return package_version()
+class VersionAction(argparse.Action):
+    """`--version`: "<prog> <the installed package's version>" on stdout, exit 0. The version
+    is looked up only when asked: importlib.metadata costs every command 20-40 ms to import."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: Any) -> None:
+        kwargs.setdefault("help", "show the version and exit")
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: object,
+        option_string: str | None = None,
+    ) -> None:
+        sys.stdout.write(f"{parser.prog} {package_version()}\n")
+        parser.exit()
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
