@@ -6,7 +6,6 @@ at import with "cannot cache function …: no locator available". Call before nu
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import MutableMapping
 from pathlib import Path
 
@@ -14,10 +13,14 @@ SOURCES = Path(__file__).resolve().parents[1]  # the rooms whose kernels numba c
 
 
 def _writable(directory: Path) -> bool:
+    """Can a file be made in it (made and removed at once, as numba's cache would)? Without
+    tempfile: with random and shutil it is 6 ms of every command's start, this runs in each."""
+    probe = directory / f".writable-{os.getpid()}-{os.urandom(4).hex()}"
     try:
         directory.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=directory):
-            return True
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        probe.unlink()
+        return True
     except OSError:
         return False
 
@@ -32,6 +35,8 @@ def candidates(environ: MutableMapping[str, str]) -> list[Path]:
         found.append(Path(environ["XDG_CACHE_HOME"]) / "magnetic-hammer" / "numba")
     if environ.get("HOME"):
         found.append(Path(environ["HOME"]) / ".cache" / "magnetic-hammer" / "numba")
+    import tempfile  # (only here, where the sources are read-only: see _writable)
+
     found.append(Path(tempfile.gettempdir()) / f"magnetic-hammer-numba-{os.getuid()}")
     return found
 

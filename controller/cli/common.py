@@ -9,7 +9,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -128,6 +127,8 @@ def output_dir(args: argparse.Namespace, flag: str, path: Path) -> Path:
     """A directory the command will fill, made now if missing, and checked to take files."""
     if path.exists() and not path.is_dir():
         fail(args, f"{flag} {path}: exists and is not a directory")
+    import tempfile  # (here: with random and shutil, 8 ms of every command's start)
+
     try:
         path.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=path):
