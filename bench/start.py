@@ -73,12 +73,26 @@ def _to_ready(env: dict[str, str] | None = None) -> tuple[float, float]:
         daemon.stop()
 
 
-def daemon_start_s(repeats: int = 3) -> dict[str, Any]:
-    """Warm (numba's cache filled) and cold (an empty cache directory) starts to `ready`."""
+def _once(argv: list[str]) -> float:
+    t0 = time.perf_counter()
+    subprocess.run(argv, capture_output=True, timeout=120, check=False)
+    return time.perf_counter() - t0
+
+
+def daemon_start_s(repeats: int = 5) -> dict[str, Any]:
+    """Warm (numba's cache filled) and cold (an empty cache directory) starts to `ready`; each
+    warm start beside a start of numba's floor, alternated (the machine's speed drifts over a
+    run: measured a minute apart, the ratio of the two medians moved from 1.04 to 1.43)."""
     _to_ready()  # fill the cache
-    runs = [_to_ready() for _ in range(repeats)]
+    _once([sys.executable, "-c", _NUMBA_FLOOR])
+    runs, floors = [], []
+    for _ in range(repeats):
+        runs.append(_to_ready())
+        floors.append(_once([sys.executable, "-c", _NUMBA_FLOOR]))
     warm = statistics.median(t for t, _ in runs)
     rss_mb = statistics.median(mb for _, mb in runs)
+    numba_floor = statistics.median(floors)
+    pair_ratios = [t / f for (t, _), f in zip(runs, floors, strict=True)]
     with tempfile.TemporaryDirectory(prefix="hammer-cold-") as cache:
         cold, _ = _to_ready({"NUMBA_CACHE_DIR": cache})
     with tempfile.TemporaryDirectory(prefix="hammer-ahead-") as cache:
@@ -90,7 +104,6 @@ def daemon_start_s(repeats: int = 3) -> dict[str, Any]:
         precompile = time.perf_counter() - t0
         after_precompile, _ = _to_ready({"NUMBA_CACHE_DIR": cache})
     floor = _wall([sys.executable, "-c", "pass"], repeats)
-    numba_floor = _wall([sys.executable, "-c", _NUMBA_FLOOR], repeats)
     return {
         "name": "daemon_start_s",
         "value": warm,
@@ -103,11 +116,13 @@ def daemon_start_s(repeats: int = 3) -> dict[str, Any]:
         "numba_floor_s": numba_floor,
         "precompile_s": precompile,
         "first_start_after_precompile_s": after_precompile,
-        "warm_over_numba_floor": warm / numba_floor,
+        "warm_over_numba_floor": statistics.median(pair_ratios),
+        "warm_over_numba_floor_pairs": pair_ratios,
         "detail": "baseline: the bare interpreter's start; cold: an empty NUMBA_CACHE_DIR; "
         "daemon_rss_mb: peak RSS (VmHWM) a second after ready; numba_floor_s: a process "
         "that only loads the plant's cached kernel and runs it once (numba's own start: its "
-        "typing registries and scipy's BLAS, which it imports then); precompile_s: "
+        "typing registries and scipy's BLAS, which it imports then), run after each warm "
+        "start; warm_over_numba_floor: the median of those pairs' ratios; precompile_s: "
         "`python -m controller.precompile` (what `make setup` runs) into an empty cache, and "
         "the first start after it",
         "goal": "warm_s <= 1.0, cold_s <= 10, daemon_rss_mb <= 200",
