@@ -15,7 +15,7 @@ import sys
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import structlog
 
@@ -33,7 +33,6 @@ from controller.network import (
     read_password,
     refuse_open_doors,
 )
-from controller.recording import Recorder, RecorderSink
 from controller.sdnotify import Notifier
 from controller.service import STOP_SIGNALS, StatusLine, configure_logging
 from controller.strategies.online import DaemonStrategies
@@ -43,6 +42,9 @@ from firmware_sim.device import DeviceSettings
 from firmware_sim.realtime import enter_realtime, leave_realtime, probe_realtime
 from hal.base import open_backend
 from hal.clock import RealClock, VirtualClock
+
+if TYPE_CHECKING:
+    from controller.recording import Recorder
 
 
 def network_settings(tcfg: TelemetryConfig) -> tuple[dict[str, Any], list[str]]:
@@ -107,14 +109,19 @@ async def run_daemon(
             )
         telemetry = Telemetry(session, cfg.telemetry.bench_id, history=cfg.telemetry.history)
     recorder: Recorder | None = None
+    recorder_sink: Sink | None = None
     if cfg.recording.path is not None:  # (its path was checked before anything ran)
+        # (here: mcap's reader and writer are 20 ms of every start that records nothing)
+        from controller.recording import Recorder, RecorderSink
+
         recorder = Recorder(
             cfg.recording.path,
             cfg.telemetry.bench_id,
             config=cfg.model_dump(mode="json"),
             version=package_version(),
         )
-    sinks: list[Sink] = [s for s in (telemetry, recorder and RecorderSink(recorder)) if s]
+        recorder_sink = RecorderSink(recorder)
+    sinks: list[Sink] = [s for s in (telemetry, recorder_sink) if s]
     if telemetry is not None and recorder is not None:  # the recording takes telemetry's bytes
         telemetry.tap = recorder.tap
         sinks = [telemetry]
