@@ -14,7 +14,7 @@ SOURCES = Path(__file__).resolve().parents[1]  # the rooms whose kernels numba c
 
 def _writable(directory: Path) -> bool:
     """Can a file be made in it (made and removed at once, as numba's cache would)? Without
-    tempfile: with random and shutil it is 6 ms of every command's start, this runs in each."""
+    tempfile: with random and shutil it is 6-8 ms of every command's start, this runs in each."""
     probe = directory / f".writable-{os.getpid()}-{os.urandom(4).hex()}"
     try:
         directory.mkdir(parents=True, exist_ok=True)

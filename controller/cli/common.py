@@ -127,7 +127,7 @@ def output_dir(args: argparse.Namespace, flag: str, path: Path) -> Path:
     """A directory the command will fill, made now if missing, and checked to take files."""
     if path.exists() and not path.is_dir():
         fail(args, f"{flag} {path}: exists and is not a directory")
-    import tempfile  # (here: with random and shutil, 8 ms of every command's start)
+    import tempfile  # (here: with random and shutil, 6-8 ms of every command's start)
 
     try:
         path.mkdir(parents=True, exist_ok=True)
