@@ -583,12 +583,27 @@ def test_an_import_that_a_ctrl_c_broke_is_the_interrupt_not_a_traceback() -> Non
         signal.signal(signal.SIGINT, before)
 
 
+def _modules_after(probe: str) -> set[str]:
+    """The modules a fresh interpreter holds after running `probe`."""
+    code = f"import sys; {probe}; print(sorted(sys.modules))"
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    return set(json.loads(run.stdout.replace("'", '"')))
+
+
 def test_the_command_line_loads_no_numerics_before_a_command_needs_them() -> None:
     """`hammer status` and `hammer cmd` start in tenths of a second (bench client_start_s):
-    the parsers of every family load without numpy, scipy, numba or zenoh, nor the package's
-    metadata (importlib.metadata, 20-40 ms: `--version` looks it up when asked)."""
-    probe = "import sys, controller.cli.app as a; a.build_parser(); print(sorted(sys.modules))"
-    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
-    assert run.returncode == 0, run.stderr
-    loaded = set(json.loads(run.stdout.replace("'", '"')))
-    assert not {"numpy", "scipy", "numba", "zenoh", "matplotlib", "importlib.metadata"} & loaded
+    the parsers of every family, and the numba cache check every command makes first, load
+    without numpy, scipy, numba or zenoh, nor the package's metadata (importlib.metadata,
+    20-40 ms: `--version` looks it up when asked) or tempfile (with random and shutil)."""
+    loaded = _modules_after(
+        "import controller.cli.app as a; a.ensure_writable_cache(); a.build_parser()"
+    )
+    refused = {"numpy", "scipy", "numba", "zenoh", "matplotlib", "importlib.metadata", "tempfile"}
+    assert not refused & loaded
+
+
+def test_a_daemon_that_records_nothing_loads_no_mcap() -> None:
+    """The recorder (mcap's reader and writer, 20 ms) loads with `--record` only."""
+    loaded = _modules_after("import controller.daemon")
+    assert "controller.daemon" in loaded and not {"mcap", "controller.recording"} & loaded
