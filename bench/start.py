@@ -81,8 +81,9 @@ def _once(argv: list[str]) -> float:
 
 def daemon_start_s(repeats: int = 5) -> dict[str, Any]:
     """Warm (numba's cache filled) and cold (an empty cache directory) starts to `ready`; each
-    warm start beside a start of numba's floor, alternated (the machine's speed drifts over a
-    run: measured a minute apart, the ratio of the two medians moved from 1.04 to 1.43)."""
+    warm start beside a start of numba's floor, alternated (the machine's speed drifts within a
+    run: with the floor's runs minutes after the warm ones, the ratio of the two medians was
+    1.04 in one run and 1.43 in the next)."""
     _to_ready()  # fill the cache
     _once([sys.executable, "-c", _NUMBA_FLOOR])
     runs, floors = [], []
