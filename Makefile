@@ -9,9 +9,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml Makefile  # (a changed setup runs again)
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	# compat: a plain path in a .pth; the default finder imports pathlib, importlib.util and
-	# re at every interpreter's start (python -c pass 32-35 ms against 14-15 ms)
-	$(PY) -m pip install --quiet -e '.[dev]' --config-settings editable_mode=compat
+	$(PY) -m pip install --quiet -e '.[dev]'  # (a plain path in a .pth: pyproject's package-dir)
 	$(PY) -m controller.precompile  # numba's kernels compiled ahead, side by side: a warm first run
 	# our modules' bytecode too: where PYTHONDONTWRITEBYTECODE is set (these machines), every
 	# start compiled ~60 of them from source again (0.13 s of the daemon's 1.24 s to ready)
