@@ -12,14 +12,19 @@ from pathlib import Path
 SOURCES = Path(__file__).resolve().parents[1]  # the rooms whose kernels numba caches
 
 
-def _writable(directory: Path) -> bool:
-    """Can a file be made in it (made and removed at once, as numba's cache would)? Without
-    tempfile: with random and shutil it is 6-8 ms of every command's start, this runs in each."""
+def check_writable_dir(directory: Path) -> None:
+    """The directory, made if missing, takes a new file (one made and removed at once); the
+    OSError that says why not otherwise. Without tempfile: with random and shutil it is 6-8 ms
+    of every command's start, and every command runs this."""
+    directory.mkdir(parents=True, exist_ok=True)
     probe = directory / f".writable-{os.getpid()}-{os.urandom(4).hex()}"
+    os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+    probe.unlink()
+
+
+def _writable(directory: Path) -> bool:
     try:
-        directory.mkdir(parents=True, exist_ok=True)
-        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
-        probe.unlink()
+        check_writable_dir(directory)
         return True
     except OSError:
         return False
@@ -35,7 +40,7 @@ def candidates(environ: MutableMapping[str, str]) -> list[Path]:
         found.append(Path(environ["XDG_CACHE_HOME"]) / "magnetic-hammer" / "numba")
     if environ.get("HOME"):
         found.append(Path(environ["HOME"]) / ".cache" / "magnetic-hammer" / "numba")
-    import tempfile  # (only here, where the sources are read-only: see _writable)
+    import tempfile  # (only here, where the sources are read-only: see check_writable_dir)
 
     found.append(Path(tempfile.gettempdir()) / f"magnetic-hammer-numba-{os.getuid()}")
     return found

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, NoReturn, TypeVar
 
 from controller import package_version
+from firmware_sim.numba_cache import check_writable_dir
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -127,12 +128,8 @@ def output_dir(args: argparse.Namespace, flag: str, path: Path) -> Path:
     """A directory the command will fill, made now if missing, and checked to take files."""
     if path.exists() and not path.is_dir():
         fail(args, f"{flag} {path}: exists and is not a directory")
-    import tempfile  # (here: with random and shutil, 6-8 ms of every command's start)
-
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=path):
-            pass
+        check_writable_dir(path)
     except OSError as err:
         fail(args, f"{flag} {path}: cannot write there ({err.strerror})")
     return path
