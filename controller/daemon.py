@@ -22,7 +22,7 @@ import structlog
 from controller import package_version
 from controller.commands import Command, preview
 from controller.config import DaemonConfig, LoopConfig, TelemetryConfig
-from controller.loop import BenchLoop, FanOut, Sink
+from controller.loop import BenchLoop, Sink
 from controller.network import (
     Credentials,
     NetworkConfigError,
@@ -108,8 +108,8 @@ async def run_daemon(
                 "--bench-id"
             )
         telemetry = Telemetry(session, cfg.telemetry.bench_id, history=cfg.telemetry.history)
+    sink: Sink | None = telemetry
     recorder: Recorder | None = None
-    recorder_sink: Sink | None = None
     if cfg.recording.path is not None:  # (its path was checked before anything ran)
         # (here: mcap's reader and writer are 20 ms of every start that records nothing)
         from controller.recording import Recorder, RecorderSink
@@ -120,12 +120,10 @@ async def run_daemon(
             config=cfg.model_dump(mode="json"),
             version=package_version(),
         )
-        recorder_sink = RecorderSink(recorder)
-    sinks: list[Sink] = [s for s in (telemetry, recorder_sink) if s]
-    if telemetry is not None and recorder is not None:  # the recording takes telemetry's bytes
-        telemetry.tap = recorder.tap
-        sinks = [telemetry]
-    sink = FanOut(sinks) if len(sinks) > 1 else (sinks[0] if sinks else None)
+        if telemetry is not None:  # the recording takes telemetry's bytes
+            telemetry.tap = recorder.tap
+        else:
+            sink = RecorderSink(recorder)
     loop = compose_loop(cfg, clock, sink, on_fault=lambda fault: log_fault(log, loop, fault))
     strategy = loop.strategy
     if session is not None:

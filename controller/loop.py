@@ -173,37 +173,6 @@ class Sink(Protocol):
         ...
 
 
-class FanOut:
-    """Several sinks as one (telemetry and a recording)."""
-
-    def __init__(self, sinks: list[Sink]) -> None:
-        self.sinks = sinks
-
-    def impact(self, doc: dict[str, Any]) -> None:
-        for sink in self.sinks:
-            sink.impact(doc)
-
-    def fault(self, doc: dict[str, Any]) -> None:
-        for sink in self.sinks:
-            sink.fault(doc)
-
-    def state(self, doc: dict[str, Any]) -> None:
-        for sink in self.sinks:
-            sink.state(doc)
-
-    def samples(self, doc: dict[str, Any]) -> None:
-        for sink in self.sinks:
-            sink.samples(doc)
-
-    def positions(self, doc: dict[str, Any]) -> None:
-        for sink in self.sinks:
-            sink.positions(doc)
-
-    def loop_stats(self, doc: dict[str, Any]) -> None:
-        for sink in self.sinks:
-            sink.loop_stats(doc)
-
-
 class StrategyFactory(Protocol):
     """The strategies a loop can switch to (controller.strategies.online.DaemonStrategies)."""
 
