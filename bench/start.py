@@ -21,15 +21,17 @@ from controller.telemetry import open_session
 HAMMER = [sys.executable, "-m", "controller.cli"]
 
 
+def _once(argv: list[str], env: dict[str, str] | None = None) -> float:
+    """The wall time of one run of a command."""
+    t0 = time.perf_counter()
+    subprocess.run(argv, capture_output=True, timeout=120, env=env, check=False)
+    return time.perf_counter() - t0
+
+
 def _wall(argv: list[str], repeats: int, env: dict[str, str] | None = None) -> float:
     """The median wall time of a command, run `repeats` times after one warm-up run."""
-    times = []
-    for k in range(repeats + 1):
-        t0 = time.perf_counter()
-        subprocess.run(argv, capture_output=True, timeout=120, env=env, check=False)
-        if k:
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    _once(argv, env)
+    return statistics.median(_once(argv, env) for _ in range(repeats))
 
 
 def client_start_s(repeats: int = 7) -> dict[str, Any]:
@@ -71,12 +73,6 @@ def _to_ready(env: dict[str, str] | None = None) -> tuple[float, float]:
         return (int(ready["_host_ns"]) - t0) / 1e9, peak_kB / 1024
     finally:
         daemon.stop()
-
-
-def _once(argv: list[str]) -> float:
-    t0 = time.perf_counter()
-    subprocess.run(argv, capture_output=True, timeout=120, check=False)
-    return time.perf_counter() - t0
 
 
 def daemon_start_s(repeats: int = 5) -> dict[str, Any]:
