@@ -22,9 +22,12 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _stop_for(proc: subprocess.Popen[bytes], seconds: float) -> tuple[int, int]:
-    """SIGSTOP the process for `seconds`, as a host that gives it no CPU; (stop, cont) ns."""
-    stop_ns = time.monotonic_ns()
+    """SIGSTOP the process for `seconds`, as a host that gives it no CPU; (stop, cont) ns, each
+    read inside the stop (after the SIGSTOP is sent, before the SIGCONT), so that the span they
+    give is never longer than the stop itself: a test process preempted between reading the
+    clock and sending the signal (nice 10 beside a busy worker) had made it 2.6 ms longer."""
     proc.send_signal(signal.SIGSTOP)
+    stop_ns = time.monotonic_ns()
     time.sleep(seconds)
     cont_ns = time.monotonic_ns()
     proc.send_signal(signal.SIGCONT)
