@@ -583,6 +583,35 @@ def test_an_import_that_a_ctrl_c_broke_is_the_interrupt_not_a_traceback() -> Non
         signal.signal(signal.SIGINT, before)
 
 
+def test_a_ctrl_c_raised_inside_a_callback_is_delivered_again_not_lost() -> None:
+    """A SIGINT handled inside a weakref callback (as an import lock's, while numba loads: a
+    clean-clone run lost one so, and the daemon ran on): the interrupt, exit 130, and no
+    "Exception ignored" traceback. In a child: the handlers are the process's."""
+    code = """if True:
+        import gc, signal, sys, time, weakref
+        from controller.cli import _guarded
+
+        class Thing:
+            pass
+
+        def run():
+            def callback(ref):
+                signal.raise_signal(signal.SIGINT)
+                sum(range(1000))  # (the handler runs here, inside the callback)
+            thing = Thing()
+            keep = weakref.ref(thing, callback)
+            del thing
+            gc.collect()
+            time.sleep(0.2)
+            return 0
+
+        sys.exit(_guarded("hammer", run))
+    """
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 130 and "interrupted" in done.stderr, done
+    assert "Traceback" not in done.stderr and "Exception ignored" not in done.stderr, done
+
+
 def _modules_after(probe: str) -> set[str]:
     """The modules a fresh interpreter holds after running `probe`."""
     code = f"import sys; {probe}; print(sorted(sys.modules))"

@@ -41,7 +41,9 @@ def yield_to_the_bench(argv: Sequence[str]) -> None:
 class _Interrupts:
     """Ctrl-C while the program loads: a C extension's import can swallow the
     KeyboardInterrupt and fail with an ImportError of its own instead (numpy's datetime
-    capsule); with the SIGINT written down, that failure is the interrupt it was."""
+    capsule); with the SIGINT written down, that failure is the interrupt it was. And one
+    raised inside a callback no caller has (an import lock's weakref callback, a __del__) is
+    lost to the interpreter's "Exception ignored" print: `unraisable` delivers it again."""
 
     def __init__(self) -> None:
         self.seen = False
@@ -50,10 +52,21 @@ class _Interrupts:
         self.seen = True
         raise KeyboardInterrupt
 
+    def unraisable(self, unraisable: Any) -> None:
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            import _thread
+
+            # from a new thread, which waits for the GIL this one holds until it is out of here
+            # (raised from this hook, the interrupt would be lost in it as in the callback)
+            _thread.start_new_thread(_thread.interrupt_main, ())
+            return
+        sys.__unraisablehook__(unraisable)
+
 
 def _guarded(name: str, run: Callable[[], int]) -> int:
     interrupts = _Interrupts()
     signal.signal(signal.SIGINT, interrupts)
+    hook, sys.unraisablehook = sys.unraisablehook, interrupts.unraisable
     try:
         return run()
     except (KeyboardInterrupt, ImportError) as exc:
@@ -61,6 +74,8 @@ def _guarded(name: str, run: Callable[[], int]) -> int:
             raise
         print(f"{name}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        sys.unraisablehook = hook
 
 
 def main(argv: Sequence[str] | None = None) -> int:
