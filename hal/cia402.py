@@ -8,7 +8,8 @@ PDO 1 mappings as this driver sends and reads them — refused by name otherwise
 max torque capped at I_max, its heartbeat producer (0x1017) and its consumer of the host's
 (0x1016: the dead-man — a host that stops for `timeout_s` faults the drive, whose loop
 drives the coil to 0 A); a fault reset if it is in fault; NMT start; then shutdown → switch
-on → enable operation, each confirmed in the statusword.
+on → enable operation, each confirmed in the statusword (the host beating while it waits:
+on a slow bus the enable outlasts the dead-man it has just armed).
 
 Running: RPDO 1 (controlword, target ‰ of the rated current) when a setpoint changes (and
 every 20 ms), SYNC every tick, the host's heartbeat every 20 ms — all from the stage thread,
@@ -91,6 +92,7 @@ class Cia402Port:
         self.tpdos = self.emcys = 0
         self._silent: set[int] = set()  # drives already reported silent…
         self._faulted: set[int] = set()  # …and in fault
+        self._beat_ns = 0  # the host's last heartbeat, monotonic
 
     # --- connect ------------------------------------------------------------------------------
 
@@ -175,6 +177,7 @@ class Cia402Port:
             (SWITCH_ON, "switched_on"),
             (ENABLE_OPERATION, "operation_enabled"),
         ):
+            self._beat_if_due()
             node.sdo.download(0x6040, 0, struct.pack("<H", control))
             self._wait_state(node_id, node, state)
         self._heard.setdefault(node_id, time.monotonic())
@@ -190,7 +193,13 @@ class Cia402Port:
                     f"CiA 402 drive {node_id} on {self.port}: still {shown} after "
                     f"{_STATE_WAIT_S} s (wanted {state})"
                 )
+            self._beat_if_due()
             time.sleep(0.002)
+
+    def _beat_if_due(self) -> None:
+        """The enable's waits outlast the dead-man on a slow bus: a connect under way beats."""
+        if time.monotonic_ns() - self._beat_ns >= _KEEPALIVE_NS:
+            self.heartbeat()
 
     @staticmethod
     def _u(node: canopen.RemoteNode, index: int, subindex: int, size: int) -> int:
@@ -245,6 +254,7 @@ class Cia402Port:
 
     def heartbeat(self) -> None:
         self._need().send_message(0x700 + self.host_node_id, b"\x05")  # operational
+        self._beat_ns = time.monotonic_ns()
 
     def faults(self) -> list[str]:
         """What went wrong since the last call: EMCYs, a drive in fault, a silent drive."""

@@ -47,10 +47,10 @@ def _bus() -> str:
 
 @contextmanager
 def _drives(
-    clock: Callable[[], int] | None = None, stepped: bool = False
+    clock: Callable[[], int] | None = None, stepped: bool = False, period_s: float = 0.0002
 ) -> Iterator[tuple[Cia402Drives, str, list[dict[str, Any]]]]:
     """Two simulated drives on a fresh `virtual` bus; unless `stepped`, a thread runs them
-    on the monotonic clock (as the board's loop does)."""
+    on the monotonic clock (as the board's loop does), coming round every `period_s`."""
     channel = _bus()
     network = canopen.Network()
     network.NOTIFIER_CYCLE = 0.05
@@ -64,7 +64,7 @@ def _drives(
     def run() -> None:
         while not stop.is_set():
             log.extend(drives.run_to(time.monotonic_ns() - t0))
-            time.sleep(0.0002)
+            time.sleep(period_s)
 
     thread = threading.Thread(target=run, daemon=True)
     if not stepped:
@@ -280,16 +280,26 @@ def test_a_host_whose_heartbeat_stops_faults_the_drives_and_their_coils_go_to_ze
         port = Cia402Port("virtual", channel, timeout_s=0.1)
         port.connect()
         try:
+            beat = -1.0
             for _ in range(60):
                 port.drive((15.0, 10.0))
                 port.sync()
-                if _ % 10 == 0:
-                    port.heartbeat()
+                if time.monotonic() - beat >= 0.02:  # by the clock, as a host beats: five
+                    port.heartbeat()  # in each 100 ms however slowly this loop comes round
+                    beat = time.monotonic()
                 time.sleep(0.002)
+            early = [r for r in log if r.get("event") in ("heartbeat_timeout", "fault")]
+            assert not early, early
             assert abs(drives.currents_A[0] - 15.0) < 0.1
             assert abs(drives.currents_A[1] - 10.0) < 0.1
             assert _until(lambda: len([r for r in log if r.get("event") == "coil_off"]) == 2)
-            faults = port.faults()
+            faults: list[str] = []  # (the EMCYs reach the host on its bus's thread, after)
+
+            def both_heard() -> bool:
+                faults.extend(port.faults())
+                return len({f.split(":")[0] for f in faults if "EMCY 0x8130" in f}) == 2
+
+            _until(both_heard)
         finally:
             port.close()
         timeouts = [r for r in log if r.get("event") == "heartbeat_timeout"]
@@ -311,6 +321,24 @@ def test_a_host_whose_heartbeat_stops_faults_the_drives_and_their_coils_go_to_ze
             assert [a.state for a in drives.axes.values()] == ["operation_enabled"] * 2
         finally:
             again.close()
+
+
+def test_a_connect_slower_than_the_dead_man_beats_while_it_waits_and_faults_nothing() -> None:
+    """The drives come round every 30 ms (a slow bus, a busy machine), so the enable's six
+    confirmed state changes take longer than the 100 ms consumer timeout that the connect has
+    already armed: the host beats while it waits, and no drive faults."""
+    with _drives(period_s=0.03) as (drives, channel, log):
+        port = Cia402Port("virtual", channel, timeout_s=0.1)
+        began = time.monotonic()
+        port.connect()
+        try:
+            took = time.monotonic() - began
+            assert took > 0.1, took  # (what is tested: a connect longer than the timeout)
+            time.sleep(0.05)  # (a timeout would be logged by the drives' next round)
+            assert [a.state for a in drives.axes.values()] == ["operation_enabled"] * 2
+            assert not [r for r in log if r.get("event") in ("heartbeat_timeout", "fault")]
+        finally:
+            port.close()
 
 
 # --- the host refuses what it cannot drive ------------------------------------------------------
