@@ -22,6 +22,7 @@ from controller.daemon import run_daemon
 from controller.hil import Board, Daemon
 from estimator.params import HammerParams
 from firmware_sim.device import DeviceSettings
+from firmware_sim.protocol import Message
 from firmware_sim.serial_board import SerialBoard, board_thread
 from hal.link import LinkSettings
 from hal.serial import SerialHal
@@ -234,8 +235,18 @@ def test_a_silent_link_is_lost_after_link_timeout_and_comes_back() -> None:
     """The port stays open but nothing arrives (every byte dropped): link_lost after
     link_timeout_s, not before; when bytes flow again the driver reconnects."""
 
+    rx_ns: list[int] = []  # when the driver read each frame: its timeout runs from the last
+    lost: list[tuple[int, int]] = []  # (when link_lost was seen, the last frame read before), ns
+
     async def go(board: SerialBoard) -> list[tuple[float, FaultEvent]]:
         hal = SerialHal(board.link.name, link=LinkSettings(link_timeout_s=0.1))
+        deliver = hal._on_message
+
+        def read(msg: Message, t_rx: int) -> None:
+            rx_ns.append(t_rx)
+            deliver(msg, t_rx)
+
+        hal._on_message = read  # type: ignore[method-assign]
         await hal.open()
         await hal.command(ReflexPolicy("partial", 0.03))
         seen: list[tuple[float, FaultEvent]] = []
@@ -252,6 +263,8 @@ def test_a_silent_link_is_lost_after_link_timeout_and_comes_back() -> None:
             for e in hal.drain():
                 if isinstance(e, FaultEvent):
                     seen.append((time.monotonic() - silent_at, e))
+                    if e.code == "link_lost":
+                        lost.append((time.monotonic_ns(), rx_ns[-1]))
         await hal.close()
         assert hal.counters()["reconnects"] == 1
         return seen
@@ -261,6 +274,8 @@ def test_a_silent_link_is_lost_after_link_timeout_and_comes_back() -> None:
         seen = asyncio.run(go(board))
     codes = [e.code for _, e in seen]
     assert codes[:2] == ["link_lost", "link_restored"], codes
-    lost_after = seen[0][0]
-    # the timeout runs from the last frame, which came at most one ack period (10 ms) before
-    assert 0.1 - 0.01 <= lost_after <= 2 * 0.1, lost_after
+    assert 0 < seen[0][0] <= 2 * 0.1, seen[0][0]  # lost after the bytes stopped, and in time
+    # …and not before the timeout: it runs from the last frame read, which a busy machine may
+    # have read more than one ack period (10 ms) before the drop began
+    lost_ns, last_rx_ns = lost[0]
+    assert 0.1 < (lost_ns - last_rx_ns) / 1e9 <= 2 * 0.1, (lost_ns - last_rx_ns) / 1e9
