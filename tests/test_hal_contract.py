@@ -288,7 +288,9 @@ def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> No
         closed_ns = b.device_now()  # (read after the close, a stall would hide bounces)
         await b.hal.close()
         assert b.hal.coils_off
-        await b.run_for(0.5, heartbeats=False)
+        # (coasting bounces came 95-160 ms apart, the first up to 110 ms after the close: three
+        # took 0.41-0.50 s, and a close that finds the sphere slower takes longer)
+        await b.run_for(0.8, heartbeats=False)
         assert b.device.mode == ("direct" if backend.startswith("direct") else "off")  # (at 0 A)
         if backend.startswith("direct"):  # the stages' currents, as the sensor board last saw them
             assert np.max(np.abs(b.device.stage_currents_A)) < 1e-3
