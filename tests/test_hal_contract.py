@@ -288,17 +288,26 @@ def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> No
         closed_ns = b.device_now()  # (read after the close, a stall would hide bounces)
         await b.hal.close()
         assert b.hal.coils_off
-        # (coasting bounces came 95-160 ms apart, the first up to 110 ms after the close: three
-        # took 0.41-0.50 s, and a close that finds the sphere slower takes longer)
-        await b.run_for(0.8, heartbeats=False)
+
+        def coasting() -> list[float]:
+            """The impacts' speeds since the close, from the device."""
+            times, speeds = list(b.device.true_impact_ns), list(b.device.true_speeds)
+            n = min(len(times), len(speeds))  # (the board's thread appends to both meanwhile)
+            return [v for t, v in zip(times[:n], speeds[:n], strict=True) if t > closed_ns]
+
+        # (coasting bounces come 95-160 ms apart at 0.4-0.8 m/s, further apart the slower the
+        # sphere: a weak direct cycle once left it at 0.27 m/s, and two came in 0.5 s)
+        await b.run_for(0.4, heartbeats=False)
+        for _ in range(16):
+            if len(coasting()) >= 3:
+                break
+            await b.run_for(0.1, heartbeats=False)
         assert b.device.mode == ("direct" if backend.startswith("direct") else "off")  # (at 0 A)
         if backend.startswith("direct"):  # the stages' currents, as the sensor board last saw them
             assert np.max(np.abs(b.device.stage_currents_A)) < 1e-3
         # from the impact that ended the cycle the close cut short: each bounce slower
-        times, speeds = list(b.device.true_impact_ns), list(b.device.true_speeds)
-        n = min(len(times), len(speeds))  # (the board's thread appends to both meanwhile)
-        coasting = [v for t, v in zip(times[:n], speeds[:n], strict=True) if t > closed_ns]
-        assert len(coasting) >= 3 and np.all(np.diff(coasting) < 0)
+        speeds = coasting()
+        assert len(speeds) >= 3 and np.all(np.diff(speeds) < 0), speeds
 
     run(backend, go)
 
