@@ -295,7 +295,7 @@ def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> No
             n = min(len(times), len(speeds))  # (the board's thread appends to both meanwhile)
             return [v for t, v in zip(times[:n], speeds[:n], strict=True) if t > closed_ns]
 
-        # (coasting bounces come 95-160 ms apart at 0.4-0.8 m/s, further apart the slower the
+        # (coasting bounces come 80-160 ms apart at 0.4-1.0 m/s, further apart the slower the
         # sphere: a weak direct cycle once left it at 0.27 m/s, and two came in 0.5 s)
         await b.run_for(0.4, heartbeats=False)
         for _ in range(16):
