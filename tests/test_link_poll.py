@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import select
 import threading
 import time
 import tty
@@ -25,16 +26,21 @@ from hal.can import CanTransport
 from hal.serial import SerialTransport
 
 
-def _arrive_then_poll(transport: SerialTransport | CanTransport, send: object) -> tuple[list, list]:
-    """Open the transport, let `send()` put a frame on its wire, block this thread (no event
-    loop pass), then poll: (what was delivered before the poll, after it)."""
+def _arrive_then_poll(
+    transport: SerialTransport | CanTransport,
+    send: Callable[[], object],
+    arrived: Callable[[], object] = lambda: time.sleep(0.2),
+) -> tuple[list, list]:
+    """Open the transport, let `send()` put a frame on its wire, block this thread in
+    `arrived()` (no event loop pass) until the frame has come, then poll: (what was delivered
+    before the poll, after it)."""
     got: list[p.Message] = []
 
     async def scenario() -> list[p.Message]:
         transport.open(lambda msg, t_rx: got.append(msg), lambda why: None, time.monotonic_ns)
         try:
-            send()  # type: ignore[operator]
-            time.sleep(0.2)  # as the loop's thread in clock_nanosleep
+            send()
+            arrived()  # as the loop's thread in clock_nanosleep
             before = list(got)
             transport.poll()
         finally:
@@ -49,12 +55,20 @@ def test_serial_bytes_that_came_while_the_loop_slept_are_read_at_the_tick() -> N
     master, slave = os.openpty()
     tty.setraw(slave)
     impact = p.Impact(1, 5_000_000, 1, -1, 28_000_000, 1.25, 1.0)  # (speeds: f32 on the wire)
+    # (the bytes reach the port when the kernel's pty worker runs: 0.2 s was once not enough
+    # beside the suite's real-time tests, so the wait is for the port to be readable)
+    readable: list[int] = []
     try:
         transport = SerialTransport(os.ttyname(slave))
-        before, after = _arrive_then_poll(transport, lambda: os.write(master, p.encode(impact)))
+        before, after = _arrive_then_poll(
+            transport,
+            lambda: os.write(master, p.encode(impact)),
+            lambda: readable.extend(select.select([slave], [], [], 5.0)[0]),
+        )
     finally:
         os.close(master)
         os.close(slave)
+    assert readable == [slave], "the pty's bytes never came"
     assert before == [] and after == [impact]
 
 
