@@ -296,9 +296,12 @@ def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> No
             return [v for t, v in zip(times[:n], speeds[:n], strict=True) if t > closed_ns]
 
         # (coasting bounces come 80-160 ms apart at 0.4-1.0 m/s, further apart the slower the
-        # sphere: a weak direct cycle once left it at 0.27 m/s, and two came in 0.5 s)
-        await b.run_for(0.4, heartbeats=False)
-        for _ in range(16):
+        # sphere: a weak direct cycle once left it at 0.27 m/s, and two came in 0.5 s. The
+        # stages' currents below are read no sooner than 0.5 s, as before the wait: the sensor
+        # board hears a decaying coil only once it has moved 1 mA, and a read that came 0.4 s
+        # or more after the close found 1.06 mA)
+        await b.run_for(0.5, heartbeats=False)
+        for _ in range(15):
             if len(coasting()) >= 3:
                 break
             await b.run_for(0.1, heartbeats=False)
