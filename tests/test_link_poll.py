@@ -55,8 +55,8 @@ def test_serial_bytes_that_came_while_the_loop_slept_are_read_at_the_tick() -> N
     master, slave = os.openpty()
     tty.setraw(slave)
     impact = p.Impact(1, 5_000_000, 1, -1, 28_000_000, 1.25, 1.0)  # (speeds: f32 on the wire)
-    # (the bytes reach the port when the kernel's pty worker runs: 0.2 s was once not enough
-    # beside the suite's real-time tests, so the wait is for the port to be readable)
+    # (the bytes reach the port when the kernel's pty worker runs, and a clean-clone run once
+    # found nothing at the poll after a fixed 0.2 s: the wait is for the port to be readable)
     readable: list[int] = []
     try:
         transport = SerialTransport(os.ttyname(slave))
