@@ -177,7 +177,6 @@ class Cia402Port:
             (SWITCH_ON, "switched_on"),
             (ENABLE_OPERATION, "operation_enabled"),
         ):
-            self._beat_if_due()
             node.sdo.download(0x6040, 0, struct.pack("<H", control))
             self._wait_state(node_id, node, state)
         self._heard.setdefault(node_id, time.monotonic())
@@ -185,6 +184,7 @@ class Cia402Port:
     def _wait_state(self, node_id: int, node: canopen.RemoteNode, state: str) -> None:
         deadline = time.monotonic() + _STATE_WAIT_S
         while True:
+            self.beat_if_due()  # (on a slow bus these waits outlast the dead-man just armed)
             shown = drive_state(self._u(node, 0x6041, 0, 2))
             if shown == state:
                 return
@@ -193,13 +193,7 @@ class Cia402Port:
                     f"CiA 402 drive {node_id} on {self.port}: still {shown} after "
                     f"{_STATE_WAIT_S} s (wanted {state})"
                 )
-            self._beat_if_due()
             time.sleep(0.002)
-
-    def _beat_if_due(self) -> None:
-        """The enable's waits outlast the dead-man on a slow bus: a connect under way beats."""
-        if time.monotonic_ns() - self._beat_ns >= _KEEPALIVE_NS:
-            self.heartbeat()
 
     @staticmethod
     def _u(node: canopen.RemoteNode, index: int, subindex: int, size: int) -> int:
@@ -255,6 +249,12 @@ class Cia402Port:
     def heartbeat(self) -> None:
         self._need().send_message(0x700 + self.host_node_id, b"\x05")  # operational
         self._beat_ns = time.monotonic_ns()
+
+    def beat_if_due(self) -> None:
+        """The host's heartbeat, if 20 ms have passed since the last: the connect's waits
+        and the stage thread's ticks both keep the drives' dead-man fed through this."""
+        if time.monotonic_ns() - self._beat_ns >= _KEEPALIVE_NS:
+            self.heartbeat()
 
     def faults(self) -> list[str]:
         """What went wrong since the last call: EMCYs, a drive in fault, a silent drive."""
@@ -323,7 +323,7 @@ class DriveLoop(ReflexThread):
         inductance = circuit.self_inductance_H if circuit else Bench().self_inductance()
         self.lead_ns = round(inductance * I_MAX_A / (2.0 * supply_V) * NS)
         self._sent: tuple[float, float] | None = None
-        self._sent_ns = self._beat_ns = 0
+        self._sent_ns = 0
 
     def tick(self, now_ns: int) -> None:
         plan = self.current_plan()
@@ -336,9 +336,7 @@ class DriveLoop(ReflexThread):
             self._sent, self._sent_ns = setpoints, now_ns
             self.packets += 2
         self.port.sync()
-        if now_ns - self._beat_ns >= _KEEPALIVE_NS:
-            self.port.heartbeat()
-            self._beat_ns = now_ns
+        self.port.beat_if_due()
 
     def safe_stop(self) -> None:
         self.port.stop()
