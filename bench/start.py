@@ -19,6 +19,15 @@ from controller.stall_witness import steal_ms
 from controller.telemetry import open_session
 
 HAMMER = [sys.executable, "-m", "controller.cli"]
+# the least a process that runs the plant pays: numba, and one cached kernel loaded
+NUMBA_FLOOR = [
+    sys.executable,
+    "-c",
+    "from estimator.params import HammerParams; "
+    "from firmware_sim.plant import simulate_exact; "
+    "from firmware_sim.policies import IdealClosedLoop; "
+    "simulate_exact(HammerParams(), IdealClosedLoop(), 1, log_events=False)",
+]
 
 
 def _once(argv: list[str], env: dict[str, str] | None = None) -> float:
@@ -81,11 +90,11 @@ def daemon_start_s(repeats: int = 5) -> dict[str, Any]:
     run: with the floor's runs minutes after the warm ones, the ratio of the two medians was
     1.04 in one run and 1.43 in the next)."""
     _to_ready()  # fill the cache
-    _once([sys.executable, "-c", _NUMBA_FLOOR])
+    _once(NUMBA_FLOOR)
     runs, floors = [], []
     for _ in range(repeats):
         runs.append(_to_ready())
-        floors.append(_once([sys.executable, "-c", _NUMBA_FLOOR]))
+        floors.append(_once(NUMBA_FLOOR))
     warm = statistics.median(t for t, _ in runs)
     rss_mb = statistics.median(mb for _, mb in runs)
     numba_floor = statistics.median(floors)
@@ -137,7 +146,7 @@ def cli_virtual_1000_s(repeats: int = 3) -> dict[str, Any]:
     tel = [*argv, "--zenoh-listen", loopback(free_port()), "--bench-id", f"cli{os.getpid()}"]
     wall = _wall(tel, repeats)
     no_tel = _wall([*argv, "--no-telemetry"], repeats)
-    numba_floor = _wall([sys.executable, "-c", _NUMBA_FLOOR], repeats)
+    numba_floor = _wall(NUMBA_FLOOR, repeats)
     loop_s = in_process_run_s("microphone", repeats)
     return {
         "name": "cli_virtual_1000_s",
@@ -154,15 +163,6 @@ def cli_virtual_1000_s(repeats: int = 3) -> dict[str, Any]:
         "no telemetry) in this process, warm; start_and_exit_s: no_telemetry_s minus it",
         "goal": "value <= 2 s",
     }
-
-
-# the least a process that runs the plant pays: numba, and one cached kernel loaded
-_NUMBA_FLOOR = (
-    "from estimator.params import HammerParams; "
-    "from firmware_sim.plant import simulate_exact; "
-    "from firmware_sim.policies import IdealClosedLoop; "
-    "simulate_exact(HammerParams(), IdealClosedLoop(), 1, log_events=False)"
-)
 
 
 def _overruns_with_calls(calls: int, seconds: float, realtime: bool) -> dict[str, Any]:
