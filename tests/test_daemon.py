@@ -295,6 +295,34 @@ def test_virtual_run_summary_contract(capsys: pytest.CaptureFixture[str]) -> Non
     assert doc["coils_off_at_exit"] is True and doc["v_avg_last100"] > 0.5
 
 
+def test_hammer_run_pauses_the_collector_over_its_imports_only() -> None:
+    """No collection runs while `hammer run` imports the daemon and checks its config (they
+    make what lives as long as the process: 180 passes over it were 55-80 ms of a warm start);
+    after the freeze it collects again (the loop's own collection, a cold compile's garbage);
+    a refused run leaves it on. In a child: the collector and the freeze are the process's."""
+    code = """if True:
+        import gc, json, sys
+        from controller.cli import main
+
+        seen = []  # per collection: (the daemon imported, the start-up frozen)
+        gc.callbacks.append(lambda phase, info: phase == "start" and seen.append(
+            ("controller.daemon" in sys.modules, gc.get_freeze_count() > 0)))
+        rc = main(["run", "--clock", "virtual", "--impacts", "20", "--no-telemetry"])
+        on_after = gc.isenabled()
+        refused = main(["run", "--clock", "virtual", "--impacts", "1", "--config", "/nonexistent"])
+        print(json.dumps({"rc": rc, "refused": refused, "on_after": on_after,
+                          "on_after_refusal": gc.isenabled(), "seen": seen}))
+    """
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(done.stdout.splitlines()[-1])
+    assert doc["refused"] == 2 and doc["on_after_refusal"] and doc["rc"] == 0 and doc["on_after"]
+    during_imports = [s for s in doc["seen"] if s == [True, False]]
+    after_freeze = [s for s in doc["seen"] if s[1]]
+    assert during_imports == [], f"{len(during_imports)} collections while the imports were made"
+    assert after_freeze, "no collection after the start-up's freeze: the collector stayed off"
+
+
 def test_sigterm_mid_run_exits_0_with_coils_off(tmp_path: Path, hammer_daemon: Any) -> None:
     summary = tmp_path / "summary.json"
     daemon = hammer_daemon(

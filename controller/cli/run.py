@@ -255,29 +255,38 @@ def _refuse_contradictions(args: argparse.Namespace) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    import asyncio
     import gc
 
-    from controller import daemon
-    from controller.config import RUN_FLAGS, load_config
-    from controller.network import NetworkConfigError
+    collecting = gc.isenabled()
+    gc.collect()  # the parsers' 1,600 objects of garbage: 4 ms while the heap is small
+    # the imports and the checks make only what lives as long as this process (550 objects of
+    # garbage among 74,000): the collector's 180 passes over them cost 55-80 ms of a warm start
+    gc.disable()
+    try:
+        import asyncio
 
-    _refuse_contradictions(args)
-    cfg = load_config(args.config, {dest: getattr(args, dest) for dest in RUN_FLAGS})
-    if args.summary_json not in (None, "-"):
-        output_file(args, "--summary-json", Path(args.summary_json))
-    if cfg.hal.can_log is not None:
-        output_file(args, "hal.can_log", cfg.hal.can_log)
-    if cfg.recording.path is not None:
-        new_file(args, "--record", cfg.recording.path, cfg.recording.force)
-    latch = cfg.safety.latch_file
-    if latch is not None and not latch.exists():  # (one that exists is a stop to honour)
-        output_file(args, "safety.latch_file", latch)
-    # what start-up made so far lives as long as this process: out of the collector's sight,
-    # so that the loop's full collection before it drives walks only what came after (a
-    # compile on a cold start: collected) and not the imports' 74,000 objects (7 garbage); here,
-    # past every check, so that a command refused in a caller's process leaves its heap be
-    gc.freeze()
+        from controller import daemon
+        from controller.config import RUN_FLAGS, load_config
+        from controller.network import NetworkConfigError
+
+        _refuse_contradictions(args)
+        cfg = load_config(args.config, {dest: getattr(args, dest) for dest in RUN_FLAGS})
+        if args.summary_json not in (None, "-"):
+            output_file(args, "--summary-json", Path(args.summary_json))
+        if cfg.hal.can_log is not None:
+            output_file(args, "hal.can_log", cfg.hal.can_log)
+        if cfg.recording.path is not None:
+            new_file(args, "--record", cfg.recording.path, cfg.recording.force)
+        latch = cfg.safety.latch_file
+        if latch is not None and not latch.exists():  # (one that exists is a stop to honour)
+            output_file(args, "safety.latch_file", latch)
+        # what start-up made so far, out of the collector's sight: the loop's full collection
+        # before it drives walks only what came after; here, past every check, so that a
+        # command refused in a caller's process leaves its heap be
+        gc.freeze()
+    finally:
+        if collecting:  # for what comes after: a cold start's compile makes much garbage
+            gc.enable()
     try:
         doc = asyncio.run(
             daemon.run_daemon(
