@@ -28,6 +28,9 @@ NUMBA_FLOOR = [
     "from firmware_sim.policies import IdealClosedLoop; "
     "simulate_exact(HammerParams(), IdealClosedLoop(), 1, log_events=False)",
 ]
+# and the daemon's other chosen dependencies imported (config, logs, loop, telemetry): what
+# of a start is above this is ours
+DEPS_FLOOR = [*NUMBA_FLOOR[:2], "import asyncio, pydantic, structlog, zenoh; " + NUMBA_FLOOR[2]]
 
 
 def _once(argv: list[str], env: dict[str, str] | None = None) -> float:
@@ -91,14 +94,16 @@ def daemon_start_s(repeats: int = 5) -> dict[str, Any]:
     1.04 in one run and 1.43 in the next)."""
     _to_ready()  # fill the cache
     _once(NUMBA_FLOOR)
-    runs, floors = [], []
+    runs, floors, deps = [], [], []
     for _ in range(repeats):
         runs.append(_to_ready())
         floors.append(_once(NUMBA_FLOOR))
+        deps.append(_once(DEPS_FLOOR))
     warm = statistics.median(t for t, _ in runs)
     rss_mb = statistics.median(mb for _, mb in runs)
     numba_floor = statistics.median(floors)
     pair_ratios = [t / f for (t, _), f in zip(runs, floors, strict=True)]
+    over_deps = [t - f for (t, _), f in zip(runs, deps, strict=True)]
     with tempfile.TemporaryDirectory(prefix="hammer-cold-") as cache:
         cold, _ = _to_ready({"NUMBA_CACHE_DIR": cache})
     with tempfile.TemporaryDirectory(prefix="hammer-ahead-") as cache:
@@ -124,12 +129,17 @@ def daemon_start_s(repeats: int = 5) -> dict[str, Any]:
         "first_start_after_precompile_s": after_precompile,
         "warm_over_numba_floor": statistics.median(pair_ratios),
         "warm_over_numba_floor_pairs": pair_ratios,
+        "deps_floor_s": statistics.median(deps),
+        "warm_minus_deps_floor_s": statistics.median(over_deps),
         "detail": "baseline: the bare interpreter's start; cold: an empty NUMBA_CACHE_DIR; "
         "daemon_rss_mb: peak RSS (VmHWM) a second after ready; numba_floor_s: a process "
         "that only loads the plant's cached kernel and runs it once (numba's own start: its "
         "typing registries and scipy's BLAS, which it imports then), run after each warm "
-        "start; warm_over_numba_floor: the median of those pairs' ratios; precompile_s: "
-        "`python -m controller.precompile` (what `make setup` runs) into an empty cache, and "
+        "start; warm_over_numba_floor: the median of those pairs' ratios; deps_floor_s: numba's "
+        "floor that also imports asyncio, pydantic, structlog and zenoh, run after each, and "
+        "warm_minus_deps_floor_s the median of what each warm start took beyond it (ours); "
+        "precompile_s: `python -m controller.precompile` (what `make setup` runs) into an "
+        "empty cache, and "
         "the first start after it",
         "goal": "warm_s <= 1.0, cold_s <= 10, daemon_rss_mb <= 200",
     }
