@@ -297,16 +297,16 @@ def test_virtual_run_summary_contract(capsys: pytest.CaptureFixture[str]) -> Non
 
 def test_hammer_run_pauses_the_collector_over_its_imports_only() -> None:
     """No collection runs while `hammer run` imports the daemon and checks its config (they
-    make what lives as long as the process: 180 passes over it were 55-80 ms of a warm start);
+    make what lives as long as the process: 180 passes over it were 54-80 ms of a warm start);
     after the freeze it collects again (the loop's own collection, a cold compile's garbage);
     a refused run leaves it on. In a child: the collector and the freeze are the process's."""
     code = """if True:
         import gc, json, sys
         from controller.cli import main
 
-        seen = []  # per collection: (the daemon imported, the start-up frozen)
+        seen = []  # per collection: (the daemon imported, the start-up frozen, generation)
         gc.callbacks.append(lambda phase, info: phase == "start" and seen.append(
-            ("controller.daemon" in sys.modules, gc.get_freeze_count() > 0)))
+            ("controller.daemon" in sys.modules, gc.get_freeze_count() > 0, info["generation"])))
         rc = main(["run", "--clock", "virtual", "--impacts", "20", "--no-telemetry"])
         on_after = gc.isenabled()
         refused = main(["run", "--clock", "virtual", "--impacts", "1", "--config", "/nonexistent"])
@@ -317,10 +317,11 @@ def test_hammer_run_pauses_the_collector_over_its_imports_only() -> None:
     assert done.returncode == 0, done.stderr
     doc = json.loads(done.stdout.splitlines()[-1])
     assert doc["refused"] == 2 and doc["on_after_refusal"] and doc["rc"] == 0 and doc["on_after"]
-    during_imports = [s for s in doc["seen"] if s == [True, False]]
-    after_freeze = [s for s in doc["seen"] if s[1]]
+    during_imports = [s for s in doc["seen"] if s[0] and not s[1]]
     assert during_imports == [], f"{len(during_imports)} collections while the imports were made"
-    assert after_freeze, "no collection after the start-up's freeze: the collector stayed off"
+    # (the loop's own collection is explicit, a full one: the young ones are the collector's)
+    automatic_after = [s for s in doc["seen"] if s[1] and s[2] < 2]
+    assert automatic_after, "no young collection after the start-up's freeze: the collector was off"
 
 
 def test_sigterm_mid_run_exits_0_with_coils_off(tmp_path: Path, hammer_daemon: Any) -> None:

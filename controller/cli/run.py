@@ -260,7 +260,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     collecting = gc.isenabled()
     gc.collect()  # the parsers' 1,600 objects of garbage: 4 ms while the heap is small
     # the imports and the checks make only what lives as long as this process (550 objects of
-    # garbage among 74,000): the collector's 180 passes over them cost 55-80 ms of a warm start
+    # garbage among 74,000): the collector's 180 passes over them cost 54-80 ms of a warm start
     gc.disable()
     try:
         import asyncio
