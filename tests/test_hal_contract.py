@@ -285,6 +285,17 @@ def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> No
         await b.hal.open()
         await b.hal.command(ReflexPolicy("partial", default_t_s(PARAMS)))
         await b.run_for(1.2)
+        # closed right after an impact the host heard, so that the sphere leaves the rod at
+        # e·v with no drive after it (closed at any phase, a clean-clone run once found it at
+        # 0.05 m/s: one bounce in 2 s); bounded: 1 s, several cycles
+        for _ in range(100):
+            await b.hal.heartbeat()  # (run_for beats every 10 ms: not within its 10 ms)
+            if any(isinstance(e, ImpactEvent) for e in await b.run_for(0.01)):
+                break
+        else:
+            raise AssertionError("no impact in the second before the close")
+        times, speeds = list(b.device.true_impact_ns)[-3:], list(b.device.true_speeds)[-3:]
+        before = list(zip(times, speeds, strict=False))  # (for the message; the board appends)
         closed_ns = b.device_now()  # (read after the close, a stall would hide bounces)
         await b.hal.close()
         assert b.hal.coils_off
@@ -310,7 +321,7 @@ def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> No
             assert np.max(np.abs(b.device.stage_currents_A)) < 1e-3
         # from the impact that ended the cycle the close cut short: each bounce slower
         speeds = coasting()
-        assert len(speeds) >= 3 and np.all(np.diff(speeds) < 0), speeds
+        assert len(speeds) >= 3 and np.all(np.diff(speeds) < 0), (speeds, closed_ns, before)
 
     run(backend, go)
 
