@@ -278,10 +278,10 @@ class Cia402Port:
         heartbeat lifted, the nodes pre-operational — so that the drives do not fault 100 ms
         later for a host that left on purpose. A drive that does not answer is left to its
         dead-man."""
-        network, self._network = self._network, None
+        network = self._network
         if network is None:
             return
-        try:
+        try:  # (connected until the end: the waits below beat through it)
             if network.bus is not None:
                 for node_id in self.node_ids:
                     network.send_message(0x200 + node_id, struct.pack("<Hh", SHUTDOWN, 0))
@@ -293,6 +293,7 @@ class Cia402Port:
         except (can.CanError, RuntimeError, OSError, SdoAbortedError, SdoCommunicationError):
             pass  # (the drives' dead-man takes it from here)
         finally:
+            self._network = None
             network.disconnect()
 
     def _need(self) -> canopen.Network:

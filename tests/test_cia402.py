@@ -341,6 +341,22 @@ def test_a_connect_slower_than_the_dead_man_beats_while_it_waits_and_faults_noth
             port.close()
 
 
+def test_a_clean_close_that_must_beat_lifts_the_watch_and_faults_nothing() -> None:
+    """A close that must beat (the stage thread, the other beat, has stopped; the drives come
+    round every 30 ms): it beats on while it shuts the drives down, then lifts their watch, so
+    that no drive faults 100 ms after a host that left on purpose. (A clean-clone run's daemon
+    on CiA 402 left both drives timing out: the close's first beat found the port already
+    marked closed, and the rest of the close was skipped.)"""
+    with _drives(period_s=0.03) as (drives, channel, log):
+        port = Cia402Port("virtual", channel, timeout_s=0.1)
+        port.connect()
+        time.sleep(0.025)  # (what is tested: no beat since, so one is due in the close's waits)
+        port.close()
+        time.sleep(0.3)  # past the drives' 100 ms watch, had it not been lifted
+        assert not [r for r in log if r.get("event") in ("heartbeat_timeout", "fault")], log
+        assert [a.state for a in drives.axes.values()] == ["ready_to_switch_on"] * 2
+
+
 # --- the host refuses what it cannot drive ------------------------------------------------------
 
 
