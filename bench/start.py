@@ -89,9 +89,9 @@ def _to_ready(env: dict[str, str] | None = None) -> tuple[float, float]:
 
 def daemon_start_s(repeats: int = 5) -> dict[str, Any]:
     """Warm (numba's cache filled) and cold (an empty cache directory) starts to `ready`; each
-    warm start beside a start of numba's floor, alternated (the machine's speed drifts within a
-    run: with the floor's runs minutes after the warm ones, the ratio of the two medians was
-    1.04 in one run and 1.43 in the next)."""
+    warm start beside a start of numba's floor and of the dependencies' floor, alternated (the
+    machine's speed drifts within a run: with the floor's runs minutes after the warm ones, the
+    ratio of the two medians was 1.04 in one run and 1.43 in the next)."""
     _to_ready()  # fill the cache
     _once(NUMBA_FLOOR)
     runs, floors, deps = [], [], []
@@ -139,8 +139,7 @@ def daemon_start_s(repeats: int = 5) -> dict[str, Any]:
         "floor that also imports asyncio, pydantic, structlog and zenoh, run after each, and "
         "warm_minus_deps_floor_s the median of what each warm start took beyond it (ours); "
         "precompile_s: `python -m controller.precompile` (what `make setup` runs) into an "
-        "empty cache, and "
-        "the first start after it",
+        "empty cache, and the first start after it",
         "goal": "warm_s <= 1.0, cold_s <= 10, daemon_rss_mb <= 200",
     }
 
