@@ -289,13 +289,13 @@ def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> No
         # e·v with no drive after it (closed at any phase, a clean-clone run once found it at
         # 0.05 m/s: one bounce in 2 s); bounded: 1 s, several cycles
         for _ in range(100):
-            await b.hal.heartbeat()  # (run_for beats every 10 ms: not within its 10 ms)
+            await b.hal.heartbeat()  # (run_for beats at its 10th ms: none in 10 ms)
             if any(isinstance(e, ImpactEvent) for e in await b.run_for(0.01)):
                 break
         else:
             raise AssertionError("no impact in the second before the close")
-        times, speeds = list(b.device.true_impact_ns)[-3:], list(b.device.true_speeds)[-3:]
-        before = list(zip(times, speeds, strict=False))  # (for the message; the board appends)
+        last_ns, last_v = list(b.device.true_impact_ns)[-3:], list(b.device.true_speeds)[-3:]
+        before = list(zip(last_ns, last_v, strict=False))  # (for the message; the board appends)
         closed_ns = b.device_now()  # (read after the close, a stall would hide bounces)
         await b.hal.close()
         assert b.hal.coils_off
