@@ -19,18 +19,17 @@ from controller.stall_witness import steal_ms
 from controller.telemetry import open_session
 
 HAMMER = [sys.executable, "-m", "controller.cli"]
-# the least a process that runs the plant pays: numba, and one cached kernel loaded
-NUMBA_FLOOR = [
-    sys.executable,
-    "-c",
+_PLANT_ONCE = (
     "from estimator.params import HammerParams; "
     "from firmware_sim.plant import simulate_exact; "
     "from firmware_sim.policies import IdealClosedLoop; "
-    "simulate_exact(HammerParams(), IdealClosedLoop(), 1, log_events=False)",
-]
+    "simulate_exact(HammerParams(), IdealClosedLoop(), 1, log_events=False)"
+)
+# the least a process that runs the plant pays: numba, and one cached kernel loaded
+NUMBA_FLOOR = [sys.executable, "-c", _PLANT_ONCE]
 # and the daemon's other chosen dependencies imported (config, logs, loop, telemetry): what
 # of a start is above this is ours
-DEPS_FLOOR = [*NUMBA_FLOOR[:2], "import asyncio, pydantic, structlog, zenoh; " + NUMBA_FLOOR[2]]
+DEPS_FLOOR = [sys.executable, "-c", "import asyncio, pydantic, structlog, zenoh; " + _PLANT_ONCE]
 
 
 def _once(argv: list[str], env: dict[str, str] | None = None) -> float:
