@@ -78,7 +78,7 @@ class Bench:
         t0 = self.clock.now_ns()
         for k in range(1, round(seconds * 1000)):
             await self.clock.sleep_until(t0 + k * 1_000_000)
-            if heartbeats and k % 10 == 0:
+            if heartbeats and k % 10 == 1:  # (from its first ms: a short call beats too)
                 await self.hal.heartbeat()
             events += self.hal.drain()
         return events
@@ -289,22 +289,25 @@ def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> No
         # e·v with no drive after it (closed at any phase, a clean-clone run once found it at
         # 0.05 m/s: one bounce in 2 s); bounded: 1 s, several cycles
         for _ in range(100):
-            await b.hal.heartbeat()  # (run_for beats at its 10th ms: none in 10 ms)
             if any(isinstance(e, ImpactEvent) for e in await b.run_for(0.01)):
                 break
         else:
             raise AssertionError("no impact in the second before the close")
-        last_ns, last_v = list(b.device.true_impact_ns)[-3:], list(b.device.true_speeds)[-3:]
-        before = list(zip(last_ns, last_v, strict=False))  # (for the message; the board appends)
+
+        def impacts() -> list[tuple[int, float]]:
+            """The device's impacts so far: (time ns, speed m/s)."""
+            times, speeds = list(b.device.true_impact_ns), list(b.device.true_speeds)
+            n = min(len(times), len(speeds))  # (the board's thread appends to both meanwhile)
+            return list(zip(times[:n], speeds[:n], strict=True))
+
+        before = impacts()[-3:]  # (for the message)
         closed_ns = b.device_now()  # (read after the close, a stall would hide bounces)
         await b.hal.close()
         assert b.hal.coils_off
 
         def coasting() -> list[float]:
-            """The impacts' speeds since the close, from the device."""
-            times, speeds = list(b.device.true_impact_ns), list(b.device.true_speeds)
-            n = min(len(times), len(speeds))  # (the board's thread appends to both meanwhile)
-            return [v for t, v in zip(times[:n], speeds[:n], strict=True) if t > closed_ns]
+            """The impacts' speeds since the close."""
+            return [v for t, v in impacts() if t > closed_ns]
 
         # (coasting bounces come 80-160 ms apart at 0.4-1.0 m/s, further apart the slower the
         # sphere: a weak direct cycle once left it at 0.27 m/s, and two came in 0.5 s. The
