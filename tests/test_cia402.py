@@ -91,6 +91,11 @@ def _client(channel: str, node_id: int = 10) -> Iterator[tuple[canopen.Network, 
         network.disconnect()
 
 
+def _dead_man(log: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The drives' log lines of a heartbeat timeout or a fault."""
+    return [r for r in log if r.get("event") in ("heartbeat_timeout", "fault")]
+
+
 def _until(predicate: Callable[[], bool], timeout_s: float = 2.0) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -288,7 +293,7 @@ def test_a_host_whose_heartbeat_stops_faults_the_drives_and_their_coils_go_to_ze
                     port.heartbeat()  # in each 100 ms however slowly this loop comes round
                     beat = time.monotonic()
                 time.sleep(0.002)
-            early = [r for r in log if r.get("event") in ("heartbeat_timeout", "fault")]
+            early = _dead_man(log)
             assert not early, early
             assert abs(drives.currents_A[0] - 15.0) < 0.1
             assert abs(drives.currents_A[1] - 10.0) < 0.1
@@ -336,7 +341,7 @@ def test_a_connect_slower_than_the_dead_man_beats_while_it_waits_and_faults_noth
             assert took > 0.1, took  # (what is tested: a connect longer than the timeout)
             time.sleep(0.05)  # (a timeout would be logged by the drives' next round)
             assert [a.state for a in drives.axes.values()] == ["operation_enabled"] * 2
-            assert not [r for r in log if r.get("event") in ("heartbeat_timeout", "fault")]
+            assert not _dead_man(log)
         finally:
             port.close()
 
@@ -353,7 +358,7 @@ def test_a_clean_close_that_must_beat_lifts_the_watch_and_faults_nothing() -> No
         time.sleep(0.025)  # (what is tested: no beat since, so one is due in the close's waits)
         port.close()
         time.sleep(0.3)  # past the drives' 100 ms watch, had it not been lifted
-        assert not [r for r in log if r.get("event") in ("heartbeat_timeout", "fault")], log
+        assert not _dead_man(log), log
         assert [a.state for a in drives.axes.values()] == ["ready_to_switch_on"] * 2
 
 
