@@ -2,7 +2,8 @@
 
 One channel per telemetry key (`hammer/<bench_id>/impact`, …), JSON messages, a JSON Schema
 per channel; `log_time` is the host's wall clock when the record was received (or made, in
-the daemon), `publish_time` its device time. A metadata record `hammer` at the start (the
+the daemon; for a record `hammer record` mended from the daemon's cache, when it would have
+been received), `publish_time` its device time. A metadata record `hammer` at the start (the
 daemon's validated config, the package version, the git commit when there is one, the bench
 id, the start time) and `hammer.end` at the end (end time, exit reason, what was dropped).
 The daemon's documents are encoded as telemetry encodes them (the same bytes; NaN, ±inf or a
@@ -372,8 +373,10 @@ def _records(stream: BinaryIO) -> Iterator[Any]:
 
 
 def read(path: Path) -> Recording:
-    """Every message and metadata record of a recording, in file order; a truncated file
-    (a recorder killed) is read as far as its complete chunks go."""
+    """Every message and metadata record of a recording: the records (impacts, faults, …) of
+    each kind in log-time order (a recorder that mended a hole wrote the cache's records late,
+    with the log time they would have had), the streams in file order. A truncated file (a
+    recorder killed) is read as far as its complete chunks go."""
     out = Recording()
     channels: dict[int, Channel] = {}
     try:
@@ -408,4 +411,7 @@ def read(path: Path) -> Recording:
             out.complete = True
         except (McapError, EOFError, struct.error, ValueError) as err:
             out.unreadable = f"{type(err).__name__}: {err}"
+    for kind in RECORDS:
+        if kind in out.messages:
+            out.messages[kind].sort(key=lambda message: message[0])  # stable: file order kept
     return out

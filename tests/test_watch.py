@@ -239,6 +239,65 @@ def test_a_recording_with_missing_impacts_says_how_many(tmp_path: Path) -> None:
     assert [d["seq"] for d in read(tmp_path / "r.mcap").docs("impact")][:4] == [79, 80, 81, 83]
 
 
+def _wait_for(what: str, ready: Callable[[], bool], timeout_s: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not ready():
+        if time.monotonic() > deadline:
+            pytest.fail(f"no {what} within {timeout_s} s")
+        time.sleep(0.02)
+
+
+def test_a_recorder_that_lost_the_history_mends_it_from_the_daemons_cache(
+    tmp_path: Path,
+) -> None:
+    """zenoh-ext's late-join race, made certain: the recorder's record keys subscribed live
+    only. The hole below its first impact is filled from the publisher's cache, in order."""
+    from controller.telemetry import Telemetry, open_session
+    from controller.watch.record import RemoteRecorder
+
+    endpoint = loopback(free_port())
+    daemon_side = open_session([endpoint], [])
+    telemetry = Telemetry(daemon_side, "mend")  # the daemon's publishers, with their cache
+
+    def impact(seq: int) -> None:
+        telemetry.impact({"seq": seq, "t": seq * 0.05, "t_s": 0.028, "mode": "partial"})
+
+    def live_only(session: Any, key: str, callback: Any, *, daemon_there: bool) -> Any:
+        return session.declare_subscriber(key, callback)
+
+    out = tmp_path / "mended.mcap"
+    remote = None
+    try:
+        for seq in range(1, 41):
+            impact(seq)
+        telemetry.fault({"t": 2.01, "code": "before_join", "detail": "in the cache only"})
+        _wait_for("publishing", lambda: telemetry.pending() == 0)
+        remote = RemoteRecorder(out, "mend", [endpoint], records_subscriber=live_only)
+        _wait_for("daemon token", remote._alive.is_set)
+        time.sleep(0.3)  # the routes of the live subscriptions
+        for seq in range(41, 61):
+            impact(seq)
+            time.sleep(0.02)
+        telemetry.fault({"t": 3.5, "code": "after_join", "detail": "live and in the cache"})
+        _wait_for("mended recording", lambda: remote is not None and remote._missing() == 0)
+        time.sleep(0.3)  # the faults' answer, after the impacts'
+        remote.close("test")
+        live = 60 - remote.mended + 1  # (the fault before the join was mended too)
+        assert 40 + 1 <= remote.mended <= 60 + 1, remote.mended
+    finally:
+        if remote is not None and not remote._closed.is_set():
+            remote.close("test")
+        telemetry.close()
+        daemon_side.close()  # type: ignore[no-untyped-call]
+    recording = read(out)
+    # in log-time order: the mended ones were written last, with the times they would have had
+    seqs = [doc["seq"] for doc in recording.docs("impact")]
+    assert seqs == list(range(1, 61)), f"{live} came live"
+    faults = [doc["code"] for doc in recording.docs("fault")]
+    assert faults == ["before_join", "after_join"], faults  # the live copy not written twice
+    assert recording.metadata["hammer.end"]["mended"] == str(remote.mended)
+
+
 def test_the_daemons_documents_are_recorded_as_telemetry_encodes_them_and_nan_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
