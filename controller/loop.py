@@ -548,7 +548,13 @@ class BenchLoop:
         try:
             while self.stop_reason is None:
                 due = t0 + n * period
-                await clock.sleep_until(due)
+                ready = self.strategy.ready if self.driving else None
+                if ready is None:
+                    await clock.sleep_until(due)
+                else:
+                    while await clock.sleep_until_or(due, ready):  # work that cannot wait
+                        ready.clear()
+                        await self.strategy.on_tick(hal, hal.now())
                 now = clock.now_ns()
                 lateness.add(now - due)
                 events = hal.drain()

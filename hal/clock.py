@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import sys
+import threading
 import time
 from typing import Literal, Protocol
 
@@ -17,6 +18,8 @@ class Clock(Protocol):
     def now_ns(self) -> int: ...
 
     async def sleep_until(self, t_ns: int) -> None: ...
+
+    async def sleep_until_or(self, t_ns: int, early: threading.Event) -> bool: ...
 
     def close(self) -> None: ...
 
@@ -39,6 +42,11 @@ class VirtualClock:
         self._sleeps += 1
         if self._sleeps % self.yield_every == 0:
             await asyncio.sleep(0)
+
+    async def sleep_until_or(self, t_ns: int, early: threading.Event) -> bool:
+        """As sleep_until: no thread runs between two instants of virtual time."""
+        await self.sleep_until(t_ns)
+        return False
 
     def close(self) -> None:
         pass
@@ -102,9 +110,19 @@ class RealClock:
             self._waiter.set_result(None)
 
     async def sleep_until(self, t_ns: int) -> None:
+        await self._sleep(t_ns, None)
+
+    async def sleep_until_or(self, t_ns: int, early: threading.Event) -> bool:
+        """sleep_until, or True as soon as another thread sets `early` before t_ns (the
+        caller does what it was woken for, then sleeps on): in the "sleep" wake's blocking
+        stretch (the last `block_ns`, all of a 1 kHz period); the other wakes wait it out."""
+        return await self._sleep(t_ns, early)
+
+    async def _sleep(self, t_ns: int, early: threading.Event | None) -> bool:
         target = self._t0 + t_ns - self.spin_ns  # monotonic ns
         if self.wake == "sleep":
-            await self._block_until(target)
+            if await self._block_until(target, early):
+                return True
         elif target > time.monotonic_ns():
             if self._timer is None:
                 await asyncio.sleep((target - time.monotonic_ns()) / 1e9)
@@ -113,8 +131,10 @@ class RealClock:
         deadline = self._t0 + t_ns
         while time.monotonic_ns() < deadline:
             pass
+        return False
 
-    async def _block_until(self, target: int) -> None:
+    async def _block_until(self, target: int, early: threading.Event | None) -> bool:
+        """Whether `early` was set before the target (monotonic ns)."""
         ahead = target - time.monotonic_ns()
         if ahead > self.block_ns:
             await asyncio.sleep((ahead - self.block_ns) / 1e9)
@@ -122,8 +142,11 @@ class RealClock:
         await asyncio.sleep(0)
         await asyncio.sleep(0)
         ahead = target - time.monotonic_ns()
+        if early is not None:
+            return early.wait(ahead / 1e9) if ahead > 0 else early.is_set()
         if ahead > 0:
             time.sleep(ahead / 1e9)
+        return False
 
     async def _timerfd_wait(self, target: int) -> None:
         """The timer runs periodically at the step between the last two deadlines, so that a

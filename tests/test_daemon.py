@@ -530,6 +530,83 @@ def test_real_clock_never_wakes_early_on_or_off_its_grid(wake: Wake) -> None:
     assert max(early) <= 0
 
 
+def test_sleep_until_or_ends_when_another_thread_sets_its_event_and_never_early_otherwise() -> None:
+    """The "sleep" wake's blocking stretch (here all of it) ends as soon as another thread
+    sets the event, an event set before is seen at once, and unset the deadline holds; the
+    other wakes wait their whole time."""
+
+    async def go(wake: Wake) -> list[tuple[bool, int]]:
+        clock = RealClock(wake=wake, block_ns=100_000_000)
+        early = threading.Event()
+        try:
+            out = []
+            due = clock.now_ns() + 60_000_000
+            setter = threading.Timer(0.005, early.set)
+            setter.start()
+            out.append((await clock.sleep_until_or(due, early), due - clock.now_ns()))
+            setter.join()
+            out.append((await clock.sleep_until_or(due, early), due - clock.now_ns()))  # (set)
+            early.clear()
+            out.append((await clock.sleep_until_or(due, early), due - clock.now_ns()))
+            return out
+        finally:
+            clock.close()
+
+    (woken, left_ns), (again, _), (unset, late_ns) = asyncio.run(asyncio.wait_for(go("sleep"), 10))
+    assert woken and again and not unset
+    assert left_ns > 20_000_000, f"woken {(60e6 - left_ns) / 1e6:.1f} ms in, set at 5 ms"
+    assert late_ns <= 0
+    for wake in ("timerfd", "asyncio"):
+        assert [(w, left <= 0) for w, left in asyncio.run(go(wake))] == [(False, True)] * 3
+
+
+def test_a_fit_done_between_ticks_is_sent_before_the_next_tick() -> None:
+    """In real time the loop's thread blocks between ticks (the "sleep" wake). A fit the
+    worker finishes meanwhile wakes it (`Strategy.ready`), and its t_s goes out at once,
+    before the next tick's drain: it used to wait for that tick (a period, here 20 ms)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from firmware_sim.plant import laser_beam_x
+
+    order: list[tuple[str, int | None]] = []  # ("impacts", seq) at a drain, ("t_s", its impact)
+
+    class Watched:
+        def __init__(self, hal: Any) -> None:
+            self.hal = hal
+
+        def __getattr__(self, name: str) -> Any:
+            return getattr(self.hal, name)
+
+        def drain(self) -> list[Any]:
+            events = self.hal.drain()
+            order.append(("drain", None))
+            order.extend(("impact", e.seq) for e in events if isinstance(e, ImpactEvent))
+            return events  # type: ignore[no-any-return]
+
+        async def command(self, command: Any) -> None:
+            if isinstance(command, ReflexPolicy) and command.after_impact is not None:
+                order.append(("t_s", command.after_impact))
+            await self.hal.command(command)
+
+    clock = RealClock(wake="sleep")
+    fits = ThreadPoolExecutor(1)
+    tuner = Tuner(PARAMS, default_t_s(PARAMS), TunerSettings(laser_x=laser_beam_x(PARAMS)))
+    hal = Watched(open_backend("sim", params=PARAMS, clock=clock, settings=DeviceSettings()))
+    loop = BenchLoop(
+        clock, hal, AutoStrategy(tuner, offload=fits), Supervisor(SafetyLimits()), 50.0
+    )  # type: ignore[arg-type]
+    try:
+        summary = asyncio.run(asyncio.wait_for(loop.run(impacts=5), timeout=30))
+    finally:
+        fits.shutdown()
+        clock.close()
+    assert summary.impacts >= 5, summary
+    for seq in range(1, 5):
+        heard = order.index(("impact", seq))
+        sent = order.index(("t_s", seq))
+        assert ("drain", None) not in order[heard:sent], order[heard - 1 : sent + 1]
+
+
 def _lateness_beside_a_busy_thread(switch_interval_s: float | None) -> float:
     """The median lateness (ns) of 200 ticks at 1 kHz on the real clock while another thread
     runs pure Python all the time (holding the GIL but at its switch points)."""

@@ -3,6 +3,8 @@ the loop (controller/loop.py) through the guarded HAL: `start` when the drive be
 `on_impact` for every impact event, `on_tick` every tick. `ideal` and `partial` arm the
 device's reflex and leave the switching to it; `auto` re-arms the partial reflex with the
 tuner's t_s after every impact; the open loops drive the coils from the host, time-tagged.
+A strategy whose `on_tick` awaits another thread's work says so by its `ready` event, and
+the loop runs `on_tick` again as soon as that thread sets it, between ticks.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
+import threading
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal, Protocol
@@ -33,6 +36,12 @@ class Strategy(Protocol):
     name: str
     current_A: float  # the drive's current, A
 
+    @property
+    def ready(self) -> threading.Event | None:
+        """While on_tick awaits work of another thread: set by that thread when it is done,
+        and the loop runs on_tick at once, between ticks. None: nothing awaited."""
+        ...
+
     async def start(self, hal: Hal) -> None: ...
 
     async def on_impact(self, hal: Hal, event: ImpactEvent) -> None: ...
@@ -51,6 +60,8 @@ class Strategy(Protocol):
 
 class FixedReflex:
     """`partial` at a fixed t_s, or `ideal`: the device's reflex does all the switching."""
+
+    ready: threading.Event | None = None
 
     def __init__(self, mode: str, t_s: float = 0.0, current_A: float = 15.0) -> None:
         self.name = mode
@@ -81,6 +92,8 @@ class OpenLoop:
     sin(2πft), held over each loop period at its value in the middle of the period (a
     zero-order hold without the half-period delay); each coil's current is I·√|F/F_mag| (I·|F/F_mag|
     for a saturated moment, whose force is linear in the current)."""
+
+    ready: threading.Event | None = None
 
     def __init__(
         self,
@@ -148,11 +161,11 @@ class AutoStrategy:
     was lost on the way: the device's cycle and t_s are left as they are.
 
     offload: an executor that runs the tuner (its identification is a least-squares fit) in
-    a worker thread, so that a slow fit never holds up a tick; the answer is sent at the first
-    tick that finds it ready, well before t_s. None in virtual time, where the run must be
-    deterministic. (A concurrent future, not asyncio's: that one is marked done only by a
-    pass of the event loop, which the "sleep" wake makes after the tick, so every t_s waited
-    one tick more: 2.0 ms from the fit's start to its send, now one tick.)"""
+    a worker thread, so that a slow fit never holds up a tick; the fit's end sets `ready`,
+    which wakes the loop between ticks to send its t_s (or the next tick finds it done), well
+    before t_s. None in virtual time, where the run must be deterministic. (A concurrent
+    future, not asyncio's: that one is marked done only by a pass of the event loop, which
+    the "sleep" wake makes after the tick, so every t_s waited one tick more.)"""
 
     name = "auto"
 
@@ -169,10 +182,17 @@ class AutoStrategy:
         self._queued: list[ImpactRecord] = []
         self._restart: asyncio.Future[bool] | None = None  # asked, answer not yet handled
         self.lost_records = 0  # overdue impacts the device had seen (their records lost)
+        self._fit_done = threading.Event()
 
     @property
     def t_s(self) -> float:
         return self.tuner.t_s
+
+    @property
+    def ready(self) -> threading.Event | None:
+        """While a fit runs in the worker: set when it is done, so that its t_s goes out at
+        once, not at the next tick (0.2-0.9 ms sooner at 1 kHz)."""
+        return self._fit_done if self._pending is not None else None
 
     def warm_up(self) -> None:
         self.tuner.warm_up()
@@ -206,7 +226,9 @@ class AutoStrategy:
         if self._pending is None and self._queued:
             rec = self._queued.pop(0)
             self._pending_seq = rec.seq
+            self._fit_done.clear()
             self._pending = fits.submit(self.tuner.on_impact, rec)
+            self._pending.add_done_callback(lambda _: self._fit_done.set())
 
     async def on_tick(self, hal: Hal, now_ns: int) -> None:
         if self.offload is not None:
