@@ -41,7 +41,7 @@ from controller.telemetry import CommandServer, Telemetry, bench_id_taken, open_
 from firmware_sim.device import DeviceSettings
 from firmware_sim.realtime import enter_realtime, leave_realtime, probe_realtime
 from hal.base import open_backend
-from hal.clock import RealClock, VirtualClock
+from hal.clock import RealClock, VirtualClock, Wakeup
 
 if TYPE_CHECKING:
     from controller.recording import Recorder
@@ -266,8 +266,9 @@ def compose_loop(
     """The daemon's loop from its validated config: the backend, the strategies at the drive
     of `[coils]`, the supervisor with `[safety]`'s limits (and its latch). The experiments'
     in-process bench is composed here too, so that it is this daemon."""
-    hal = open_backend(cfg.hal.backend, **_backend_args(cfg, clock))
-    strategies = DaemonStrategies(cfg)
+    wakeup = Wakeup()  # the loop's, set by the tuner's worker and a CAN backend's reader
+    hal = open_backend(cfg.hal.backend, **_backend_args(cfg, clock, wakeup))
+    strategies = DaemonStrategies(cfg, wakeup)
     drive = strategies.drive()
     supervisor = Supervisor(
         SafetyLimits(
@@ -292,6 +293,7 @@ def compose_loop(
         drive=drive,
         autostart=cfg.loop.autostart,
         on_fault=on_fault,
+        wakeup=wakeup,
     )
 
 
@@ -301,7 +303,9 @@ def log_fault(log: structlog.stdlib.BoundLogger, loop: BenchLoop, fault: dict[st
     (log.error if stopped else log.warning)("fault", **fault, stops=stopped)
 
 
-def _backend_args(cfg: DaemonConfig, clock: VirtualClock | RealClock) -> dict[str, Any]:
+def _backend_args(
+    cfg: DaemonConfig, clock: VirtualClock | RealClock, wakeup: Wakeup
+) -> dict[str, Any]:
     """What the configured backend is built from: the in-process board takes the plant and
     the sensor settings; a real link takes its port (the board has its own settings)."""
     if cfg.hal.backend in ("serial", "can", "direct"):
@@ -338,6 +342,7 @@ def _backend_args(cfg: DaemonConfig, clock: VirtualClock | RealClock) -> dict[st
             "bitrate": cfg.hal.bitrate,
             "link": link,
             "log_path": cfg.hal.can_log,
+            "wakeup": wakeup,
         }
     device = DeviceSettings(
         timing_noise_s=cfg.sensors.timing_noise_s,

@@ -28,12 +28,13 @@ from estimator.params import OPEN_LOOP_FREQ_HZ
 from estimator.partial_loop import Plant
 from estimator.velocity import estimate_v0
 from hal.base import Hal
-from hal.clock import Clock
+from hal.clock import Clock, Wakeup
 from hal.threads import in_daemon_thread
 from hal.types import (
     ArmedTiming,
     CurrentSamples,
     DeviceInfo,
+    Event,
     FaultEvent,
     ImpactEvent,
     PositionSamples,
@@ -207,6 +208,7 @@ class BenchLoop:
         drive: Drive | None = None,
         autostart: bool = True,
         on_fault: Callable[[dict[str, Any]], None] | None = None,
+        wakeup: Wakeup | None = None,
     ) -> None:
         if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 20_000.0):
             raise ValueError(f"rate_hz = {rate_hz!r}: must be in [1, 20000]")
@@ -218,6 +220,9 @@ class BenchLoop:
         # the drive the operator set (cmd/current, cmd/freq); the strategy runs it
         self.drive = drive or Drive(strategy.current_A, OPEN_LOOP_FREQ_HZ)
         self.on_fault = on_fault  # each fault as it is recorded (the daemon logs it)
+        # set by another thread to run `_between_ticks` now: the strategy's and the HAL's,
+        # when they were given it (without, nothing sets it and each tick waits its time)
+        self.wakeup = wakeup or Wakeup()
         self.driving = autostart
         self.running = False  # between the first tick and the last
         self.stop_reason: str | None = None
@@ -369,6 +374,7 @@ class BenchLoop:
 
     async def _switch(self, strategy: Strategy) -> dict[str, Any]:
         strategy.warm_up()
+        self.wakeup.disarm(self.strategy)  # (a fit it left in flight will never be sent)
         self.strategy = strategy
         if self.driving and self.supervisor.stopped_reason is None:
             await strategy.start(self.hal)
@@ -548,13 +554,7 @@ class BenchLoop:
         try:
             while self.stop_reason is None:
                 due = t0 + n * period
-                ready = self.strategy.ready if self.driving else None
-                if ready is None:
-                    await clock.sleep_until(due)
-                else:
-                    while await clock.sleep_until_or(due, ready):  # work that cannot wait
-                        ready.clear()
-                        await self.strategy.on_tick(hal, hal.now())
+                await self._sleep_until(due)
                 now = clock.now_ns()
                 lateness.add(now - due)
                 events = hal.drain()
@@ -562,39 +562,7 @@ class BenchLoop:
                     await hal.heartbeat()
                     next_heartbeat = now + HEARTBEAT_NS
                 dev = hal.now()
-                for event in events:
-                    supervisor.on_event(event)
-                    if isinstance(event, FaultEvent):
-                        if event.code in REARMING and self.driving:
-                            await self._rearm_after(event)
-                    elif isinstance(event, ImpactEvent):
-                        self.impacts += 1
-                        if event.v_pre is not None:
-                            self.speeds.append(event.v_pre)
-                        if sink is not None:
-                            self._publish_impact(event, dev)
-                        if self.driving:
-                            await self.strategy.on_impact(hal, event)
-                    elif isinstance(event, CurrentSamples):
-                        self._last_currents = (float(event.i_ant_A[-1]), float(event.i_post_A[-1]))
-                        if sink is not None:
-                            sink.samples(
-                                {
-                                    "t0_ns": event.t_ns,
-                                    "times_ns": event.times_ns.tolist(),
-                                    "i_ant_A": event.i_ant_A.tolist(),
-                                    "i_post_A": event.i_post_A.tolist(),
-                                }
-                            )
-                    elif isinstance(event, PositionSamples) and sink is not None:
-                        sink.positions(
-                            {
-                                "t0_ns": event.t_ns,
-                                "times_ns": event.times_ns.tolist(),
-                                "z_m": [None if math.isnan(z) else z for z in event.z_m.tolist()],
-                                "quality": event.good.astype(int).tolist(),
-                            }
-                        )
+                await self._handle(events, dev)
                 if self.driving:
                     await self.strategy.on_tick(hal, dev)
                     supervisor.check(dev)
@@ -638,6 +606,62 @@ class BenchLoop:
         wall = time.monotonic() - wall0
         cpu = 100.0 * (_cpu_s() - cpu0) / wall if wall > 0 else 0.0
         return self._summary(cpu)
+
+    async def _handle(self, events: list[Event], dev: int) -> None:
+        """The events of one drain, at device time `dev`."""
+        hal, sink, supervisor = self.hal, self.sink, self.supervisor
+        for event in events:
+            supervisor.on_event(event)
+            if isinstance(event, FaultEvent):
+                if event.code in REARMING and self.driving:
+                    await self._rearm_after(event)
+            elif isinstance(event, ImpactEvent):
+                self.impacts += 1
+                if event.v_pre is not None:
+                    self.speeds.append(event.v_pre)
+                if sink is not None:
+                    self._publish_impact(event, dev)
+                if self.driving:
+                    await self.strategy.on_impact(hal, event)
+            elif isinstance(event, CurrentSamples):
+                self._last_currents = (float(event.i_ant_A[-1]), float(event.i_post_A[-1]))
+                if sink is not None:
+                    sink.samples(
+                        {
+                            "t0_ns": event.t_ns,
+                            "times_ns": event.times_ns.tolist(),
+                            "i_ant_A": event.i_ant_A.tolist(),
+                            "i_post_A": event.i_post_A.tolist(),
+                        }
+                    )
+            elif isinstance(event, PositionSamples) and sink is not None:
+                sink.positions(
+                    {
+                        "t0_ns": event.t_ns,
+                        "times_ns": event.times_ns.tolist(),
+                        "z_m": [None if math.isnan(z) else z for z in event.z_m.tolist()],
+                        "quality": event.good.astype(int).tolist(),
+                    }
+                )
+
+    async def _sleep_until(self, due: int) -> None:
+        """Until the tick's time, doing what cannot wait for it whenever `wakeup` is set."""
+        wakeup = self.wakeup
+        while wakeup.armed:
+            if not await self.clock.sleep_until_or(due, wakeup):
+                return
+            await self._between_ticks()
+        await self.clock.sleep_until(due)
+
+    async def _between_ticks(self) -> None:
+        """The loop woken before its deadline (`wakeup`: an impact's frames in, a fit done):
+        what the HAL has, and the strategy's turn; the rest of a tick waits for its time."""
+        hal = self.hal
+        events = hal.drain()
+        dev = hal.now()
+        await self._handle(events, dev)
+        if self.driving:
+            await self.strategy.on_tick(hal, dev)
 
     def _summary(self, cpu_percent: float) -> RunSummary:
         return RunSummary(

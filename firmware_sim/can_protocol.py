@@ -6,8 +6,8 @@ Why classic CAN and not CAN FD: every controller and adapter speaks it, and the 
 (docs/protocol.md): one current sample per frame at 1 kHz is the bulk of the load. What does
 not fit eight bytes is cut to fit: device time is a wrapping u32 of µs (71.6 minutes), which
 the receiver unwraps to the value nearest its own estimate of device time; sequence numbers
-are u8 (impact counts too: the receiver keeps the full count); an impact takes two frames
-(time, then the rest); fault and nack texts are left out.
+are u8 (impact counts too: the receiver keeps the full count); an impact takes three frames
+(its time, the rest, then its sensing); fault and nack texts are left out.
 """
 
 from __future__ import annotations

@@ -2,9 +2,10 @@
 described in firmware_sim/hammer.dbc. A python-can Notifier's thread queues received frames
 (stamped as they arrive) and wakes the event loop's thread, which decodes them in its next pass
 or at the tick's drain, whichever comes first (in the "sleep" wake the pass comes after the
-tick: an impact waited a tick more); error frames and bus errors are counted; a failing bus is
-a lost link. With `log_path` every frame in both directions goes to a python-can logger (.blf,
-.asc, …, by suffix) for replay."""
+tick); an impact's last frame also sets the loop's `wakeup`, if given, so that the loop drains
+it between ticks, not up to a period later. Error frames and bus errors are counted; a failing
+bus is a lost link. With `log_path` every frame in both directions goes to a python-can
+logger (.blf, .asc, …, by suffix) for replay."""
 
 from __future__ import annotations
 
@@ -21,7 +22,10 @@ import can
 from firmware_sim import can_protocol as cp
 from firmware_sim import protocol as p
 from hal.base import register
+from hal.clock import Wakeup
 from hal.link import Deliver, LinkHal, LinkSettings, Lost
+
+_IMPACT_LAST = cp.ID["ImpactSense"]  # an impact's third and last frame
 
 
 class CanTransport:
@@ -29,9 +33,15 @@ class CanTransport:
     counts_frames = False  # the bus acknowledges every frame itself
 
     def __init__(
-        self, interface: str, channel: str, bitrate: int = 500_000, log_path: Path | None = None
+        self,
+        interface: str,
+        channel: str,
+        bitrate: int = 500_000,
+        log_path: Path | None = None,
+        wakeup: Wakeup | None = None,
     ) -> None:
         self.interface, self.channel, self.bitrate = interface, channel, bitrate
+        self.wakeup = wakeup
         self.name = f"CAN {interface}:{channel}"
         self.log_path = log_path
         self.decoder = cp.CanDecoder()
@@ -63,6 +73,8 @@ class CanTransport:
         self._bus = bus
         self._notifier = can.Notifier(bus, listeners, timeout=0.05)  # its own thread
         self._notifier.add_listener(_ErrorListener(self))
+        if self.wakeup is not None:
+            self.wakeup.arm(self)
 
     def send(self, msg: p.Message) -> None:
         bus = self._bus
@@ -81,6 +93,8 @@ class CanTransport:
                 self._logger(frame)
 
     def close(self) -> None:
+        if self.wakeup is not None:
+            self.wakeup.disarm(self)
         notifier, self._notifier = self._notifier, None
         bus, self._bus = self._bus, None
         if notifier is not None:
@@ -107,6 +121,8 @@ class CanTransport:
     def _queue(self, frame: can.Message) -> None:
         """(The notifier's thread.)"""
         self._inbox.append((time.monotonic_ns(), frame))
+        if frame.arbitration_id == _IMPACT_LAST and self.wakeup is not None:
+            self.wakeup.set()
         loop = self._loop
         if loop is not None and len(self._inbox) == 1:  # one wake-up for a burst
             with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
@@ -171,8 +187,9 @@ class CanHal(LinkHal):
         bitrate: int = 500_000,
         link: LinkSettings | None = None,
         log_path: Path | None = None,
+        wakeup: Wakeup | None = None,
     ) -> None:
-        self.can = CanTransport(interface, channel, bitrate, log_path)
+        self.can = CanTransport(interface, channel, bitrate, log_path, wakeup)
         super().__init__(self.can, link)
 
     async def close(self) -> None:

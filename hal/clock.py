@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import sys
 import threading
 import time
@@ -14,12 +15,47 @@ from hal.timerfd import available as timerfd_available
 Wake = Literal["sleep", "timerfd", "asyncio"]
 
 
+class Wakeup:
+    """What another thread sets to end a loop's `sleep_until_or` before its deadline (a fit
+    done, an impact's frame in). A raw lock, held while unset: threading.Event's Python-level
+    Condition woke 10-20 µs later at the median beside threads that want the GIL; even so a
+    daemon's sleeps on it were 5-10 µs later than clock_nanosleep's (docs/loop.md), so the
+    loop waits on it only while `armed`: while some source may set it (a fit in flight, a
+    CAN link open). `arm` and `disarm` come from the loop's own thread."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._lock.acquire()
+        self._sources: set[int] = set()  # ids of the objects that may set it now
+
+    @property
+    def armed(self) -> bool:
+        return bool(self._sources)
+
+    def arm(self, source: object) -> None:
+        self._sources.add(id(source))
+
+    def disarm(self, source: object) -> None:
+        self._sources.discard(id(source))
+
+    def set(self) -> None:
+        """From any thread; never blocks."""
+        with contextlib.suppress(RuntimeError):  # (set already)
+            self._lock.release()
+
+    def take(self, timeout_s: float = 0.0) -> bool:
+        """Whether it was set, or is set within timeout_s; unset again either way."""
+        if timeout_s <= 0.0:
+            return self._lock.acquire(blocking=False)
+        return self._lock.acquire(timeout=timeout_s)
+
+
 class Clock(Protocol):
     def now_ns(self) -> int: ...
 
     async def sleep_until(self, t_ns: int) -> None: ...
 
-    async def sleep_until_or(self, t_ns: int, early: threading.Event) -> bool: ...
+    async def sleep_until_or(self, t_ns: int, wakeup: Wakeup) -> bool: ...
 
     def close(self) -> None: ...
 
@@ -43,7 +79,7 @@ class VirtualClock:
         if self._sleeps % self.yield_every == 0:
             await asyncio.sleep(0)
 
-    async def sleep_until_or(self, t_ns: int, early: threading.Event) -> bool:
+    async def sleep_until_or(self, t_ns: int, wakeup: Wakeup) -> bool:
         """As sleep_until: no thread runs between two instants of virtual time."""
         await self.sleep_until(t_ns)
         return False
@@ -112,16 +148,16 @@ class RealClock:
     async def sleep_until(self, t_ns: int) -> None:
         await self._sleep(t_ns, None)
 
-    async def sleep_until_or(self, t_ns: int, early: threading.Event) -> bool:
-        """sleep_until, or True as soon as another thread sets `early` before t_ns (the
-        caller does what it was woken for, then sleeps on): in the "sleep" wake's blocking
-        stretch (the last `block_ns`, all of a 1 kHz period); the other wakes wait it out."""
-        return await self._sleep(t_ns, early)
+    async def sleep_until_or(self, t_ns: int, wakeup: Wakeup) -> bool:
+        """sleep_until, or True as soon as another thread sets `wakeup` before t_ns (the caller
+        does what it was woken for, then sleeps on): in the "sleep" wake's blocking stretch
+        (the last `block_ns`, all of a 1 kHz period); the other wakes wait it out."""
+        return await self._sleep(t_ns, wakeup)
 
-    async def _sleep(self, t_ns: int, early: threading.Event | None) -> bool:
+    async def _sleep(self, t_ns: int, wakeup: Wakeup | None) -> bool:
         target = self._t0 + t_ns - self.spin_ns  # monotonic ns
         if self.wake == "sleep":
-            if await self._block_until(target, early):
+            if await self._block_until(target, wakeup):
                 return True
         elif target > time.monotonic_ns():
             if self._timer is None:
@@ -133,8 +169,8 @@ class RealClock:
             pass
         return False
 
-    async def _block_until(self, target: int, early: threading.Event | None) -> bool:
-        """Whether `early` was set before the target (monotonic ns)."""
+    async def _block_until(self, target: int, wakeup: Wakeup | None) -> bool:
+        """Whether `wakeup` was set before the target (monotonic ns)."""
         ahead = target - time.monotonic_ns()
         if ahead > self.block_ns:
             await asyncio.sleep((ahead - self.block_ns) / 1e9)
@@ -142,8 +178,8 @@ class RealClock:
         await asyncio.sleep(0)
         await asyncio.sleep(0)
         ahead = target - time.monotonic_ns()
-        if early is not None:
-            return early.wait(ahead / 1e9) if ahead > 0 else early.is_set()
+        if wakeup is not None:
+            return wakeup.take(ahead / 1e9)
         if ahead > 0:
             time.sleep(ahead / 1e9)
         return False

@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
+import os
 from pathlib import Path
 
 import can
@@ -20,7 +21,8 @@ from firmware_sim import can_protocol as c
 from firmware_sim import protocol as p
 from firmware_sim.can_board import CanBoard, can_board_thread
 from firmware_sim.device import DeviceSettings
-from hal.can import CanHal
+from hal.can import CanHal, CanTransport
+from hal.clock import Wakeup
 from hal.link import LinkSettings
 from hal.types import CurrentSamples, Event, ImpactEvent, ReflexPolicy
 
@@ -235,3 +237,42 @@ def test_a_run_captured_by_python_can_replays_through_the_decoder(
     first_command = next(k for k, m in enumerate(replayed) if isinstance(m, p.SetReflex))
     assert any(isinstance(m, p.Hello) for m in replayed[:first_command])  # (retransmitted
     assert any(isinstance(m, p.HelloReply) for m in replayed[:first_command])  # when late)
+
+
+def test_an_impacts_last_frame_wakes_the_loop_and_the_samples_do_not() -> None:
+    """The Notifier's thread sets the loop's `Wakeup` when an impact's last frame arrives, so
+    that the loop drains the impact between ticks, not up to a period later; a sample frame
+    (a thousand a second) or an impact's first frames alone leave it asleep."""
+    wakeup = Wakeup()
+    channel = f"wake-{os.getpid()}"
+    transport = CanTransport("virtual", channel, wakeup=wakeup)
+    peer = can.Bus(interface="virtual", channel=channel)
+    got: list[p.Message] = []
+
+    def send(frames: list[c.Frame]) -> None:
+        for can_id, data in frames:
+            peer.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+
+    async def go() -> tuple[bool, bool, bool]:
+        transport.open(lambda msg, _: got.append(msg), lambda _: None, lambda: NOW_NS)
+        assert wakeup.armed  # (the loop waits on it while the link is open)
+        try:
+            send(c.to_frames(p.Samples(0, NOW_NS, 1_000_000, (1500,), (-20,))))
+            after_sample = wakeup.take(0.3)
+            impact = c.to_frames(p.Impact(0, NOW_NS, 1, -1, 30_000_000))
+            send(impact[:-1])
+            before_last = wakeup.take(0.3)
+            send(impact[-1:])
+            woken = wakeup.take(5.0)
+            transport.poll()  # (what the tick's drain does)
+            return after_sample, before_last, woken
+        finally:
+            transport.close()
+
+    try:
+        after_sample, before_last, woken = asyncio.run(go())
+    finally:
+        peer.shutdown()
+    assert (after_sample, before_last, woken) == (False, False, True)
+    assert not wakeup.armed
+    assert [type(m).__name__ for m in got] == ["Samples", "Impact"]

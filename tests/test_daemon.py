@@ -32,7 +32,7 @@ from firmware_sim.device import DeviceSettings, SimDevice
 from firmware_sim.plant import Start, simulate_exact
 from firmware_sim.policies import OpenLoopSine, OpenLoopSquare, PartiallyClosedLoop
 from hal.base import open_backend
-from hal.clock import RealClock, VirtualClock, Wake
+from hal.clock import RealClock, VirtualClock, Wake, Wakeup
 from hal.types import (
     CoilCommand,
     CurrentSamples,
@@ -530,24 +530,48 @@ def test_real_clock_never_wakes_early_on_or_off_its_grid(wake: Wake) -> None:
     assert max(early) <= 0
 
 
-def test_sleep_until_or_ends_when_another_thread_sets_its_event_and_never_early_otherwise() -> None:
+def test_a_wakeup_is_set_once_taken_once_and_set_from_any_thread() -> None:
+    wakeup = Wakeup()
+    assert not wakeup.take()
+    wakeup.set()
+    wakeup.set()  # (twice: still one)
+    assert wakeup.take() and not wakeup.take()
+    threading.Timer(0.01, wakeup.set).start()
+    t0 = time.monotonic()
+    assert wakeup.take(5.0) and time.monotonic() - t0 < 2.5
+    assert not wakeup.take(0.01)
+    # armed while any source may set it (the loop then waits on it), each source once
+    fit, link = object(), object()
+    assert not wakeup.armed
+    wakeup.arm(fit)
+    wakeup.arm(fit)
+    wakeup.arm(link)
+    wakeup.disarm(fit)
+    assert wakeup.armed
+    wakeup.disarm(link)
+    assert not wakeup.armed
+
+
+def test_sleep_until_or_ends_when_another_thread_sets_its_wakeup_and_never_early_otherwise() -> (
+    None
+):
     """The "sleep" wake's blocking stretch (here all of it) ends as soon as another thread
-    sets the event, an event set before is seen at once, and unset the deadline holds; the
-    other wakes wait their whole time."""
+    sets the wakeup, one set before is seen at once, and unset the deadline holds; the other
+    wakes wait their whole time."""
 
     async def go(wake: Wake) -> list[tuple[bool, int]]:
         clock = RealClock(wake=wake, block_ns=100_000_000)
-        early = threading.Event()
+        wakeup = Wakeup()
         try:
             out = []
             due = clock.now_ns() + 60_000_000
-            setter = threading.Timer(0.005, early.set)
+            setter = threading.Timer(0.005, wakeup.set)
             setter.start()
-            out.append((await clock.sleep_until_or(due, early), due - clock.now_ns()))
+            out.append((await clock.sleep_until_or(due, wakeup), due - clock.now_ns()))
             setter.join()
-            out.append((await clock.sleep_until_or(due, early), due - clock.now_ns()))  # (set)
-            early.clear()
-            out.append((await clock.sleep_until_or(due, early), due - clock.now_ns()))
+            wakeup.set()
+            out.append((await clock.sleep_until_or(due, wakeup), due - clock.now_ns()))
+            out.append((await clock.sleep_until_or(due, wakeup), due - clock.now_ns()))
             return out
         finally:
             clock.close()
@@ -562,49 +586,55 @@ def test_sleep_until_or_ends_when_another_thread_sets_its_event_and_never_early_
 
 def test_a_fit_done_between_ticks_is_sent_before_the_next_tick() -> None:
     """In real time the loop's thread blocks between ticks (the "sleep" wake). A fit the
-    worker finishes meanwhile wakes it (`Strategy.ready`), and its t_s goes out at once,
-    before the next tick's drain: it used to wait for that tick (a period, here 20 ms)."""
+    worker finishes meanwhile wakes it (the loop's `Wakeup`, given to the strategy), and its
+    t_s goes out at once, before the next tick: it used to wait for that tick (a period, here
+    20 ms)."""
     from concurrent.futures import ThreadPoolExecutor
 
     from firmware_sim.plant import laser_beam_x
 
-    order: list[tuple[str, int | None]] = []  # ("impacts", seq) at a drain, ("t_s", its impact)
+    order: list[tuple[str, int | None]] = []  # ("tick"), ("impact", seq), ("t_s", its impact)
 
     class Watched:
-        def __init__(self, hal: Any) -> None:
-            self.hal = hal
+        def __init__(self, inner: Any) -> None:
+            self.inner = inner
 
         def __getattr__(self, name: str) -> Any:
-            return getattr(self.hal, name)
+            return getattr(self.inner, name)
 
-        def drain(self) -> list[Any]:
-            events = self.hal.drain()
-            order.append(("drain", None))
+        async def sleep_until_or(self, t_ns: int, wakeup: Wakeup) -> bool:  # the clock's
+            woken: bool = await self.inner.sleep_until_or(t_ns, wakeup)
+            if not woken:
+                order.append(("tick", None))
+            return woken
+
+        def drain(self) -> list[Any]:  # the HAL's
+            events: list[Any] = self.inner.drain()
             order.extend(("impact", e.seq) for e in events if isinstance(e, ImpactEvent))
-            return events  # type: ignore[no-any-return]
+            return events
 
         async def command(self, command: Any) -> None:
             if isinstance(command, ReflexPolicy) and command.after_impact is not None:
                 order.append(("t_s", command.after_impact))
-            await self.hal.command(command)
+            await self.inner.command(command)
 
-    clock = RealClock(wake="sleep")
-    fits = ThreadPoolExecutor(1)
+    real = RealClock(wake="sleep")
+    fits, wakeup = ThreadPoolExecutor(1), Wakeup()
     tuner = Tuner(PARAMS, default_t_s(PARAMS), TunerSettings(laser_x=laser_beam_x(PARAMS)))
-    hal = Watched(open_backend("sim", params=PARAMS, clock=clock, settings=DeviceSettings()))
-    loop = BenchLoop(
-        clock, hal, AutoStrategy(tuner, offload=fits), Supervisor(SafetyLimits()), 50.0
-    )  # type: ignore[arg-type]
+    hal = Watched(open_backend("sim", params=PARAMS, clock=real, settings=DeviceSettings()))
+    strategy = AutoStrategy(tuner, offload=fits, wakeup=wakeup)
+    sup = Supervisor(SafetyLimits())
+    loop = BenchLoop(Watched(real), hal, strategy, sup, 50.0, wakeup=wakeup)  # type: ignore[arg-type]
     try:
         summary = asyncio.run(asyncio.wait_for(loop.run(impacts=5), timeout=30))
     finally:
         fits.shutdown()
-        clock.close()
+        real.close()
     assert summary.impacts >= 5, summary
     for seq in range(1, 5):
         heard = order.index(("impact", seq))
         sent = order.index(("t_s", seq))
-        assert ("drain", None) not in order[heard:sent], order[heard - 1 : sent + 1]
+        assert ("tick", None) not in order[heard:sent], order[heard - 1 : sent + 1]
 
 
 def _lateness_beside_a_busy_thread(switch_interval_s: float | None) -> float:

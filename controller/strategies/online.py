@@ -3,8 +3,8 @@ the loop (controller/loop.py) through the guarded HAL: `start` when the drive be
 `on_impact` for every impact event, `on_tick` every tick. `ideal` and `partial` arm the
 device's reflex and leave the switching to it; `auto` re-arms the partial reflex with the
 tuner's t_s after every impact; the open loops drive the coils from the host, time-tagged.
-A strategy whose `on_tick` awaits another thread's work says so by its `ready` event, and
-the loop runs `on_tick` again as soon as that thread sets it, between ticks.
+A strategy whose `on_tick` awaits another thread's work is given the loop's `Wakeup`: that
+thread sets it when done, and the loop runs `on_tick` at once, between ticks.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
-import threading
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal, Protocol
@@ -27,6 +26,7 @@ from estimator.partial_loop import Plant
 from firmware_sim.plant import laser_beam_x
 from firmware_sim.realtime import leave_realtime
 from hal.base import Hal
+from hal.clock import Wakeup
 from hal.types import CoilCommand, ImpactEvent, ReflexPolicy
 
 NS = 1_000_000_000
@@ -35,12 +35,6 @@ NS = 1_000_000_000
 class Strategy(Protocol):
     name: str
     current_A: float  # the drive's current, A
-
-    @property
-    def ready(self) -> threading.Event | None:
-        """While on_tick awaits work of another thread: set by that thread when it is done,
-        and the loop runs on_tick at once, between ticks. None: nothing awaited."""
-        ...
 
     async def start(self, hal: Hal) -> None: ...
 
@@ -60,8 +54,6 @@ class Strategy(Protocol):
 
 class FixedReflex:
     """`partial` at a fixed t_s, or `ideal`: the device's reflex does all the switching."""
-
-    ready: threading.Event | None = None
 
     def __init__(self, mode: str, t_s: float = 0.0, current_A: float = 15.0) -> None:
         self.name = mode
@@ -92,8 +84,6 @@ class OpenLoop:
     sin(2πft), held over each loop period at its value in the middle of the period (a
     zero-order hold without the half-period delay); each coil's current is I·√|F/F_mag| (I·|F/F_mag|
     for a saturated moment, whose force is linear in the current)."""
-
-    ready: threading.Event | None = None
 
     def __init__(
         self,
@@ -161,20 +151,26 @@ class AutoStrategy:
     was lost on the way: the device's cycle and t_s are left as they are.
 
     offload: an executor that runs the tuner (its identification is a least-squares fit) in
-    a worker thread, so that a slow fit never holds up a tick; the fit's end sets `ready`,
-    which wakes the loop between ticks to send its t_s (or the next tick finds it done), well
-    before t_s. None in virtual time, where the run must be deterministic. (A concurrent
-    future, not asyncio's: that one is marked done only by a pass of the event loop, which
-    the "sleep" wake makes after the tick, so every t_s waited one tick more.)"""
+    a worker thread, so that a slow fit never holds up a tick. The fit's end sets `wakeup`
+    (the loop's), which wakes the loop between ticks to send its t_s; without one, or if the
+    tick comes first, the tick finds it done. Either is well before t_s. None in virtual time,
+    where the run must be deterministic. (A concurrent future, not asyncio's: that one is
+    marked done only by a pass of the event loop, which the "sleep" wake makes after the tick,
+    so every t_s waited one tick more.)"""
 
     name = "auto"
 
     def __init__(
-        self, tuner: Tuner, current_A: float = 15.0, offload: Executor | None = None
+        self,
+        tuner: Tuner,
+        current_A: float = 15.0,
+        offload: Executor | None = None,
+        wakeup: Wakeup | None = None,
     ) -> None:
         self.tuner = tuner
         self.current_A = current_A
         self.offload = offload
+        self.wakeup = wakeup
         self._last_ns = 0
         self._last_seq = 0
         self._pending: Future[float] | None = None
@@ -182,17 +178,10 @@ class AutoStrategy:
         self._queued: list[ImpactRecord] = []
         self._restart: asyncio.Future[bool] | None = None  # asked, answer not yet handled
         self.lost_records = 0  # overdue impacts the device had seen (their records lost)
-        self._fit_done = threading.Event()
 
     @property
     def t_s(self) -> float:
         return self.tuner.t_s
-
-    @property
-    def ready(self) -> threading.Event | None:
-        """While a fit runs in the worker: set when it is done, so that its t_s goes out at
-        once, not at the next tick (0.2-0.9 ms sooner at 1 kHz)."""
-        return self._fit_done if self._pending is not None else None
 
     def warm_up(self) -> None:
         self.tuner.warm_up()
@@ -221,14 +210,22 @@ class AutoStrategy:
         if self._pending is not None and self._pending.done():
             t_s = self._pending.result()
             self._pending = None
+            if self.wakeup is not None:
+                self.wakeup.disarm(self)
             after = self._pending_seq
             await hal.command(ReflexPolicy("partial", t_s, self.current_A, after_impact=after))
         if self._pending is None and self._queued:
             rec = self._queued.pop(0)
             self._pending_seq = rec.seq
-            self._fit_done.clear()
             self._pending = fits.submit(self.tuner.on_impact, rec)
-            self._pending.add_done_callback(lambda _: self._fit_done.set())
+            if self.wakeup is not None:  # its t_s out at once, not at the next tick
+                self.wakeup.arm(self)
+                self._pending.add_done_callback(self._fit_done)
+
+    def _fit_done(self, _: Future[float]) -> None:
+        """(The worker's thread.)"""
+        if self.wakeup is not None:
+            self.wakeup.set()
 
     async def on_tick(self, hal: Hal, now_ns: int) -> None:
         if self.offload is not None:
@@ -269,10 +266,12 @@ def nominal_params(cfg: DaemonConfig, current_A: float) -> HammerParams:
 
 
 class DaemonStrategies:
-    """The daemon's strategies by their config names, made for the drive in force."""
+    """The daemon's strategies by their config names, made for the drive in force; `wakeup`:
+    the loop's, for a strategy that awaits another thread's work."""
 
-    def __init__(self, cfg: DaemonConfig) -> None:
+    def __init__(self, cfg: DaemonConfig, wakeup: Wakeup | None = None) -> None:
         self.cfg = cfg
+        self.wakeup = wakeup
 
     def drive(self) -> Drive:
         """The drive of the config."""
@@ -297,7 +296,7 @@ class DaemonStrategies:
             fits = None
             if cfg.loop.clock == "real":
                 fits = ThreadPoolExecutor(1, "tuner-fit", initializer=leave_realtime)
-            return AutoStrategy(tuner, drive.current_A, offload=fits)
+            return AutoStrategy(tuner, drive.current_A, offload=fits, wakeup=self.wakeup)
         if name in ("open-square", "open-sine"):
             return OpenLoop(
                 name.removeprefix("open-"),
