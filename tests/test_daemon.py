@@ -584,6 +584,59 @@ def test_sleep_until_or_ends_when_another_thread_sets_its_wakeup_and_never_early
         assert [(w, left <= 0) for w, left in asyncio.run(go(wake))] == [(False, True)] * 3
 
 
+def test_the_fit_in_flight_arms_the_wakeup_and_a_stale_set_is_dropped_at_the_next() -> None:
+    """The strategy arms the loop's wakeup while a fit is in flight (the loop waits on it only
+    then), sets it when the fit is done, and disarms it once the t_s is sent. A fit whose t_s a
+    tick sent first leaves it set: the next fit's submission drops that, so the loop does not
+    wake for a fit that is not done."""
+    from concurrent.futures import Executor, Future
+
+    class HandExecutor(Executor):  # fits done when the test says
+        def __init__(self) -> None:
+            self.futures: list[Future[Any]] = []
+
+        def submit(self, fn: Any, /, *args: Any, **kwargs: Any) -> Future[Any]:
+            self.futures.append(Future())
+            self.futures[-1].result_value = fn(*args, **kwargs)  # type: ignore[attr-defined]
+            return self.futures[-1]
+
+        def finish(self) -> None:
+            future = self.futures[-1]
+            future.set_result(future.result_value)  # type: ignore[attr-defined]
+
+    class Hal:
+        def __init__(self) -> None:
+            self.commands: list[ReflexPolicy] = []
+
+        async def command(self, command: ReflexPolicy) -> None:
+            self.commands.append(command)
+
+        def now(self) -> int:
+            return 0
+
+    from firmware_sim.plant import laser_beam_x
+
+    tuner = Tuner(PARAMS, default_t_s(PARAMS), TunerSettings(laser_x=laser_beam_x(PARAMS)))
+    fits, wakeup, hal = HandExecutor(), Wakeup(), Hal()
+    strategy = AutoStrategy(tuner, offload=fits, wakeup=wakeup)
+
+    async def go() -> list[tuple[bool, bool | None]]:
+        seen: list[tuple[bool, bool | None]] = []
+        await strategy.start(hal)  # type: ignore[arg-type]
+        for seq in (1, 2):
+            event = ImpactEvent(seq * 50_000_000, seq, None, strategy.t_s, 1.2, None)
+            await strategy.on_impact(hal, event)  # type: ignore[arg-type]
+            seen.append((wakeup.armed, wakeup.take()))  # armed, and not set by the last fit
+            fits.finish()  # (set now: this one a tick sends, its set left behind)
+            await strategy.on_tick(hal, seq * 50_000_000 + 1_000_000)  # type: ignore[arg-type]
+            seen.append((wakeup.armed, None))  # disarmed once sent
+        return seen
+
+    seen = asyncio.run(go())
+    assert seen == [(True, False), (False, None), (True, False), (False, None)], seen
+    assert [c.after_impact for c in hal.commands] == [None, 1, 2]
+
+
 def test_a_fit_done_between_ticks_is_sent_before_the_next_tick() -> None:
     """In real time the loop's thread blocks between ticks (the "sleep" wake). A fit the
     worker finishes meanwhile wakes it (the loop's `Wakeup`, given to the strategy), and its

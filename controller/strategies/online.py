@@ -219,6 +219,7 @@ class AutoStrategy:
             self._pending_seq = rec.seq
             self._pending = fits.submit(self.tuner.on_impact, rec)
             if self.wakeup is not None:  # its t_s out at once, not at the next tick
+                self.wakeup.take()  # (a set left by the last fit, sent at a tick)
                 self.wakeup.arm(self)
                 self._pending.add_done_callback(self._fit_done)
 
