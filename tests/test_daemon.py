@@ -584,6 +584,19 @@ def test_sleep_until_or_ends_when_another_thread_sets_its_wakeup_and_never_early
         assert [(w, left <= 0) for w, left in asyncio.run(go(wake))] == [(False, True)] * 3
 
 
+class _CommandsHal:
+    """As much of the HAL contract as a strategy's tick uses: the commands it sent."""
+
+    def __init__(self) -> None:
+        self.commands: list[ReflexPolicy] = []
+
+    async def command(self, command: ReflexPolicy) -> None:
+        self.commands.append(command)
+
+    def now(self) -> int:
+        return 0
+
+
 def test_the_fit_in_flight_arms_the_wakeup_and_a_stale_set_is_dropped_at_the_next() -> None:
     """The strategy arms the loop's wakeup while a fit is in flight (the loop waits on it only
     then), sets it when the fit is done, and disarms it once the t_s is sent. A fit whose t_s a
@@ -604,20 +617,10 @@ def test_the_fit_in_flight_arms_the_wakeup_and_a_stale_set_is_dropped_at_the_nex
             future = self.futures[-1]
             future.set_result(future.result_value)  # type: ignore[attr-defined]
 
-    class Hal:
-        def __init__(self) -> None:
-            self.commands: list[ReflexPolicy] = []
-
-        async def command(self, command: ReflexPolicy) -> None:
-            self.commands.append(command)
-
-        def now(self) -> int:
-            return 0
-
     from firmware_sim.plant import laser_beam_x
 
     tuner = Tuner(PARAMS, default_t_s(PARAMS), TunerSettings(laser_x=laser_beam_x(PARAMS)))
-    fits, wakeup, hal = HandExecutor(), Wakeup(), Hal()
+    fits, wakeup, hal = HandExecutor(), Wakeup(), _CommandsHal()
     strategy = AutoStrategy(tuner, offload=fits, wakeup=wakeup)
 
     async def go() -> list[tuple[bool, bool | None]]:
@@ -887,21 +890,11 @@ def test_an_offloaded_fit_is_sent_at_the_first_tick_that_finds_it_done() -> None
 
     from firmware_sim.plant import laser_beam_x
 
-    class Hal:  # as much of the contract as the strategy's tick uses
-        def __init__(self) -> None:
-            self.commands: list[ReflexPolicy] = []
-
-        async def command(self, command: ReflexPolicy) -> None:
-            self.commands.append(command)
-
-        def now(self) -> int:
-            return 0
-
     p = HammerParams()
     tuner = Tuner(p, default_t_s(p), TunerSettings(laser_x=laser_beam_x(p)))
     fits = ThreadPoolExecutor(1)
     strategy = AutoStrategy(tuner, offload=fits)
-    hal = Hal()
+    hal = _CommandsHal()
 
     async def ticks() -> list[ReflexPolicy]:
         await strategy.start(hal)  # type: ignore[arg-type]
