@@ -218,15 +218,11 @@ class AutoStrategy:
             rec = self._queued.pop(0)
             self._pending_seq = rec.seq
             self._pending = fits.submit(self.tuner.on_impact, rec)
-            if self.wakeup is not None:  # its t_s out at once, not at the next tick
-                self.wakeup.take()  # (a set left by the last fit, sent at a tick)
-                self.wakeup.arm(self)
-                self._pending.add_done_callback(self._fit_done)
-
-    def _fit_done(self, _: Future[float]) -> None:
-        """(The worker's thread.)"""
-        if self.wakeup is not None:
-            self.wakeup.set()
+            wakeup = self.wakeup
+            if wakeup is not None:  # its t_s out at once, not at the next tick
+                wakeup.take()  # (a set left by the last fit, sent at a tick)
+                wakeup.arm(self)
+                self._pending.add_done_callback(lambda _: wakeup.set())  # (the worker's thread)
 
     async def on_tick(self, hal: Hal, now_ns: int) -> None:
         if self.offload is not None:

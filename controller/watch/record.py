@@ -84,23 +84,45 @@ class RemoteRecorder:
             for kind in RECORDS
         ]
         self._subs += [
-            self.session.declare_subscriber(prefix + kind, self._taker(kind)) for kind in STREAMS
+            self.session.declare_subscriber(prefix + kind, self._stream_taker(kind))
+            for kind in STREAMS
         ]
         self._live = self.session.liveliness().declare_subscriber(
             prefix + "alive", self._on_alive, history=True
         )
 
-    def _taker(self, kind: str, mending: bool = False) -> Callable[[zenoh.Sample], None]:
+    def _parsed(self, sample: zenoh.Sample, counted: bool) -> tuple[bytes, dict[str, Any]] | None:
+        """A sample's payload and its JSON object; None for one that is not (counted as
+        malformed if `counted`)."""
+        payload = sample.payload.to_bytes()
+        try:
+            doc = json.loads(payload)
+            if not isinstance(doc, dict):
+                raise ValueError("not an object")
+        except ValueError:
+            if counted:
+                self.malformed += 1
+            return None
+        return payload, doc
+
+    def _stream_taker(self, kind: str) -> Callable[[zenoh.Sample], None]:
+        """State, samples and loop records: written as they come (no numbers, no mending)."""
+
         def take(sample: zenoh.Sample) -> None:
-            payload = sample.payload.to_bytes()
-            try:
-                doc = json.loads(payload)
-                if not isinstance(doc, dict):
-                    raise ValueError("not an object")
-            except ValueError:
-                if not mending:
-                    self.malformed += 1
+            parsed = self._parsed(sample, counted=True)
+            if parsed is not None:
+                self.recorder.record(kind, parsed[0], device_time_ns(kind, parsed[1]))
+
+        return take
+
+    def _taker(self, kind: str, mending: bool = False) -> Callable[[zenoh.Sample], None]:
+        """Impact, fault, summary and audit records, live or (`mending`) from the cache."""
+
+        def take(sample: zenoh.Sample) -> None:
+            parsed = self._parsed(sample, counted=not mending)
+            if parsed is None:
                 return
+            payload, doc = parsed
             device_ns = device_time_ns(kind, doc)
             with self._lock:
                 if not self._is_new(kind, payload, doc, mending):
@@ -110,7 +132,7 @@ class RemoteRecorder:
                     self.mended += 1
                     if self._log_minus_device_ns is not None and device_ns > 0:
                         log_ns = device_ns + self._log_minus_device_ns
-                elif device_ns > 0 and kind in RECORDS:
+                elif device_ns > 0:
                     offset = log_ns - device_ns  # the smallest: the least delayed record
                     if self._log_minus_device_ns is None or offset < self._log_minus_device_ns:
                         self._log_minus_device_ns = offset
@@ -135,8 +157,6 @@ class RemoteRecorder:
                 return False
             self.impact_seqs.add(seq)
             self._max_seq = max(self._max_seq, seq)
-            return True
-        if kind not in self._seen:
             return True
         # + a copy that came live, - one the cache gave: whichever comes second is dropped
         seen, key, step = self._seen[kind], hash(payload), -1 if mending else 1
@@ -182,9 +202,9 @@ class RemoteRecorder:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
             self._alive.set()
-        if sample.kind == zenoh.SampleKind.PUT and not self._config_asked.is_set():
-            self._config_asked.set()
-            threading.Thread(target=self._ask_config, name="config", daemon=True).start()
+            if not self._config_asked.is_set():
+                self._config_asked.set()
+                threading.Thread(target=self._ask_config, name="config", daemon=True).start()
         elif sample.kind == zenoh.SampleKind.DELETE:
             self._alive.clear()
             if self.ended_at is None:
