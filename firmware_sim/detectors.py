@@ -70,10 +70,12 @@ def _onsets(
     min_threshold: float,
     refractory_n: int,
     arm_n: int,
+    first_only: bool = False,
 ) -> Ints:
     """Onset sample numbers in the chunk x (its first sample is n0), band-passed by the
     sections sos (their state zi, transposed direct form II). state: [envelope, floor, last
-    onset's sample number, 1.0 while above the threshold]."""
+    onset's sample number, 1.0 while above the threshold]. first_only: stop just after the
+    first onset's sample (the state is then the one the sample after it starts from)."""
     env, floor, last, above = state[0], state[1], state[2], state[3]
     out = np.empty(x.size, np.int64)
     k = 0
@@ -102,6 +104,8 @@ def _onsets(
             floor += 0.02 * a_floor * (env - floor)  # a louder room, followed slowly
         else:
             floor += a_floor * (env - floor)
+        if first_only and k:
+            break
     state[0], state[1], state[2], state[3] = env, floor, last, above
     return out[:k]
 
@@ -137,7 +141,24 @@ class OnsetDetector:
         """Onsets (sample numbers) in the next len(x) samples of the stream."""
         if x.size == 0:
             return np.zeros(0, np.int64)
-        onsets = _onsets(
+        onsets = self._run(x, False)
+        self.next_n += x.size
+        return onsets
+
+    def feed_to_first(self, x: Floats) -> int | None:
+        """The first onset (its sample number) in the next len(x) samples, the detector left
+        just after it, as if fed only up to it; without one, as `feed`."""
+        if x.size == 0:
+            return None
+        onsets = self._run(x, True)
+        if onsets.size:
+            self.next_n = int(onsets[0]) + 1
+            return int(onsets[0])
+        self.next_n += x.size
+        return None
+
+    def _run(self, x: Floats, first_only: bool) -> Ints:
+        return _onsets(
             np.ascontiguousarray(x, np.float64),
             self._sos,
             self._zi,
@@ -149,16 +170,8 @@ class OnsetDetector:
             self._min,
             self._refractory,
             self._arm_n,
+            first_only,
         )
-        self.next_n += x.size
-        return onsets
-
-    def snapshot(self) -> tuple[Floats, Floats, int]:
-        """Its state, to run a chunk again from here (`restore`)."""
-        return self._zi.copy(), self._state.copy(), self.next_n
-
-    def restore(self, snap: tuple[Floats, Floats, int]) -> None:
-        self._zi, self._state, self.next_n = snap[0].copy(), snap[1].copy(), snap[2]
 
 
 class BeamImpactDetector:

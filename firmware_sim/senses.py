@@ -10,6 +10,7 @@ back (`forget_after`) before the device logs the new plan. Time in s of device t
 from __future__ import annotations
 
 import bisect
+import copy
 import math
 from dataclasses import dataclass
 
@@ -119,17 +120,16 @@ class Senses:
             return found
 
     def _first(self, t_s: float) -> Detection | None:
+        seen_t = self._first_seen(t_s) if self.sees else None
         heard: Detection | None = None
-        snap = None
         if self.onset is not None and self.mic is not None:
+            # the drive changes at the first detection: hear only up to the beam's, if first
             n0 = self.onset.next_n
-            n1 = math.floor(t_s * self.onset.rate) + 1
+            n1 = math.floor((t_s if seen_t is None else seen_t) * self.onset.rate) + 1
             if n1 > n0:
-                snap = self.onset.snapshot()
-                x = self.mic.samples(n0, n1)
-                onsets = self.onset.feed(x)
-                if onsets.size:
-                    heard = Detection(float(onsets[0]) / self.onset.rate, "microphone")
+                onset = self.onset.feed_to_first(self.mic.samples(n0, n1))
+                if onset is not None:
+                    heard = Detection(onset / self.onset.rate, "microphone")
                 self.mic.forget_before(t_s - _RING_SPAN_S)
         seen: Detection | None = None
         upto = t_s if heard is None else heard.t_s
@@ -142,22 +142,20 @@ class Senses:
             if self.beam.edge(measured, blocked) and self.sees:
                 seen = Detection(measured, "laser")
                 break
-        if seen is not None and heard is not None and seen.t_s < heard.t_s:
-            heard = None
-        if seen is not None and not self.hears:
+        if seen is not None and (heard is None or seen.t_s < heard.t_s):
             return seen
-        if heard is None and seen is not None:  # the beam first: hear only up to it
-            if snap is not None and self.onset is not None and self.mic is not None:
-                self.onset.restore(snap)
-                n1 = math.floor(seen.t_s * self.onset.rate) + 1
-                self.onset.feed(self.mic.samples(self.onset.next_n, n1))
-            return seen
-        if heard is not None and snap is not None and self.onset is not None:
-            assert self.mic is not None
-            self.onset.restore(snap)  # up to the onset only: the drive changes there
-            n_on = round(heard.t_s * self.onset.rate)
-            self.onset.feed(self.mic.samples(self.onset.next_n, n_on + 1))
-        return heard if self.hears else None
+        return heard
+
+    def _first_seen(self, t_s: float) -> float | None:
+        """When the anterior beam's detector fires next, up to t_s (its edges left as
+        they are)."""
+        beam = copy.copy(self.beam)
+        for measured, _, blocked, posterior in self._edges:
+            if measured > t_s:
+                break
+            if not posterior and beam.edge(measured, blocked):
+                return measured
+        return None
 
     def spring_contact_time(self, radius: float) -> float | None:
         """When the sphere touched the spring since the previous impact, s, from the posterior

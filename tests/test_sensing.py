@@ -81,6 +81,29 @@ def test_onsets_are_the_same_in_chunks_of_any_length() -> None:
     assert 0 < float(np.max(latencies)) < 2e-4
 
 
+def test_feeding_to_the_first_onset_leaves_the_detector_as_feeding_only_up_to_it() -> None:
+    times, mic, rate = _impacts_stream(6)
+    n = int((times[-1] + 0.05) * rate)
+    x = mic.samples(0, n)
+    whole = OnsetDetector(rate).feed(x).tolist()
+    # the board's way: a look from where the last ended, stopped at its first onset
+    first, found, k = OnsetDetector(rate), [], 0
+    while k < n:
+        onset = first.feed_to_first(x[k:])
+        if onset is None:
+            assert first.next_n == n
+            break
+        found.append(onset)
+        assert first.next_n == onset + 1
+        # the same state as a detector fed exactly up to the onset's sample
+        upto = OnsetDetector(rate)
+        upto.feed(x[: onset + 1])
+        assert np.array_equal(first._zi, upto._zi)
+        assert np.array_equal(first._state, upto._state)
+        k = first.next_n
+    assert found == whole and len(found) == 6
+
+
 def test_a_span_of_the_stream_comes_out_the_same_when_made_again() -> None:
     _, mic, _ = _impacts_stream(3)
     assert np.array_equal(mic.samples(10_000, 20_000), mic.samples(10_000, 20_000))
