@@ -52,6 +52,9 @@ REARMING = frozenset({"link_restored", "watchdog_trip"})
 
 
 _HISTOGRAM_US = 100_000  # the whole run's lateness to 1 µs, up to 100 ms (later: the last bin)
+# ticks binned at a time: 4096 of them made one tick in 4 s late by 0.1-0.5 ms (the list's
+# conversion, 21 ns a tick, and the add over all the bins); 256 take 11 µs
+_BIN_EVERY = 256
 
 
 class Lateness:
@@ -72,13 +75,14 @@ class Lateness:
         self._unbinned.append(lateness_ns)
         if lateness_ns > self.max_ns:
             self.max_ns = lateness_ns
-        if len(self._unbinned) >= 4096:
+        if len(self._unbinned) >= _BIN_EVERY:
             self._bin()
 
     def _bin(self) -> None:
         if self._unbinned:
             us = np.minimum(np.asarray(self._unbinned, dtype=np.int64) // 1000, _HISTOGRAM_US)
-            self._bins += np.bincount(np.maximum(us, 0), minlength=self._bins.size)
+            counts = np.bincount(np.maximum(us, 0))  # up to the largest only: short
+            self._bins[: counts.size] += counts
             self.count += len(self._unbinned)
             self._unbinned.clear()
 
@@ -528,7 +532,6 @@ class BenchLoop:
             await hal.close()  # a signal while compiling or reaching the device: nothing ran
             return self._summary(0.0)
         self.device = opening.result()
-        t0 = self._t0 = clock.now_ns()
         dev0 = hal.now()  # device time: events, deadlines
         self.supervisor.restart_stall_clock(dev0)
         if self.driving:
@@ -538,6 +541,9 @@ class BenchLoop:
         self.running = True
         if on_ready is not None:
             on_ready()
+        # the ticks' grid starts here: what came before (the start's commands, the ready
+        # record, real-time mode's mlockall: 4-5 ms) made the first tick late, an overrun
+        t0 = self._t0 = clock.now_ns()
         n = 0
         next_heartbeat = t0
         wall0, cpu0 = time.monotonic(), _cpu_s()

@@ -414,6 +414,26 @@ def test_too_many_late_ticks_stop_the_run() -> None:
     assert sup.stopped_reason == "overrun"
 
 
+def test_the_start_before_the_first_tick_is_not_counted_as_lateness() -> None:
+    """The ticks' grid starts once the loop is ready: the start's commands and `on_ready`
+    (in real-time mode its mlockall, 4-5 ms on a daemon of 190 MB) used to make the first
+    tick late by all of it, the max of every run's lateness and an overrun."""
+    clock = RealClock(wake="sleep")
+    hal = open_backend("sim", params=PARAMS, clock=clock, settings=DeviceSettings())
+    strategy = FixedReflex("partial", default_t_s(PARAMS))
+    loop = BenchLoop(clock, hal, strategy, Supervisor(SafetyLimits()), 1000.0)  # type: ignore[arg-type]
+    try:
+        summary = asyncio.run(
+            asyncio.wait_for(
+                loop.run(duration_s=0.2, on_ready=lambda: time.sleep(0.03)), timeout=30
+            )
+        )
+    finally:
+        clock.close()
+    assert summary.exit_reason == "duration", summary
+    assert summary.lateness_us["max"] < 20_000, summary.lateness_us  # (30,000 with the start)
+
+
 _NO_COMPILE_IN_A_TICK = """
 import asyncio, json, sys
 from numba.core.registry import CPUDispatcher

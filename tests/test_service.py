@@ -474,5 +474,5 @@ def test_the_loop_keeps_bounded_records_of_a_long_run() -> None:
     for key, w in zip(("p50", "p99", "p999"), want, strict=True):
         assert abs(got[key] - w) <= 1.0, (key, got[key], w)
     assert got["max"] == values.max() / 1e3
-    assert len(lateness.recent) == 1000 and len(lateness._unbinned) < 4096
+    assert len(lateness.recent) == 1000 and len(lateness._unbinned) < 256
     assert lateness.recent_us()["max"] == pytest.approx(values[-1000:].max() / 1e3)
