@@ -55,6 +55,13 @@ _HISTOGRAM_US = 100_000  # the whole run's lateness to 1 µs, up to 100 ms (late
 # ticks binned at a time: 4096 of them made one tick in 4 s late by 0.1-0.5 ms (the list's
 # conversion, 21 ns a tick, and the add over all the bins); 256 take 11 µs
 _BIN_EVERY = 256
+# Work handed to another thread (a fit) holds the GIL for 0.3-0.4 ms in real time: started with
+# less than this left before the next tick it is still running then, and that tick waits for
+# it; the impact goes to the strategy at the next tick instead (at most a period later)
+_HAND_OVER_ROOM_NS = 600_000
+# woken between ticks with less than this left, the loop leaves what woke it to the tick
+# (a t_s sent then ran past the deadline: the next tick 50-160 µs late)
+_BETWEEN_TICKS_ROOM_NS = 250_000
 
 
 class Lateness:
@@ -238,6 +245,12 @@ class BenchLoop:
         self._faults_sent = 0
         self._last_currents = (0.0, 0.0)
         self._t0 = 0
+        self._next_due = 0  # the next tick's time (loop clock, ns)
+        # min(the constants above, a share of the period): in virtual time, where the clock
+        # stands still within a tick, the whole period is left and nothing waits
+        self._hand_over_room = min(_HAND_OVER_ROOM_NS, int(0.6 * self.period_ns))
+        self._between_room = min(_BETWEEN_TICKS_ROOM_NS, int(0.25 * self.period_ns))
+        self._held: list[ImpactEvent] = []  # impacts the strategy gets at the next tick
         self.device: DeviceInfo | None = None  # what the device said of itself at open
 
     def request_stop(self, reason: str) -> None:
@@ -563,11 +576,14 @@ class BenchLoop:
                 await self._sleep_until(due)
                 now = clock.now_ns()
                 lateness.add(now - due)
+                self._next_due = due + period
                 events = hal.drain()
                 if now >= next_heartbeat:
                     await hal.heartbeat()
                     next_heartbeat = now + HEARTBEAT_NS
                 dev = hal.now()
+                if self._held:
+                    await self._hand_held_over()
                 await self._handle(events, dev)
                 if self.driving:
                     await self.strategy.on_tick(hal, dev)
@@ -628,7 +644,10 @@ class BenchLoop:
                 if sink is not None:
                     self._publish_impact(event, dev)
                 if self.driving:
-                    await self.strategy.on_impact(hal, event)
+                    if self._next_due - self.clock.now_ns() < self._hand_over_room:
+                        self._held.append(event)
+                    else:
+                        await self.strategy.on_impact(hal, event)
             elif isinstance(event, CurrentSamples):
                 self._last_currents = (float(event.i_ant_A[-1]), float(event.i_post_A[-1]))
                 if sink is not None:
@@ -656,8 +675,18 @@ class BenchLoop:
         while wakeup.armed:
             if not await self.clock.sleep_until_or(due, wakeup):
                 return
+            if due - self.clock.now_ns() < self._between_room:
+                break  # the tick is near: it does what this was woken for
             await self._between_ticks()
         await self.clock.sleep_until(due)
+
+    async def _hand_held_over(self) -> None:
+        """The impacts the last tick held back (too little of it was left), to the strategy
+        first thing in this one, whatever is left of it."""
+        held, self._held = self._held, []
+        if self.driving:
+            for event in held:
+                await self.strategy.on_impact(self.hal, event)
 
     async def _between_ticks(self) -> None:
         """The loop woken before its deadline (`wakeup`: an impact's frames in, a fit done):

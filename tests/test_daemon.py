@@ -660,6 +660,103 @@ def test_the_fit_in_flight_arms_the_wakeup_and_a_stale_set_is_dropped_at_the_nex
     assert [c.after_impact for c in hal.commands] == [None, 1, 2]
 
 
+class _SpendingClock(VirtualClock):
+    """Virtual time that the test moves on inside a tick (`spend`: the tick's own work), and
+    that ends each sleep `woken_ns` before its deadline once, as a set wakeup would."""
+
+    def __init__(self, woken_ns: int = 0) -> None:
+        super().__init__()
+        self.woken_ns = woken_ns
+        self._woken: set[int] = set()
+
+    def spend(self, ns: int) -> None:
+        self._now += ns
+
+    async def sleep_until_or(self, t_ns: int, wakeup: Wakeup) -> bool:
+        if self.woken_ns and t_ns not in self._woken:
+            self._woken.add(t_ns)
+            self._now = max(self._now, t_ns - self.woken_ns)
+            return True
+        await self.sleep_until(t_ns)
+        return False
+
+
+class _ImpactsSeen(FixedReflex):
+    def __init__(self, clock: VirtualClock) -> None:
+        super().__init__("ideal")
+        self.clock = clock
+        self.seen: dict[int, int] = {}  # seq → the clock's time when the strategy got it
+
+    async def on_impact(self, hal: Any, event: ImpactEvent) -> None:
+        self.seen[event.seq] = self.clock.now_ns()
+
+
+def _impacts_handed_over(spent_ns: int) -> tuple[dict[int, int], dict[int, int]]:
+    """A 1 kHz loop whose drains of an impact take spent_ns: (seq → the drain's tick time,
+    seq → when the strategy got it)."""
+    clock = _SpendingClock()
+    hal = open_backend("sim", params=PARAMS, clock=clock, settings=DeviceSettings())
+    drained: dict[int, int] = {}
+    inner = hal.drain  # type: ignore[attr-defined]
+
+    def drain() -> list[Any]:
+        events: list[Any] = inner()
+        for e in events:
+            if isinstance(e, ImpactEvent):
+                drained[e.seq] = clock.now_ns()
+                clock.spend(spent_ns)
+        return events
+
+    hal.drain = drain  # type: ignore[attr-defined]
+    strategy = _ImpactsSeen(clock)
+    loop = BenchLoop(clock, hal, strategy, Supervisor(SafetyLimits()), 1000.0)  # type: ignore[arg-type]
+    asyncio.run(loop.run(impacts=4))
+    return drained, strategy.seen
+
+
+def test_an_impact_late_in_its_tick_goes_to_the_strategy_at_the_next_one() -> None:
+    """A fit handed to the worker with little of the period left still holds the GIL when the
+    next tick wakes (real time: that tick 0.1-0.2 ms late after every impact on the sim
+    backend); with less than 0.6 ms left the strategy gets the impact first thing in the next
+    tick instead. In virtual time the whole period is left: nothing waits."""
+    drained, seen = _impacts_handed_over(spent_ns=500_000)  # 0.5 ms left
+    # (the run stops at the tick of its 4th impact: that one the strategy never gets)
+    assert sorted(seen) == sorted(drained)[:-1] == [1, 2, 3], (drained, seen)
+    for seq, at in seen.items():
+        assert at == drained[seq] + 1_000_000, (seq, drained[seq], at)  # the next tick's start
+    drained, seen = _impacts_handed_over(spent_ns=100_000)  # 0.9 ms left: at once
+    assert sorted(seen) == sorted(drained) == [1, 2, 3, 4], (drained, seen)
+    assert all(seen[seq] == at + 100_000 for seq, at in drained.items()), (drained, seen)
+
+
+def test_woken_with_little_left_the_loop_leaves_it_to_the_tick() -> None:
+    """Work done between ticks with less than 0.25 ms left ran past the deadline (a t_s and
+    the device's re-plan for it); the tick does it instead."""
+
+    def drains_per_tick(woken_ns: int) -> float:
+        clock = _SpendingClock(woken_ns)
+        hal = open_backend("sim", params=PARAMS, clock=clock, settings=DeviceSettings())
+        count = [0]
+        inner = hal.drain  # type: ignore[attr-defined]
+
+        def drain() -> list[Any]:
+            count[0] += 1
+            events: list[Any] = inner()
+            return events
+
+        hal.drain = drain  # type: ignore[attr-defined]
+        wakeup = Wakeup()
+        wakeup.arm(clock)  # (some source may set it, all run)
+        strategy = FixedReflex("ideal")
+        loop = BenchLoop(clock, hal, strategy, Supervisor(SafetyLimits()), 1000.0, wakeup=wakeup)  # type: ignore[arg-type]
+        asyncio.run(loop.run(duration_s=0.05))
+        loop.lateness.percentiles_us()  # (all ticks binned: counted)
+        return count[0] / loop.lateness.count
+
+    assert drains_per_tick(500_000) == pytest.approx(2.0, abs=0.1)  # between, and the tick's
+    assert drains_per_tick(100_000) == pytest.approx(1.0, abs=0.1)  # the tick's only
+
+
 def test_a_fit_done_between_ticks_is_sent_before_the_next_tick() -> None:
     """In real time the loop's thread blocks between ticks (the "sleep" wake). A fit the
     worker finishes meanwhile wakes it (the loop's `Wakeup`, given to the strategy), and its
