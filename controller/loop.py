@@ -392,6 +392,7 @@ class BenchLoop:
     async def _switch(self, strategy: Strategy) -> dict[str, Any]:
         strategy.warm_up()
         self.wakeup.disarm(self.strategy)  # (a fit it left in flight will never be sent)
+        self._held.clear()  # (impacts that came under the old one's drive)
         self.strategy = strategy
         if self.driving and self.supervisor.stopped_reason is None:
             await strategy.start(self.hal)

@@ -729,6 +729,17 @@ def test_an_impact_late_in_its_tick_goes_to_the_strategy_at_the_next_one() -> No
     assert all(seen[seq] == at + 100_000 for seq, at in drained.items()), (drained, seen)
 
 
+def test_a_strategy_switched_in_does_not_get_the_impacts_held_for_the_old_one() -> None:
+    clock = _SpendingClock()
+    hal = open_backend("sim", params=PARAMS, clock=clock, settings=DeviceSettings())
+    old, new = _ImpactsSeen(clock), _ImpactsSeen(clock)
+    loop = BenchLoop(clock, hal, old, Supervisor(SafetyLimits()), 1000.0)  # type: ignore[arg-type]
+    loop._held.append(ImpactEvent(0, 1, None, 0.03, None, None))
+    asyncio.run(loop._switch(new))
+    asyncio.run(loop._hand_held_over())
+    assert old.seen == {} and new.seen == {}
+
+
 def test_woken_with_little_left_the_loop_leaves_it_to_the_tick() -> None:
     """Work done between ticks with less than 0.25 ms left ran past the deadline (a t_s and
     the device's re-plan for it); the tick does it instead."""
