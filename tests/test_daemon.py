@@ -730,6 +730,7 @@ def test_an_impact_late_in_its_tick_goes_to_the_strategy_at_the_next_one() -> No
 
 
 def test_a_strategy_switched_in_does_not_get_the_impacts_held_for_the_old_one() -> None:
+    """They came under the old strategy's drive (a fit of them would tune the new one)."""
     clock = _SpendingClock()
     hal = open_backend("sim", params=PARAMS, clock=clock, settings=DeviceSettings())
     old, new = _ImpactsSeen(clock), _ImpactsSeen(clock)
