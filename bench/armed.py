@@ -104,6 +104,7 @@ def _one(link: str, realtime: bool, impacts: int, bare_impacts: int) -> dict[str
         "exit_code": rc,
         "exit_reason": doc["exit_reason"],
         "loop_overruns": doc["loop"]["overruns"],
+        "loop_lateness_us": doc["loop"]["lateness_us"],  # the daemon's ticks meanwhile
         "bare_host": bare,
         "steal_ms": steal_ms() - stolen0,  # what the hypervisor took meanwhile (both CPUs)
         "detail": "hammer run --strategy auto over the link to a firmware_sim process; baseline: "
