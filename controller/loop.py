@@ -245,7 +245,6 @@ class BenchLoop:
         self._faults_sent = 0
         self._last_currents = (0.0, 0.0)
         self._t0 = 0
-        self._next_due = 0  # the next tick's time (loop clock, ns)
         # min(the constants above, a share of the period): in virtual time, where the clock
         # stands still within a tick, the whole period is left and nothing waits
         self._hand_over_room = min(_HAND_OVER_ROOM_NS, int(0.6 * self.period_ns))
@@ -562,11 +561,12 @@ class BenchLoop:
         next_heartbeat = t0
         wall0, cpu0 = time.monotonic(), _cpu_s()
         wall_s, cpu_s = wall0, cpu0
-        period, supervisor, sink, lateness = (
+        period, supervisor, sink, lateness, wakeup = (
             self.period_ns,
             self.supervisor,
             self.sink,
             self.lateness,
+            self.wakeup,
         )
         end_ns = dev0 + round(duration_s * NS) if duration_s is not None else None
         every_second = max(int(self.rate_hz), 1)
@@ -574,10 +574,12 @@ class BenchLoop:
         try:
             while self.stop_reason is None:
                 due = t0 + n * period
-                await self._sleep_until(due)
+                if wakeup.armed:
+                    await self._sleep_until(due)
+                else:
+                    await clock.sleep_until(due)
                 now = clock.now_ns()
                 lateness.add(now - due)
-                self._next_due = due + period
                 events = hal.drain()
                 if now >= next_heartbeat:
                     await hal.heartbeat()
@@ -585,7 +587,8 @@ class BenchLoop:
                 dev = hal.now()
                 if self._held:
                     await self._hand_held_over()
-                await self._handle(events, dev)
+                if events:
+                    await self._handle(events, dev, due + period)
                 if self.driving:
                     await self.strategy.on_tick(hal, dev)
                     supervisor.check(dev)
@@ -630,8 +633,8 @@ class BenchLoop:
         cpu = 100.0 * (_cpu_s() - cpu0) / wall if wall > 0 else 0.0
         return self._summary(cpu)
 
-    async def _handle(self, events: list[Event], dev: int) -> None:
-        """The events of one drain, at device time `dev`."""
+    async def _handle(self, events: list[Event], dev: int, next_due: int) -> None:
+        """The events of one drain, at device time `dev`; `next_due`: the next tick's time."""
         hal, sink, supervisor = self.hal, self.sink, self.supervisor
         for event in events:
             supervisor.on_event(event)
@@ -645,7 +648,7 @@ class BenchLoop:
                 if sink is not None:
                     self._publish_impact(event, dev)
                 if self.driving:
-                    if self._next_due - self.clock.now_ns() < self._hand_over_room:
+                    if next_due - self.clock.now_ns() < self._hand_over_room:
                         self._held.append(event)
                     else:
                         await self.strategy.on_impact(hal, event)
@@ -678,7 +681,7 @@ class BenchLoop:
                 return
             if due - self.clock.now_ns() < self._between_room:
                 break  # the tick is near: it does what this was woken for
-            await self._between_ticks()
+            await self._between_ticks(due)
         await self.clock.sleep_until(due)
 
     async def _hand_held_over(self) -> None:
@@ -689,13 +692,13 @@ class BenchLoop:
             for event in held:
                 await self.strategy.on_impact(self.hal, event)
 
-    async def _between_ticks(self) -> None:
-        """The loop woken before its deadline (`wakeup`: an impact's frames in, a fit done):
-        what the HAL has, and the strategy's turn; the rest of a tick waits for its time."""
+    async def _between_ticks(self, due: int) -> None:
+        """The loop woken before the tick due at `due` (`wakeup`: an impact's frames in, a fit
+        done): what the HAL has, and the strategy's turn; the rest of a tick waits for its time."""
         hal = self.hal
         events = hal.drain()
         dev = hal.now()
-        await self._handle(events, dev)
+        await self._handle(events, dev, due)
         if self.driving:
             await self.strategy.on_tick(hal, dev)
 
