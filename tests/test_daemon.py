@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -691,26 +692,39 @@ class _ImpactsSeen(FixedReflex):
         self.seen[event.seq] = self.clock.now_ns()
 
 
-def _impacts_handed_over(spent_ns: int) -> tuple[dict[int, int], dict[int, int]]:
-    """A 1 kHz loop whose drains of an impact take spent_ns: (seq → the drain's tick time,
-    seq → when the strategy got it)."""
-    clock = _SpendingClock()
+def _watched_sim_loop(
+    clock: VirtualClock,
+    strategy: Any,
+    on_drain: Callable[[list[Any]], None],
+    wakeup: Wakeup | None = None,
+) -> BenchLoop:
+    """A 1 kHz loop on the sim backend whose every drain's events go to on_drain first."""
     hal = open_backend("sim", params=PARAMS, clock=clock, settings=DeviceSettings())
-    drained: dict[int, int] = {}
     inner = hal.drain  # type: ignore[attr-defined]
 
     def drain() -> list[Any]:
         events: list[Any] = inner()
+        on_drain(events)
+        return events
+
+    hal.drain = drain  # type: ignore[attr-defined]
+    return BenchLoop(clock, hal, strategy, Supervisor(SafetyLimits()), 1000.0, wakeup=wakeup)  # type: ignore[arg-type]
+
+
+def _impacts_handed_over(spent_ns: int) -> tuple[dict[int, int], dict[int, int]]:
+    """A 1 kHz loop whose drains of an impact take spent_ns: (seq → the drain's tick time,
+    seq → when the strategy got it)."""
+    clock = _SpendingClock()
+    drained: dict[int, int] = {}
+
+    def on_drain(events: list[Any]) -> None:
         for e in events:
             if isinstance(e, ImpactEvent):
                 drained[e.seq] = clock.now_ns()
                 clock.spend(spent_ns)
-        return events
 
-    hal.drain = drain  # type: ignore[attr-defined]
     strategy = _ImpactsSeen(clock)
-    loop = BenchLoop(clock, hal, strategy, Supervisor(SafetyLimits()), 1000.0)  # type: ignore[arg-type]
-    asyncio.run(loop.run(impacts=4))
+    asyncio.run(_watched_sim_loop(clock, strategy, on_drain).run(impacts=4))
     return drained, strategy.seen
 
 
@@ -732,9 +746,8 @@ def test_an_impact_late_in_its_tick_goes_to_the_strategy_at_the_next_one() -> No
 def test_a_strategy_switched_in_does_not_get_the_impacts_held_for_the_old_one() -> None:
     """They came under the old strategy's drive (a fit of them would tune the new one)."""
     clock = _SpendingClock()
-    hal = open_backend("sim", params=PARAMS, clock=clock, settings=DeviceSettings())
     old, new = _ImpactsSeen(clock), _ImpactsSeen(clock)
-    loop = BenchLoop(clock, hal, old, Supervisor(SafetyLimits()), 1000.0)  # type: ignore[arg-type]
+    loop = _watched_sim_loop(clock, old, lambda events: None)
     loop._held.append(ImpactEvent(0, 1, None, 0.03, None, None))
     asyncio.run(loop._switch(new))
     asyncio.run(loop._hand_held_over())
@@ -746,21 +759,14 @@ def test_woken_with_little_left_the_loop_leaves_it_to_the_tick() -> None:
     the device's re-plan for it); the tick does it instead."""
 
     def drains_per_tick(woken_ns: int) -> float:
-        clock = _SpendingClock(woken_ns)
-        hal = open_backend("sim", params=PARAMS, clock=clock, settings=DeviceSettings())
-        count = [0]
-        inner = hal.drain  # type: ignore[attr-defined]
-
-        def drain() -> list[Any]:
-            count[0] += 1
-            events: list[Any] = inner()
-            return events
-
-        hal.drain = drain  # type: ignore[attr-defined]
+        clock, count = _SpendingClock(woken_ns), [0]
         wakeup = Wakeup()
         wakeup.arm(clock)  # (some source may set it, all run)
-        strategy = FixedReflex("ideal")
-        loop = BenchLoop(clock, hal, strategy, Supervisor(SafetyLimits()), 1000.0, wakeup=wakeup)  # type: ignore[arg-type]
+
+        def on_drain(events: list[Any]) -> None:
+            count[0] += 1
+
+        loop = _watched_sim_loop(clock, FixedReflex("ideal"), on_drain, wakeup)
         asyncio.run(loop.run(duration_s=0.05))
         loop.lateness.percentiles_us()  # (all ticks binned: counted)
         return count[0] / loop.lateness.count
