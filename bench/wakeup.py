@@ -115,6 +115,8 @@ VARIANTS: dict[str, tuple[Callable[[], _Clock], bool]] = {
     "timerfd_slack1us_spin50us": (_real(50, 1000, "timerfd"), False),
     "clock_nanosleep": (_real(0, None, "sleep"), False),
     "clock_nanosleep_slack1us": (_real(0, 1000, "sleep"), False),
+    # real-time mode's wake-up ([loop] rt_spin_us): under SCHED_FIFO it wakes early enough
+    "clock_nanosleep_slack1us_spin40us": (_real(40, 1000, "sleep"), False),
     "uvloop_sleep": (_real(0, None, "asyncio"), True),
     "uvloop_timerfd_slack1us": (_real(0, 1000, "timerfd"), True),
 }

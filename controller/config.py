@@ -145,6 +145,9 @@ class LoopConfig(BaseModel):
     # real-time: the interpreter's switch interval, µs: a thread holding the GIL when the loop
     # wakes hands it over within this (Python's own is 5000: five periods at 1 kHz)
     rt_switch_interval_us: Annotated[float, Field(ge=10, le=5000)] = 100.0
+    # real-time: spin this long before each tick instead of `spin_us`; the thread then wakes
+    # under FIFO early enough to return on the deadline (bare wake-up p50 33 -> 1 us)
+    rt_spin_us: Annotated[float, Field(ge=0, le=1000)] = 40.0
 
 
 class SafetyConfig(BaseModel):

@@ -247,12 +247,14 @@ async def run_daemon(
 def loop_clock(cfg: LoopConfig) -> VirtualClock | RealClock:
     """The loop's clock from `[loop]`; in real-time mode with the interpreter's switch interval
     at `rt_switch_interval_us` (a normal-mode loop keeps Python's 5 ms: beside other busy
-    processes a shorter one made more overruns, the GIL handed to workers within the ticks)."""
+    processes a shorter one made more overruns, the GIL handed to workers within the ticks)
+    and spinning `rt_spin_us` before each tick (`spin_us` in normal mode, where the wake-up's
+    tail is the machine's and a spin only costs CPU)."""
     if cfg.clock == "virtual":
         return VirtualClock()
     return RealClock(
         wake=cfg.wake,
-        spin_ns=round(cfg.spin_us * 1e3),
+        spin_ns=round((cfg.rt_spin_us if cfg.realtime else cfg.spin_us) * 1e3),
         switch_interval_s=cfg.rt_switch_interval_us / 1e6 if cfg.realtime else None,
     )
 

@@ -527,13 +527,15 @@ def test_integer_commands_do_not_compile_the_sample_kernel_again() -> None:
 # --- the real clock and the logs ---------------------------------------------------------------
 
 
+@pytest.mark.parametrize("spin_ns", [0, 40_000])
 @pytest.mark.parametrize("wake", ["sleep", "timerfd", "asyncio"])
-def test_real_clock_never_wakes_early_on_or_off_its_grid(wake: Wake) -> None:
+def test_real_clock_never_wakes_early_on_or_off_its_grid(wake: Wake, spin_ns: int) -> None:
     """Deadlines on a 1 ms grid (the timer is armed once, periodic), then off it, then a jump
-    over skipped ticks: every wake-up is at or after its deadline."""
+    over skipped ticks: every wake-up is at or after its deadline, spinning its last 40 µs
+    (real-time mode's rt_spin_us) or not."""
 
     async def go() -> list[int]:
-        clock = RealClock(wake=wake)
+        clock = RealClock(wake=wake, spin_ns=spin_ns)
         try:
             base = clock.now_ns() + 2_000_000
             deadlines = [base + k * 1_000_000 for k in range(50)]
@@ -872,6 +874,15 @@ def test_a_thread_holding_the_gil_hands_it_to_the_waking_loop_within_the_switch_
     normal = loop_clock(LoopConfig())
     assert isinstance(normal, RealClock) and sys.getswitchinterval() == before
     normal.close()
+    # the spin before each tick: rt_spin_us in real-time mode, spin_us otherwise
+    assert (realtime.spin_ns, normal.spin_ns) == (40_000, 0)
+    for cfg, spin_ns in (
+        (LoopConfig(realtime=True, rt_spin_us=5, spin_us=300), 5_000),
+        (LoopConfig(spin_us=300), 300_000),
+    ):
+        clock = loop_clock(cfg)
+        assert isinstance(clock, RealClock) and clock.spin_ns == spin_ns
+        clock.close()
     assert isinstance(loop_clock(LoopConfig(clock="virtual")), VirtualClock)
 
     default_ns = _lateness_beside_a_busy_thread(5e-3)  # Python's own
