@@ -19,10 +19,10 @@ import numpy as np
 from firmware_sim.detectors import BeamImpactDetector, OnsetDetector
 from firmware_sim.microphone import SWITCH, Microphone
 from firmware_sim.sensors import (
+    Receivers,
     SensorSettings,
     blocked_intervals,
     first_and_last_t_i,
-    measured_edge,
 )
 
 _RING_SPAN_S = 0.07  # how long a sound is kept after its time (the ring's decay)
@@ -43,7 +43,7 @@ class Senses:
         self.mic = Microphone(sensors) if self.hears else None
         self.onset = OnsetDetector(sensors.mic_rate_hz) if self.hears else None
         self.beam = BeamImpactDetector()
-        self._rng = np.random.default_rng((seed, 0x5E))
+        self.receivers = Receivers(sensors, np.random.default_rng((seed, 0x5E)))
         # measured edges not yet processed: (measured t, true t, blocked, posterior beam)
         self._edges: list[tuple[float, float, bool, bool]] = []
         self.beam_log: list[tuple[float, bool]] = []  # anterior edges since the last impact
@@ -84,7 +84,7 @@ class Senses:
 
     def edge(self, true_t_s: float, blocked: bool, posterior: bool = False) -> None:
         """An edge of a beam (true time): its receiver reports it late."""
-        measured = measured_edge(true_t_s, self.sensors, self._rng)
+        measured = self.receivers.measured(true_t_s)
         bisect.insort(self._edges, (measured, true_t_s, blocked, posterior))
 
     def forget_after(self, t_s: float) -> None:

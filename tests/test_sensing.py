@@ -27,7 +27,13 @@ from firmware_sim.detectors import (
 )
 from firmware_sim.device import DeviceSettings, SimDevice
 from firmware_sim.microphone import _RING_MODES, Microphone
-from firmware_sim.sensors import SensorSettings, beam_positions, max_spring_compression
+from firmware_sim.sensors import (
+    Receivers,
+    SensorSettings,
+    beam_positions,
+    max_spring_compression,
+    receiver_delay_s,
+)
 
 PARAMS = HammerParams()
 NS = 1_000_000_000
@@ -211,6 +217,23 @@ def test_laser_speeds_agree_with_the_true_speed_at_the_beam_within_the_jitters_b
     assert all(e <= b for e, b in zip(errors, bounds, strict=True))
     # the bound is not loose: the errors use a good part of it
     assert max(e / b for e, b in zip(errors, bounds, strict=True)) > 0.3
+
+
+@pytest.mark.parametrize("jitter_s", [0.0, 2e-6, 3.7e-5])
+def test_the_receivers_batched_jitter_is_the_generators_uniforms_one_by_one(
+    jitter_s: float,
+) -> None:
+    """Over three batches' worth of edges, each time the same float as `rng.uniform(-j, j)`
+    drawn one edge at a time, and within ±j of the true time plus the receiver's delay."""
+    sensors = SensorSettings(laser_jitter_s=jitter_s)
+    receivers = Receivers(sensors, np.random.default_rng(7))
+    one_by_one, delay = np.random.default_rng(7), receiver_delay_s(sensors)
+    true = np.cumsum(np.random.default_rng(8).uniform(1e-4, 1e-2, 3 * Receivers._BATCH + 5))
+    for t in true.tolist():
+        jitter = one_by_one.uniform(-jitter_s, jitter_s) if jitter_s else 0.0
+        got = receivers.measured(t)
+        assert got == t + delay + jitter
+        assert t + delay - jitter_s <= got <= t + delay + jitter_s  # (rounding is monotonic)
 
 
 def test_the_posterior_beam_times_the_spring_contact() -> None:
