@@ -153,15 +153,15 @@ class Receivers:
 
     def __init__(self, sensors: SensorSettings, rng: np.random.Generator) -> None:
         self.delay_s = receiver_delay_s(sensors)
-        self.jitter_s = sensors.laser_jitter_s
+        self.jitter_s = jitter = sensors.laser_jitter_s
+        self._low, self._range = -jitter, jitter - -jitter  # as numpy's uniform has them
         self._rng = rng
         self._unit: list[float] = []  # the next uniforms in [0, 1), last first
 
     def measured(self, true_s: float) -> float:
         """The receiver's time for a beam edge at true_s."""
-        jitter = self.jitter_s
-        if not jitter:
+        if not self.jitter_s:
             return true_s + self.delay_s
         if not self._unit:
             self._unit = self._rng.random(self._BATCH).tolist()[::-1]
-        return true_s + self.delay_s + (-jitter + (jitter - -jitter) * self._unit.pop())
+        return true_s + self.delay_s + (self._low + self._range * self._unit.pop())
