@@ -149,6 +149,22 @@ class LoopConfig(BaseModel):
     # under FIFO early enough to return on the deadline (bare wake-up p50 33 -> 1 us)
     rt_spin_us: Annotated[float, Field(ge=0, le=1000)] = 40.0
 
+    @model_validator(mode="after")
+    def _spin_within_the_period(self) -> LoopConfig:
+        # a spin as long as the period would busy-wait the whole loop: a core gone, no tick
+        # earlier for it
+        half_period_us = 0.5e6 / self.rate_hz
+        spins = [("spin_us", self.spin_us)] + (
+            [("rt_spin_us", self.rt_spin_us)] if self.realtime else []
+        )
+        for key, spin_us in spins:
+            if spin_us >= half_period_us:
+                raise ValueError(
+                    f"loop.{key} = {spin_us:g}: must be under half the loop's period "
+                    f"({half_period_us:g} µs at rate_hz = {self.rate_hz:g})"
+                )
+        return self
+
 
 class SafetyConfig(BaseModel):
     model_config = _Strict

@@ -257,6 +257,8 @@ def test_the_annotated_example_config_loads() -> None:
         ("[loop]\nstrategy = 'fast'\n", [], "loop.strategy"),
         ("[safety]\ni_max_A = 40\n", [], "safety.i_max_A"),
         ("[loop]\nrat_hz = 1000\n", [], "loop.rat_hz: unknown key"),
+        ("[loop]\nrate_hz = 5000\nspin_us = 100\n", [], "loop.spin_us = 100: must be under"),
+        ("[loop]\nrealtime = true\n", ["--rate", "20000"], "loop.rt_spin_us = 40: must be"),
         ("[robot]\nk = -1\n", [], "robot.k"),
         ("[sensors]\nimpact_detector = 'ear'\n", [], "sensors.impact_detector"),
         ("[sensors]\nlaser_jitter_s = -1e-6\n", [], "sensors.laser_jitter_s"),
