@@ -355,12 +355,10 @@ def loop_1khz() -> None:
     per mode (normal, then SCHED_FIFO)."""
     import subprocess
 
-    from bench.wakeup import floor, run_in_own_process
+    from bench.wakeup import RT_WAKE, floor, run_in_own_process
     from controller.stall_witness import steal_ms
 
     seconds, rate_hz, rt_priority = 20.0, 1000.0, LoopConfig().rt_priority
-    rt_spin_us = LoopConfig().rt_spin_us
-    rt_wake = f"clock_nanosleep_slack1us_spin{rt_spin_us:g}us"  # the real-time loop's wake-up
     for realtime in (False, True):
         refused = realtime_refused("loop_1khz") if realtime else None
         if refused is not None:
@@ -381,7 +379,7 @@ def loop_1khz() -> None:
         # the daemon's own wake-up with nothing in the tick: RealClock's two event-loop
         # passes, then clock_nanosleep (in real-time mode, to rt_spin_us before the deadline)
         if realtime:
-            py = run_in_own_process(rt_wake, seconds, rt_priority)
+            py = run_in_own_process(RT_WAKE, seconds, rt_priority)
         else:
             py = run_in_own_process("clock_nanosleep_slack1us", seconds)
         stolen = steal_ms() - stolen0
@@ -409,7 +407,7 @@ def loop_1khz() -> None:
             c_floor_error=c.get("error"),
             py_floor_us={k: py[k] for k in ("p50", "p99", "p999", "max")},
             py_floor_cpu_percent=py["cpu_percent"],
-            spin_us=rt_spin_us if realtime else LoopConfig().spin_us,
+            spin_us=LoopConfig(realtime=realtime).tick_spin_us,
             cpu_ratio_to_py_floor=loop["cpu_percent"] / py["cpu_percent"],
             steal_ms=stolen,  # the hypervisor's share over both runs (both CPUs)
             goal=goal,

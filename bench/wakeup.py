@@ -24,6 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from controller.config import LoopConfig
 from hal.clock import RealClock, Wake
 
 HERE = Path(__file__).resolve().parent
@@ -105,6 +106,8 @@ def _real(spin_us: int, slack_ns: int | None, wake: Wake) -> Callable[[], _Clock
     return lambda: RealClock(wake=wake, spin_ns=spin_us * 1000, slack_ns=slack_ns)
 
 
+RT_SPIN_US = LoopConfig(realtime=True).tick_spin_us
+RT_WAKE = f"clock_nanosleep_slack1us_spin{RT_SPIN_US:g}us"  # the real-time daemon's wake-up
 VARIANTS: dict[str, tuple[Callable[[], _Clock], bool]] = {
     # name: (clock factory, needs uvloop)
     "asyncio_sleep": (_real(0, None, "asyncio"), False),
@@ -116,7 +119,7 @@ VARIANTS: dict[str, tuple[Callable[[], _Clock], bool]] = {
     "clock_nanosleep": (_real(0, None, "sleep"), False),
     "clock_nanosleep_slack1us": (_real(0, 1000, "sleep"), False),
     # real-time mode's wake-up ([loop] rt_spin_us): under SCHED_FIFO it wakes early enough
-    "clock_nanosleep_slack1us_spin40us": (_real(40, 1000, "sleep"), False),
+    RT_WAKE: (_real(round(RT_SPIN_US), 1000, "sleep"), False),
     "uvloop_sleep": (_real(0, None, "asyncio"), True),
     "uvloop_timerfd_slack1us": (_real(0, 1000, "timerfd"), True),
 }

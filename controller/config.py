@@ -149,6 +149,11 @@ class LoopConfig(BaseModel):
     # under FIFO early enough to return on the deadline (bare wake-up p50 33 -> 1 us)
     rt_spin_us: Annotated[float, Field(ge=0, le=1000)] = 40.0
 
+    @property
+    def tick_spin_us(self) -> float:
+        """The spin the loop runs with before each tick: rt_spin_us in real-time mode."""
+        return self.rt_spin_us if self.realtime else self.spin_us
+
     @model_validator(mode="after")
     def _spin_within_the_period(self) -> LoopConfig:
         # a spin as long as the period would busy-wait the whole loop: a core gone, no tick

@@ -254,7 +254,7 @@ def loop_clock(cfg: LoopConfig) -> VirtualClock | RealClock:
         return VirtualClock()
     return RealClock(
         wake=cfg.wake,
-        spin_ns=round((cfg.rt_spin_us if cfg.realtime else cfg.spin_us) * 1e3),
+        spin_ns=round(cfg.tick_spin_us * 1e3),
         switch_interval_s=cfg.rt_switch_interval_us / 1e6 if cfg.realtime else None,
     )
 
