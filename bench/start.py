@@ -69,9 +69,39 @@ def client_start_s(repeats: int = 7) -> dict[str, Any]:
     }
 
 
-def _to_ready(env: dict[str, str] | None = None) -> tuple[float, float]:
+def _memory_mb(pid: int, top: int = 5) -> dict[str, Any]:
+    """A running process's peak RSS (VmHWM), its resident anonymous and file-backed parts,
+    and the `top` mappings holding the most of it (anonymous ones together), in MB. The
+    file-backed part is shared libraries' pages, shared with every process that maps them;
+    how much of a library is resident varies with the machine's page cache (llvmlite's: 111 MB
+    in the first minutes after a boot and `make setup`, 69 MB later that hour, same code)."""
+    status = dict(
+        line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines()
+    )
+
+    def kb(key: str) -> float:
+        return int(status[key].split()[0]) / 1024
+
+    by_mapping: dict[str, int] = {}
+    name = "[anon]"
+    for line in Path(f"/proc/{pid}/smaps").read_text().splitlines():
+        fields = line.split()
+        if "-" in fields[0]:  # a mapping's header: range perms offset dev inode [path]
+            name = Path(fields[5]).name if len(fields) > 5 and fields[5][0] == "/" else "[anon]"
+        elif fields[0] == "Rss:":
+            by_mapping[name] = by_mapping.get(name, 0) + int(fields[1])
+    largest = sorted(by_mapping.items(), key=lambda kv: -kv[1])[:top]
+    return {
+        "peak": kb("VmHWM"),
+        "anon": kb("RssAnon"),
+        "file": kb("RssFile") + kb("RssShmem"),
+        "top": {k: round(v / 1024, 1) for k, v in largest},
+    }
+
+
+def _to_ready(env: dict[str, str] | None = None) -> tuple[float, dict[str, Any]]:
     """Process start → the daemon's `ready` record (sim backend, real clock, telemetry on),
-    and its peak RSS (MB) a second after, running."""
+    and its memory (`_memory_mb`) a second after, running."""
     argv = [*HAMMER, "run", "--clock", "real", "--strategy", "auto", "--duration", "3"]
     argv += ["--zenoh-listen", loopback(free_port()), "--bench-id", f"start{os.getpid()}"]
     t0 = time.monotonic_ns()
@@ -79,9 +109,7 @@ def _to_ready(env: dict[str, str] | None = None) -> tuple[float, float]:
     try:
         ready = daemon.wait_for(lambda d: d.get("event") == "ready", 120.0, "'ready'")
         time.sleep(1.0)
-        status = Path(f"/proc/{daemon.pid}/status").read_text().splitlines()
-        peak_kB = int(next(x for x in status if x.startswith("VmHWM")).split()[1])
-        return (int(ready["_host_ns"]) - t0) / 1e9, peak_kB / 1024
+        return (int(ready["_host_ns"]) - t0) / 1e9, _memory_mb(daemon.pid)
     finally:
         daemon.stop()
 
@@ -99,7 +127,7 @@ def daemon_start_s(repeats: int = 5) -> dict[str, Any]:
         floors.append(_once(NUMBA_FLOOR))
         deps.append(_once(DEPS_FLOOR))
     warm = statistics.median(t for t, _ in runs)
-    rss_mb = statistics.median(mb for _, mb in runs)
+    memory = sorted((m for _, m in runs), key=lambda m: float(m["peak"]))[len(runs) // 2]
     numba_floor = statistics.median(floors)
     pair_ratios = [t / f for (t, _), f in zip(runs, floors, strict=True)]
     over_deps = [t - f for (t, _), f in zip(runs, deps, strict=True)]
@@ -122,7 +150,10 @@ def daemon_start_s(repeats: int = 5) -> dict[str, Any]:
         "ratio": warm / floor,
         "warm_s": warm,
         "cold_s": cold,
-        "daemon_rss_mb": rss_mb,
+        "daemon_rss_mb": memory["peak"],
+        "daemon_rss_anon_mb": memory["anon"],
+        "daemon_rss_file_mb": memory["file"],
+        "daemon_rss_top_mb": memory["top"],
         "numba_floor_s": numba_floor,
         "precompile_s": precompile,
         "first_start_after_precompile_s": after_precompile,
@@ -131,7 +162,10 @@ def daemon_start_s(repeats: int = 5) -> dict[str, Any]:
         "deps_floor_s": statistics.median(deps),
         "warm_minus_deps_floor_s": statistics.median(over_deps),
         "detail": "baseline: the bare interpreter's start; cold: an empty NUMBA_CACHE_DIR; "
-        "daemon_rss_mb: peak RSS (VmHWM) a second after ready; numba_floor_s: a process "
+        "daemon_rss_mb: peak RSS (VmHWM) a second after ready, of the median warm start, "
+        "with its resident anonymous and file-backed parts and the mappings holding the most "
+        "(the file-backed part is shared libraries' pages, llvmlite's the most, and varies "
+        "with the machine's page cache); numba_floor_s: a process "
         "that only loads the plant's cached kernel and runs it once (numba's own start: its "
         "typing registries and scipy's BLAS, which it imports then), run after each warm "
         "start; warm_over_numba_floor: the median of those pairs' ratios; deps_floor_s: numba's "
