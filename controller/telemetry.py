@@ -18,11 +18,13 @@ from __future__ import annotations
 
 import collections
 import json
+import math
 import threading
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import orjson
 import zenoh
 import zenoh.ext as ze
 
@@ -86,8 +88,42 @@ _ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
 
 
 def encode(doc: dict[str, Any]) -> bytes:
-    """The payload of a document: compact JSON with "schema" first; NaN and ±inf refused."""
-    return _ENCODER.encode({"schema": SCHEMA, **doc}).encode()
+    """The payload of a document: compact JSON (UTF-8) with "schema" first; NaN and ±inf
+    refused with a ValueError naming where (orjson would write them as null)."""
+    full = {"schema": SCHEMA, **doc}
+    try:
+        payload: bytes | None = orjson.dumps(full)
+    except TypeError:  # what orjson leaves to the standard library: numpy floats, int keys,
+        payload = None  # integers past 64 bits (or not JSON at all)
+    if payload is None or b"null" in payload:  # (no null written: no NaN among the floats)
+        where = _non_finite(doc, "")
+        if where is not None:
+            raise ValueError(f"{where}: NaN and ±inf are not JSON compliant")
+        if payload is None:
+            payload = _ENCODER.encode(full).encode()
+    return payload
+
+
+def _non_finite(value: Any, where: str) -> str | None:
+    """Where in a document the first NaN or ±inf is ("key", "key[3]", "key.sub"), or None."""
+    if isinstance(value, float):
+        return None if math.isfinite(value) else f"{where} = {value!r}"
+    if isinstance(value, dict):
+        for key, item in value.items():
+            found = _non_finite(item, f"{where}.{key}" if where else str(key))
+            if found is not None:
+                return found
+    elif isinstance(value, list | tuple):
+        try:  # a finite sum: every item finite (the common case, at C speed)
+            if math.isfinite(sum(value)):
+                return None
+        except (TypeError, OverflowError):  # items that do not add up (None, str, lists)
+            pass
+        for k, item in enumerate(value):
+            found = _non_finite(item, f"{where}[{k}]")
+            if found is not None:
+                return found
+    return None
 
 
 Tap = Callable[[str, bytes, dict[str, Any]], None]  # (kind, payload, its document)

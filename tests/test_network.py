@@ -218,13 +218,39 @@ def test_telemetry_queues_records_and_drops_only_state_when_the_network_blocks()
 
 
 def test_a_payload_is_compact_json_with_its_schema_first_and_refuses_nan() -> None:
-    doc = {"t0_ns": 7, "i_ant_A": [15.0, 0.1, -2.5e-7], "mode": "auto", "v": None, "ok": True}
+    rng = np.random.default_rng(7)
+    doc = {
+        "t0_ns": 7,
+        "i_ant_A": [15.0, 0.1, -2.5e-7, *rng.normal(0.0, 15.0, 20).tolist(), 1e300, 5e-324],
+        "mode": "auto",
+        "v": None,
+        "ok": True,
+        "message": "50 ms without a heartbeat (1.2 µs late)",
+        "lateness_us": {"p50": 27.5, "max": 3565.396},
+        "t_host_ns": 2**62 + 1,
+    }
     payload = encode(doc)
-    assert payload == json.dumps({"schema": 1, **doc}, separators=(",", ":")).encode()
-    assert payload.startswith(b'{"schema":1,"t0_ns":7,') and b" " not in payload
-    for bad in (math.nan, math.inf, -math.inf):
-        with pytest.raises(ValueError, match="not JSON compliant"):
+    assert json.loads(payload) == {"schema": 1, **doc}  # every float back to its last bit
+    assert payload.startswith(b'{"schema":1,"t0_ns":7,')
+    assert b", " not in payload and b": " not in payload  # compact separators
+    # what the fast encoder leaves to the standard library: numpy floats, integer keys,
+    # integers past 64 bits; and a set is no JSON at all
+    odd = {"v": np.float64(0.1), "counts": {3: 1}, "big": 2**70}
+    assert json.loads(encode(odd)) == {"schema": 1, "v": 0.1, "counts": {"3": 1}, "big": 2**70}
+    with pytest.raises(TypeError):
+        encode({"code": {"a set"}})
+    # NaN and ±inf refused, naming where they are, however deep (never written as null)
+    for bad in (math.nan, math.inf, -math.inf, np.float64(math.nan)):
+        with pytest.raises(ValueError, match=r"^v_last = .*: NaN and ±inf are not JSON compliant"):
             encode({"v_last": bad})
+        with pytest.raises(ValueError, match=r"^i_post_A\[2\] = "):
+            encode({"t0_ns": 1, "i_post_A": [0.5, 1.0, bad, 2.0]})
+        with pytest.raises(ValueError, match=r"^lateness_us\.p99 = "):
+            encode({"lateness_us": {"p50": 1.0, "p99": bad}, "rows": [[1.0, None]]})
+    # a null of its own, or a word, is no NaN
+    assert json.loads(encode({"note": "null", "v": None, "w": 1.0}))["note"] == "null"
+    # a finite list whose sum overflows is still finite
+    assert json.loads(encode({"x": [1e308, 1e308]}))["x"] == [1e308, 1e308]
 
 
 # --- systemd ---------------------------------------------------------------------------------
