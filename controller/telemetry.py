@@ -83,7 +83,8 @@ def open_client(connect: str, settings: Mapping[str, Any] | None = None) -> zeno
     return open_session([], [connect], settings)
 
 
-# json.dumps given options builds an encoder for every call: 5 µs of a samples document's 12
+# the standard library's, for what orjson leaves to it (built once: json.dumps given options
+# builds an encoder for every call)
 _ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
 
 
