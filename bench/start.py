@@ -161,7 +161,8 @@ def daemon_start_s(repeats: int = 5) -> dict[str, Any]:
         "warm_over_numba_floor_pairs": pair_ratios,
         "deps_floor_s": statistics.median(deps),
         "warm_minus_deps_floor_s": statistics.median(over_deps),
-        "detail": "baseline: the bare interpreter's start; cold: an empty NUMBA_CACHE_DIR; "
+        "detail": "baseline: the bare interpreter's start; cold: an empty NUMBA_CACHE_DIR (the "
+        "daemon runs the precompile into it first); "
         "daemon_rss_mb: peak RSS (VmHWM) a second after ready, of the median warm start, "
         "with its resident anonymous and file-backed parts and the mappings holding the most "
         "(the file-backed part is shared libraries' pages, llvmlite's the most, and varies "

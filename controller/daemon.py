@@ -12,6 +12,7 @@ import json
 import math
 import signal
 import sys
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -19,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import structlog
 
-from controller import package_version
+from controller import package_version, precompile
 from controller.commands import Command, preview
 from controller.config import DaemonConfig, LoopConfig, TelemetryConfig
 from controller.loop import BenchLoop, Sink
@@ -88,6 +89,16 @@ async def run_daemon(
     log = configure_logging(status)
     if cfg.loop.realtime:  # refused before anything starts, naming the missing privilege
         probe_realtime(cfg.loop.rt_priority, cfg.loop.cpu)
+    ahead = precompile.stale()
+    if ahead is not None:  # an empty or outdated cache: compiled side by side first (2 cores:
+        log.info("precompile", reason=ahead)  # 8 s, against 12 s one kernel after another)
+        t0 = time.monotonic()
+        ok, tail = precompile.run_ahead()
+        seconds = round(time.monotonic() - t0, 1)
+        if ok:
+            log.info("precompiled", seconds=seconds)
+        else:  # the warm-ups compile what is missing, as before
+            log.warning("precompile failed", seconds=seconds, detail=tail)
     clock = loop_clock(cfg.loop)
     telemetry: Telemetry | None = None
     server: CommandServer | None = None

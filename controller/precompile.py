@@ -4,16 +4,26 @@ starts warm. `make setup` runs it after installing; `python -m controller.precom
 
 A cold start compiles ~25 s of numba in one process, one kernel after another; here the
 groups compile side by side (one process each, up to --jobs at once) and the daemon then only
-loads them.
+loads them. A finished run leaves a stamp in the cache (what it was compiled from: the
+interpreter, numba, every source file's size and mtime); a daemon that finds it missing or
+outdated runs this first (`stale`).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+from firmware_sim.numba_cache import SOURCES, ensure_writable_cache
+
+PACKAGES = ("estimator", "firmware_sim", "controller", "hal")  # where numba caches kernels of
+STAMP = "hammer-precompiled"
 
 
 def _plant() -> None:
@@ -59,12 +69,61 @@ GROUPS: dict[str, Callable[[], None]] = {"plant": _plant, "signals": _signals, "
 
 
 def _timed(name: str) -> tuple[str, float]:
-    from firmware_sim.numba_cache import ensure_writable_cache
-
     ensure_writable_cache()
     t0 = time.perf_counter()
     GROUPS[name]()
     return name, time.perf_counter() - t0
+
+
+def compiled_from(sources: Path = SOURCES, packages: tuple[str, ...] = PACKAGES) -> str:
+    """The interpreter, numba, and each source file's path, size and mtime (what numba's own
+    index checks a file by), one per line; os.walk and no hash: ~1 ms of a start."""
+    import numba
+
+    lines = [sys.version.replace("\n", " "), f"numba {numba.__version__}"]
+    for package in packages:
+        for folder, subfolders, files in os.walk(sources / package):
+            subfolders[:] = sorted(d for d in subfolders if d != "__pycache__")
+            for name in sorted(f for f in files if f.endswith(".py")):
+                path = Path(folder) / name
+                st = path.stat()
+                lines.append(f"{path.relative_to(sources)} {st.st_size} {st.st_mtime_ns}")
+    return "\n".join(lines) + "\n"
+
+
+def stamp_path(environ: Mapping[str, str] = os.environ) -> Path:
+    """Where the stamp lives: numba's cache directory, or beside the sources' own caches."""
+    cache = environ.get("NUMBA_CACHE_DIR")
+    return (Path(cache) if cache else SOURCES / "estimator" / "__pycache__") / STAMP
+
+
+def stale(stamp: Path | None = None, now: str | None = None) -> str | None:
+    """Why the cache should be compiled ahead before a start (no stamp there, or one of other
+    sources), or None when the last precompile's stamp matches."""
+    stamp = stamp_path() if stamp is None else stamp
+    try:
+        then = stamp.read_text()
+    except OSError:
+        return f"no precompiled kernels in {stamp.parent}"
+    if then != (compiled_from() if now is None else now):
+        return f"the sources or numba changed since the kernels in {stamp.parent} were compiled"
+    return None
+
+
+def run_ahead(timeout_s: float = 600.0) -> tuple[bool, str]:
+    """`python -m controller.precompile` in its own process (its children start clean, not
+    forked from a daemon's threads); whether it finished, and its last lines."""
+    try:
+        done = subprocess.run(
+            [sys.executable, "-m", "controller.precompile"],
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            check=False,
+        )
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return False, str(exc)
+    return done.returncode == 0, "\n".join(done.stderr.strip().splitlines()[-3:])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -73,11 +132,16 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.jobs < 1:
         ap.error(f"--jobs {args.jobs}: at least 1")
+    ensure_writable_cache()  # (here too: the stamp goes where the workers' kernels go)
     t0 = time.perf_counter()
+    now = compiled_from()
     with ProcessPoolExecutor(max_workers=min(args.jobs, len(GROUPS))) as pool:
         for done in as_completed([pool.submit(_timed, name) for name in GROUPS]):
             name, seconds = done.result()
             print(f"precompile: {name} in {seconds:.1f} s", file=sys.stderr, flush=True)
+    stamp = stamp_path()
+    stamp.parent.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(now)
     print(f"precompile: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     return 0
 

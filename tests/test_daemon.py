@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from controller import precompile
 from controller.cli import main
 from controller.config import DaemonConfig, LoopConfig, load_config
 from controller.daemon import loop_clock
@@ -1061,21 +1062,24 @@ def test_an_offloaded_fit_is_sent_at_the_first_tick_that_finds_it_done() -> None
 
 # it keeps both cores compiling for ~15 s: never beside a real-time board (their group)
 @pytest.mark.xdist_group("realtime")
-def test_precompiling_leaves_nothing_for_the_daemon_and_the_board_to_compile(
+def test_a_daemon_on_an_empty_cache_precompiles_first_and_leaves_nothing_to_compile(
     tmp_path: Path,
 ) -> None:
-    """`python -m controller.precompile` (what `make setup` runs) into an empty cache: then a
+    """A daemon started on an empty numba cache runs `python -m controller.precompile` (what
+    `make setup` runs: the groups side by side) before its warm-ups, and says so; then a
     daemon's own warm-ups (its loop's, and its sim device's with the default microphone, the
-    board's) find every cached kernel there (numba's own hit/miss counts)."""
+    board's) find every cached kernel there (numba's own hit/miss counts), and the next start
+    finds the stamp current and compiles nothing ahead."""
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
-    run = subprocess.run(
-        [sys.executable, "-m", "controller.precompile", "--jobs", "2"],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert run.returncode == 0 and "precompile: done" in run.stderr, run.stderr
+    argv = [sys.executable, "-m", "controller.cli", "run", "--clock", "virtual"]
+    argv += ["--impacts", "1", "--no-telemetry"]
+    run = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    events = [json.loads(line) for line in run.stderr.splitlines() if line.startswith("{")]
+    first = [e for e in events if e["event"] in ("precompile", "precompiled")]
+    assert [e["event"] for e in first] == ["precompile", "precompiled"], run.stderr
+    assert first[0]["reason"] == f"no precompiled kernels in {tmp_path}"
+    assert precompile.stale(precompile.stamp_path(env)) is None
     probe = """
 import json, sys
 from numba.core.registry import CPUDispatcher
@@ -1101,3 +1105,37 @@ print(json.dumps({"hits": hits, "misses": misses}))
     assert run.returncode == 0, run.stderr
     counts = json.loads(run.stdout.strip().splitlines()[-1])
     assert counts["hits"] >= 5 and counts["misses"] == 0, counts
+    again = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and '"precompile"' not in again.stderr, again.stderr
+
+
+def test_the_precompile_stamp_is_stale_when_a_source_file_or_the_stamp_changes(
+    tmp_path: Path,
+) -> None:
+    """`stale` compares the stamp with what the kernels would now be compiled from: missing,
+    then current once written, stale when a source file's size or mtime moves, as numba's own
+    index would see it (and not for a file outside the packages)."""
+    package = tmp_path / "src" / "kernels"
+    (package / "sub").mkdir(parents=True)
+    (package / "a.py").write_text("x = 1\n")
+    (package / "sub" / "b.py").write_text("y = 2\n")
+    (tmp_path / "src" / "other.py").write_text("z = 3\n")
+
+    def now() -> str:
+        return precompile.compiled_from(tmp_path / "src", ("kernels",))
+
+    stamp = tmp_path / "cache" / precompile.STAMP
+    assert precompile.stale(stamp, now()) == f"no precompiled kernels in {stamp.parent}"
+    stamp.parent.mkdir()
+    stamp.write_text(now())
+    assert precompile.stale(stamp, now()) is None
+    (tmp_path / "src" / "other.py").write_text("z = 4  # (not a kernel's source)\n")
+    assert precompile.stale(stamp, now()) is None
+    b = package / "sub" / "b.py"
+    b.write_text("y = 20\n")  # one byte more
+    assert "changed" in str(precompile.stale(stamp, now()))
+    stamp.write_text(now())
+    st = b.stat()
+    os.utime(b, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))  # touched, same size
+    assert "changed" in str(precompile.stale(stamp, now()))
+    assert "sub/b.py" in now() and "__pycache__" not in now()
