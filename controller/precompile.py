@@ -77,7 +77,7 @@ def _timed(name: str) -> tuple[str, float]:
 
 def compiled_from(sources: Path = SOURCES, packages: tuple[str, ...] = PACKAGES) -> str:
     """The interpreter, numba, and each source file's path, size and mtime (what numba's own
-    index checks a file by), one per line; os.walk and no hash: ~1 ms of a start."""
+    index checks a file by), one per line; os.walk and no hash: 1-3 ms of a start."""
     import numba
 
     lines = [sys.version.replace("\n", " "), f"numba {numba.__version__}"]
