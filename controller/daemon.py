@@ -8,8 +8,10 @@ free for `--summary-json -`.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -89,16 +91,6 @@ async def run_daemon(
     log = configure_logging(status)
     if cfg.loop.realtime:  # refused before anything starts, naming the missing privilege
         probe_realtime(cfg.loop.rt_priority, cfg.loop.cpu)
-    ahead = precompile.stale()
-    if ahead is not None:  # an empty or outdated cache: compiled side by side first (2 cores:
-        log.info("precompile", reason=ahead)  # 8 s, against 12 s one kernel after another)
-        t0 = time.monotonic()
-        ok, tail = precompile.run_ahead()
-        seconds = round(time.monotonic() - t0, 1)
-        if ok:
-            log.info("precompiled", seconds=seconds)
-        else:  # the warm-ups compile what is missing, as before
-            log.warning("precompile failed", seconds=seconds, detail=tail)
     clock = loop_clock(cfg.loop)
     telemetry: Telemetry | None = None
     server: CommandServer | None = None
@@ -218,6 +210,7 @@ async def run_daemon(
             impacts=impacts,
             on_status=show,
             on_ready=ready,
+            ahead=lambda: compile_ahead(log),
         )
         doc = summary.as_json()
         exit_reason = doc["exit_reason"]
@@ -253,6 +246,39 @@ async def run_daemon(
         coils_off=doc["coils_off_at_exit"],
     )
     return doc
+
+
+async def compile_ahead(log: structlog.stdlib.BoundLogger) -> None:
+    """On an empty or outdated numba cache (`precompile.stale`), `python -m
+    controller.precompile` first: its groups side by side (2 cores: 8 s, against 12 s one
+    kernel after another in here), in a session of its own, so that a stop (the run's task
+    cancelled) kills it and its workers at once. If it fails, the warm-ups compile what is
+    missing, as before."""
+    reason = precompile.stale()
+    if reason is None:
+        return
+    log.info("precompile", reason=reason)
+    t0 = time.monotonic()
+    child = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "controller.precompile",
+        stdout=asyncio.subprocess.DEVNULL,
+        stderr=asyncio.subprocess.PIPE,
+        start_new_session=True,
+    )
+    try:
+        _, err = await child.communicate()
+    except asyncio.CancelledError:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(child.pid, signal.SIGKILL)
+        raise
+    seconds = round(time.monotonic() - t0, 1)
+    if child.returncode == 0:
+        log.info("precompiled", seconds=seconds)
+    else:
+        tail = "\n".join(err.decode(errors="replace").strip().splitlines()[-3:])
+        log.warning("precompile failed", seconds=seconds, code=child.returncode, detail=tail)
 
 
 def loop_clock(cfg: LoopConfig) -> VirtualClock | RealClock:

@@ -15,7 +15,7 @@ import gc
 import math
 import resource
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -531,9 +531,13 @@ class BenchLoop:
         impacts: int | None = None,
         on_status: Any = None,
         on_ready: Any = None,
+        ahead: Callable[[], Coroutine[Any, Any, None]] | None = None,
     ) -> RunSummary:
+        """`ahead`: work before the warm-ups (the daemon's compile ahead), cancelled by a stop
+        as they are abandoned."""
         hal, clock = self.hal, self.clock
-        started = await self._unless_stopped(in_daemon_thread(self._warm_up))
+        started = ahead is None or await self._unless_stopped(asyncio.ensure_future(ahead()))
+        started = started and await self._unless_stopped(in_daemon_thread(self._warm_up))
         # what start-up made lives as long as the run: out of the collector's sight, so that a
         # full collection walks only what the run makes (30–70 ms holding the GIL with it in,
         # stalling the ticks and a backend's own threads); before the device is driven, so

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Mapping
@@ -108,22 +107,6 @@ def stale(stamp: Path | None = None, now: str | None = None) -> str | None:
     if then != (compiled_from() if now is None else now):
         return f"the sources or numba changed since the kernels in {stamp.parent} were compiled"
     return None
-
-
-def run_ahead(timeout_s: float = 600.0) -> tuple[bool, str]:
-    """`python -m controller.precompile` in its own process (its children start clean, not
-    forked from a daemon's threads); whether it finished, and its last lines."""
-    try:
-        done = subprocess.run(
-            [sys.executable, "-m", "controller.precompile"],
-            capture_output=True,
-            text=True,
-            timeout=timeout_s,
-            check=False,
-        )
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        return False, str(exc)
-    return done.returncode == 0, "\n".join(done.stderr.strip().splitlines()[-3:])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,6 +5,7 @@ contract that every backend passes: tests/test_hal_contract.py.)"""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import signal
@@ -1107,6 +1108,48 @@ print(json.dumps({"hits": hits, "misses": misses}))
     assert counts["hits"] >= 5 and counts["misses"] == 0, counts
     again = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and '"precompile"' not in again.stderr, again.stderr
+
+
+# (its compile ahead starts both cores for a moment: not beside a real-time board)
+@pytest.mark.xdist_group("realtime")
+def test_sigterm_while_compiling_ahead_ends_at_once_with_a_summary_and_no_compiler_left(
+    tmp_path: Path,
+) -> None:
+    """A stop in the compile ahead of an empty cache is a stop like any other: within a
+    second exit 0 with the summary (`signal SIGTERM`, no impacts), and the precompile and its
+    workers killed with it, none left compiling into the cache."""
+    from controller.hil import Process
+
+    cache = tmp_path / "numba"
+    argv = [sys.executable, "-m", "controller.cli", "run", "--clock", "real", "--duration", "60"]
+    argv += ["--no-telemetry", "--summary-json", "-"]
+    daemon = Process("daemon", argv, json_from="stderr", env={"NUMBA_CACHE_DIR": str(cache)})
+    try:
+        daemon.wait_for(lambda d: d.get("event") == "precompile", 60.0, "the precompile record")
+        time.sleep(0.5)  # (its workers compiling)
+        t0 = time.monotonic()
+        daemon.signal(signal.SIGTERM)
+        code = daemon.wait(10.0)
+        stopped_s = time.monotonic() - t0
+    finally:
+        daemon.stop()
+    doc = json.loads("\n".join(daemon.lines("stdout")))
+    assert code == 0 and stopped_s < 1.0, (code, stopped_s, daemon.tail())
+    assert doc["exit_reason"] == "signal SIGTERM" and doc["impacts"] == 0
+
+    def compilers() -> list[int]:
+        found = []
+        for environ in Path("/proc").glob("[0-9]*/environ"):
+            with contextlib.suppress(OSError):
+                if f"NUMBA_CACHE_DIR={cache}".encode() in environ.read_bytes():
+                    found.append(int(environ.parent.name))
+        return found
+
+    deadline = time.monotonic() + 2.0  # (SIGKILL'd: gone once the kernel has reaped them)
+    while compilers() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert compilers() == []
+    assert not (cache / precompile.STAMP).exists()
 
 
 def test_the_precompile_stamp_is_stale_when_a_source_file_or_the_stamp_changes(
