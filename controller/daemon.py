@@ -259,14 +259,18 @@ async def compile_ahead(log: structlog.stdlib.BoundLogger) -> None:
         return
     log.info("precompile", reason=reason)
     t0 = time.monotonic()
-    child = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "controller.precompile",
-        stdout=asyncio.subprocess.DEVNULL,
-        stderr=asyncio.subprocess.PIPE,
-        start_new_session=True,
-    )
+    try:
+        child = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "controller.precompile",
+            stdout=asyncio.subprocess.DEVNULL,
+            stderr=asyncio.subprocess.PIPE,
+            start_new_session=True,
+        )
+    except OSError as exc:  # (no process to be had: the warm-ups compile)
+        log.warning("precompile failed", seconds=0.0, code=None, detail=str(exc))
+        return
     try:
         _, err = await child.communicate()
     except asyncio.CancelledError:

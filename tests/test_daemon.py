@@ -1152,6 +1152,45 @@ def test_sigterm_while_compiling_ahead_ends_at_once_with_a_summary_and_no_compil
     assert not (cache / precompile.STAMP).exists()
 
 
+def test_a_compile_ahead_that_cannot_start_or_fails_is_logged_and_the_run_goes_on(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The daemon's compile ahead never stops a start: a process that cannot be started, or
+    one that fails, is a `precompile failed` warning with why (the warm-ups then compile what
+    is missing); a current stamp starts nothing at all."""
+    from controller import daemon
+
+    class Log:
+        def __init__(self) -> None:
+            self.records: list[tuple[str, str, dict[str, Any]]] = []
+
+        def info(self, event: str, **kw: Any) -> None:
+            self.records.append(("info", event, kw))
+
+        def warning(self, event: str, **kw: Any) -> None:
+            self.records.append(("warning", event, kw))
+
+    def ahead() -> list[tuple[str, str, dict[str, Any]]]:
+        log = Log()
+        asyncio.run(daemon.compile_ahead(log))  # type: ignore[arg-type]
+        return log.records
+
+    monkeypatch.setattr(precompile, "stale", lambda: None)
+    assert ahead() == []
+    monkeypatch.setattr(precompile, "stale", lambda: "no precompiled kernels in /nowhere")
+    monkeypatch.setattr(sys, "executable", "/no/such/python")
+    (_, first, _), (level, event, kw) = ahead()
+    assert first == "precompile" and (level, event) == ("warning", "precompile failed")
+    assert "/no/such/python" in kw["detail"]
+    monkeypatch.setattr(sys, "executable", "/bin/sh")  # `sh -m controller.precompile`: no file
+    records = ahead()
+    assert [(lv, ev) for lv, ev, _ in records] == [
+        ("info", "precompile"),
+        ("warning", "precompile failed"),
+    ]
+    assert records[1][2]["code"] != 0 and "controller.precompile" in records[1][2]["detail"]
+
+
 def test_the_precompile_stamp_is_stale_when_a_source_file_or_the_stamp_changes(
     tmp_path: Path,
 ) -> None:
