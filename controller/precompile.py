@@ -5,8 +5,8 @@ starts warm. `make setup` runs it after installing; `python -m controller.precom
 A cold start compiles ~25 s of numba in one process, one kernel after another; here the
 groups compile side by side (one process each, up to --jobs at once) and the daemon then only
 loads them. A finished run leaves a stamp in the cache (what it was compiled from: the
-interpreter, numba, every source file's size and mtime); a daemon that finds it missing or
-outdated runs this first (`stale`).
+interpreter, numba, the size and mtime of every source file that defines a kernel); a daemon
+that finds it missing or outdated runs this first (`stale`).
 """
 
 from __future__ import annotations
@@ -21,7 +21,9 @@ from pathlib import Path
 
 from firmware_sim.numba_cache import SOURCES, ensure_writable_cache
 
-PACKAGES = ("estimator", "firmware_sim", "controller", "hal")  # where numba caches kernels of
+# where the kernels are defined, the files numba's cache keys them on (controller and hal have
+# none: an edit there leaves every cached kernel good, and needs no compile ahead)
+PACKAGES = ("estimator", "firmware_sim")
 STAMP = "hammer-precompiled"
 
 
@@ -76,7 +78,7 @@ def _timed(name: str) -> tuple[str, float]:
 
 def compiled_from(sources: Path = SOURCES, packages: tuple[str, ...] = PACKAGES) -> str:
     """The interpreter, numba, and each source file's path, size and mtime (what numba's own
-    index checks a file by), one per line; os.walk and no hash: 1-3 ms of a start."""
+    index checks a file by), one per line; os.walk and no hash: 0.7 ms of a start."""
     import numba
 
     lines = [sys.version.replace("\n", " "), f"numba {numba.__version__}"]
