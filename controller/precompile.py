@@ -19,7 +19,7 @@ from collections.abc import Callable, Mapping
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from firmware_sim.numba_cache import SOURCES, ensure_writable_cache
+from firmware_sim.numba_cache import SOURCE_CACHE, SOURCES, ensure_writable_cache
 
 # where the kernels are defined, the files numba's cache keys them on (controller and hal have
 # none: an edit there leaves every cached kernel good, and needs no compile ahead)
@@ -95,7 +95,7 @@ def compiled_from(sources: Path = SOURCES, packages: tuple[str, ...] = PACKAGES)
 def stamp_path(environ: Mapping[str, str] = os.environ) -> Path:
     """Where the stamp lives: numba's cache directory, or beside the sources' own caches."""
     cache = environ.get("NUMBA_CACHE_DIR")
-    return (Path(cache) if cache else SOURCES / "estimator" / "__pycache__") / STAMP
+    return (Path(cache) if cache else SOURCE_CACHE) / STAMP
 
 
 def stale(stamp: Path | None = None, now: str | None = None) -> str | None:

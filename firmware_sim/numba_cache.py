@@ -10,6 +10,7 @@ from collections.abc import MutableMapping
 from pathlib import Path
 
 SOURCES = Path(__file__).resolve().parents[1]  # the rooms whose kernels numba caches
+SOURCE_CACHE = SOURCES / "estimator" / "__pycache__"  # one of numba's caches beside them
 
 
 def check_writable_dir(directory: Path) -> None:
@@ -50,7 +51,7 @@ def ensure_writable_cache(environ: MutableMapping[str, str] | None = None) -> st
     """Set NUMBA_CACHE_DIR (unless it is set already) when numba could not cache beside
     the sources; the directory chosen, or None when nothing had to change."""
     env = os.environ if environ is None else environ
-    if env.get("NUMBA_CACHE_DIR") or _writable(SOURCES / "estimator" / "__pycache__"):
+    if env.get("NUMBA_CACHE_DIR") or _writable(SOURCE_CACHE):
         return None
     for directory in candidates(env):
         if _writable(directory):
