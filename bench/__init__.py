@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 
@@ -16,3 +17,14 @@ def realtime_refused(name: str) -> dict[str, Any] | None:
     except RealtimeError as exc:
         return {"name": name, "realtime": True, "value": None, "skipped": str(exc)}
     return None
+
+
+def proc_status_kb(pid: int) -> dict[str, int]:
+    """The kB figures of /proc/PID/status (VmRSS, VmHWM, RssAnon, RssFile, …); OSError once the
+    process is gone."""
+    found = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        if value.endswith(" kB"):
+            found[key] = int(value.split()[0])
+    return found

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench import proc_status_kb
 from controller.hil import Board, Daemon, Telemetry
 from controller.telemetry import open_client
 
@@ -58,12 +59,9 @@ def _hostile_payloads(rng: random.Random) -> tuple[str, bytes]:
 
 def _rss_kb(pid: int) -> int | None:
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
+        return proc_status_kb(pid).get("VmRSS")
     except OSError:
         return None
-    return None
 
 
 class _Session:

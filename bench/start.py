@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench import realtime_refused
+from bench import proc_status_kb, realtime_refused
 from controller.hil import Process, free_port, loopback
 from controller.stall_witness import steal_ms
 from controller.telemetry import open_session
@@ -75,13 +75,7 @@ def _memory_mb(pid: int, top: int = 5) -> dict[str, Any]:
     file-backed part is shared libraries' pages, shared with every process that maps them;
     how much of a library is resident varies with the machine's page cache (llvmlite's: 111 MB
     in the first minutes after a boot and `make setup`, 69 MB later that hour, same code)."""
-    status = dict(
-        line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines()
-    )
-
-    def kb(key: str) -> float:
-        return int(status[key].split()[0]) / 1024
-
+    status = proc_status_kb(pid)
     by_mapping: dict[str, int] = {}
     name = "[anon]"
     for line in Path(f"/proc/{pid}/smaps").read_text().splitlines():
@@ -92,9 +86,9 @@ def _memory_mb(pid: int, top: int = 5) -> dict[str, Any]:
             by_mapping[name] = by_mapping.get(name, 0) + int(fields[1])
     largest = sorted(by_mapping.items(), key=lambda kv: -kv[1])[:top]
     return {
-        "peak": kb("VmHWM"),
-        "anon": kb("RssAnon"),
-        "file": kb("RssFile") + kb("RssShmem"),
+        "peak": status["VmHWM"] / 1024,
+        "anon": status["RssAnon"] / 1024,
+        "file": (status["RssFile"] + status["RssShmem"]) / 1024,
         "top": {k: round(v / 1024, 1) for k, v in largest},
     }
 
