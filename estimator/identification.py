@@ -87,6 +87,65 @@ def _residual(
 
 
 @njit
+def _clip(x: Array, lower: Array, upper: Array) -> Array:
+    """x projected onto the bounds, a new array."""
+    out = np.empty(x.size)
+    for i in range(x.size):
+        out[i] = min(max(x[i], lower[i]), upper[i])
+    return out
+
+
+@njit
+def _normal_equations(jac: Array, r: Array) -> tuple[Array, Array]:
+    """JᵀJ and Jᵀr by loops: one or two parameters, and `@` would compile numba's BLAS
+    wrapper (with its error formatting) into the fit, ~1 s of every cold start."""
+    n_res, n_par = jac.shape
+    a = np.zeros((n_par, n_par))
+    g = np.zeros(n_par)
+    for i in range(n_par):
+        for j in range(i, n_par):
+            s = 0.0
+            for q in range(n_res):
+                s += jac[q, i] * jac[q, j]
+            a[i, j] = a[j, i] = s
+        s = 0.0
+        for q in range(n_res):
+            s += jac[q, i] * r[q]
+        g[i] = s
+    return a, g
+
+
+@njit
+def _solve(m: Array, b: Array) -> Array:
+    """m·x = b by Gaussian elimination with partial pivoting (m is JᵀJ plus its damping: one
+    or two rows); np.linalg.solve would compile LAPACK's wrapper, ~3.6 s of every cold
+    start, for a 2×2 system."""
+    n = b.size
+    u = m.copy()
+    x = b.copy()
+    for c in range(n):
+        pivot = c
+        for row in range(c + 1, n):
+            if abs(u[row, c]) > abs(u[pivot, c]):
+                pivot = row
+        if pivot != c:
+            for col in range(n):
+                u[c, col], u[pivot, col] = u[pivot, col], u[c, col]
+            x[c], x[pivot] = x[pivot], x[c]
+        for row in range(c + 1, n):
+            factor = u[row, c] / u[c, c]
+            for col in range(c, n):
+                u[row, col] -= factor * u[c, col]
+            x[row] -= factor * x[c]
+    for c in range(n - 1, -1, -1):
+        s = x[c]
+        for col in range(c + 1, n):
+            s -= u[c, col] * x[col]
+        x[c] = s / u[c, c]
+    return x
+
+
+@njit
 def _levenberg_marquardt(
     x0: Array,
     lower: Array,
@@ -107,7 +166,7 @@ def _levenberg_marquardt(
     bounds, forward-difference Jacobian); stops at a relative cost or step change of 1e-8,
     as scipy's least_squares does by default. (x, cost)."""
     n_par, n_res = x0.size, 2 * ts.size
-    x = np.minimum(np.maximum(x0.copy(), lower), upper)
+    x = _clip(x0, lower, upper)
     r = np.empty(n_res)
     r_try = np.empty(n_res)
     jac = np.empty((n_res, n_par))
@@ -125,10 +184,13 @@ def _levenberg_marquardt(
             _residual(
                 xh, fit_friction, friction_fixed, ts, v0, dt, vi, scale_v, k, length, mass, r_try
             )
-            jac[:, i] = (r_try - r) / h
-        a = jac.T @ jac
-        g = jac.T @ r
-        if cost == 0.0 or np.max(np.abs(g)) == 0.0:  # exact fit, or nowhere to go
+            for q in range(n_res):
+                jac[q, i] = (r_try[q] - r[q]) / h
+        a, g = _normal_equations(jac, r)
+        g_max = 0.0
+        for i in range(n_par):
+            g_max = max(g_max, abs(g[i]))
+        if cost == 0.0 or g_max == 0.0:  # exact fit, or nowhere to go
             break
         improved = False
         step_small = False
@@ -136,17 +198,19 @@ def _levenberg_marquardt(
             m = a.copy()
             for i in range(n_par):
                 m[i, i] += lam * max(a[i, i], 1e-300)
-            step = np.linalg.solve(m, -g)
-            x_try = np.minimum(np.maximum(x + step, lower), upper)
+            step = _solve(m, -g)
+            x_try = _clip(x + step, lower, upper)
             cost_try = _residual(
                 x_try, fit_friction, friction_fixed, ts, v0, dt, vi, scale_v, k, length, mass, r_try
             )
             nfev += 1
-            moved = np.max(np.abs(x_try - x) / (1e-8 + np.abs(x)))
+            moved = 0.0
+            for i in range(n_par):
+                moved = max(moved, abs(x_try[i] - x[i]) / (1e-8 + abs(x[i])))
             if cost_try < cost:
                 gain = (cost - cost_try) / max(cost, 1e-300)
-                x[:] = x_try
-                r[:] = r_try
+                x = x_try
+                r, r_try = r_try, r
                 cost = cost_try
                 lam = max(lam / 3.0, 1e-12)
                 improved = True
