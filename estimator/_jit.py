@@ -19,6 +19,13 @@ def njit(func: F) -> F:
     return cast(F, numba.njit(cache=True, nogil=True, error_model="numpy")(func))
 
 
+def njit_inline(func: F) -> F:
+    """`njit` for a small helper written into each of its callers' code: a helper called
+    with constants is otherwise compiled once per distinct constant (numba types them as
+    literals), ~0.08 s a time at every cold start."""
+    return cast(F, numba.njit(inline="always", nogil=True, error_model="numpy")(func))
+
+
 def njit_parallel(func: F) -> F:
     """`njit` with its `prange` loops spread over the cores."""
     return cast(F, numba.njit(cache=True, nogil=True, error_model="numpy", parallel=True)(func))

@@ -16,7 +16,7 @@ import numpy as np
 from numba import types
 from numba.extending import overload
 
-from estimator._jit import njit, njit_generic
+from estimator._jit import njit, njit_generic, njit_inline
 from firmware_sim.policy import SwitchingPolicy
 
 # Sensor/plant event codes written to the event log.
@@ -242,7 +242,7 @@ def _solve_segment(
     return 0.0
 
 
-@njit
+@njit_inline
 def _log(
     log_t: np.ndarray,
     log_kind: np.ndarray,
