@@ -176,6 +176,24 @@ def test_tune_sim_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert "--lost-rate" in capsys.readouterr().err
 
 
+def test_the_fits_own_linear_algebra_against_numpys() -> None:
+    """The fit's normal equations and its small solve (loops, for a cheap compile) against
+    numpy's matmul and LAPACK's solve, a zero leading pivot among the systems."""
+    from estimator.identification import _normal_equations, _solve
+
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 3):
+        for _ in range(20):
+            jac, r = rng.normal(size=(12, n)), rng.normal(size=12)
+            a, g = _normal_equations(jac, r)
+            np.testing.assert_allclose(a, jac.T @ jac, rtol=1e-13, atol=1e-13)
+            np.testing.assert_allclose(g, jac.T @ r, rtol=1e-13, atol=1e-13)
+            m, b = rng.normal(size=(n, n)) + n * np.eye(n), rng.normal(size=n)
+            np.testing.assert_allclose(_solve(m, b), np.linalg.solve(m, b), rtol=1e-12)
+    swap = np.array([[0.0, 2.0], [3.0, 1.0]])  # no pivot without the row exchange
+    np.testing.assert_allclose(_solve(swap, np.array([4.0, 5.0])), [1.0, 2.0], rtol=1e-15)
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_compiled_force_fit_finds_scipys_least_squares_minimum(seed: int) -> None:
     """The identification's own Levenberg–Marquardt against scipy's trust-region solver on
