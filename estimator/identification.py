@@ -88,10 +88,14 @@ def _residual(
 
 @njit
 def _clip(x: Array, lower: Array, upper: Array) -> Array:
-    """x projected onto the bounds, a new array."""
-    out = np.empty(x.size)
+    """x projected onto the bounds, a new array; a NaN stays NaN (a singular step's cost is
+    then NaN, and the step refused, as with np.minimum and np.maximum)."""
+    out = x.copy()
     for i in range(x.size):
-        out[i] = min(max(x[i], lower[i]), upper[i])
+        if x[i] < lower[i]:
+            out[i] = lower[i]
+        elif x[i] > upper[i]:
+            out[i] = upper[i]
     return out
 
 
