@@ -250,9 +250,9 @@ async def run_daemon(
 
 async def compile_ahead(log: structlog.stdlib.BoundLogger) -> None:
     """On an empty or outdated numba cache (`precompile.stale`), `python -m
-    controller.precompile` first: its groups side by side (2 cores: 8 s, against 12 s one
-    kernel after another in here), in a session of its own, so that a stop (the run's task
-    cancelled) kills it and its workers at once. If it fails, the warm-ups compile what is
+    controller.precompile` first: its groups side by side (faster than one kernel after
+    another in here: docs/loop.md has the figures), in a session of its own, so that a stop
+    (the run's task cancelled) kills it and its workers at once. If it fails, the warm-ups compile what is
     missing, as before."""
     reason = precompile.stale()
     if reason is None:

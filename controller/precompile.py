@@ -2,7 +2,7 @@
 on-disk cache in parallel processes, so that the first `hammer run` (and every test process)
 starts warm. `make setup` runs it after installing; `python -m controller.precompile`.
 
-A cold start compiles ~25 s of numba in one process, one kernel after another; here the
+A cold start would compile every kernel in one process, one after another; here the
 groups compile side by side (one process each, up to --jobs at once) and the daemon then only
 loads them. A finished run leaves a stamp in the cache (what it was compiled from: the
 interpreter, numba, the size and mtime of every source file that defines a kernel); a daemon
