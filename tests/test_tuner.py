@@ -177,9 +177,10 @@ def test_tune_sim_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
 
 
 def test_the_fits_own_linear_algebra_against_numpys() -> None:
-    """The fit's normal equations and its small solve (loops, for a cheap compile) against
-    numpy's matmul and LAPACK's solve, a zero leading pivot among the systems."""
-    from estimator.identification import _normal_equations, _solve
+    """The fit's normal equations, its small solve and its clip (loops, for a cheap compile)
+    against numpy's matmul, LAPACK's solve and np.minimum/np.maximum, a zero leading pivot
+    among the systems and a NaN among the steps."""
+    from estimator.identification import _clip, _normal_equations, _solve
 
     rng = np.random.default_rng(7)
     for n in (1, 2, 3):
@@ -192,6 +193,10 @@ def test_the_fits_own_linear_algebra_against_numpys() -> None:
             np.testing.assert_allclose(_solve(m, b), np.linalg.solve(m, b), rtol=1e-12)
     swap = np.array([[0.0, 2.0], [3.0, 1.0]])  # no pivot without the row exchange
     np.testing.assert_allclose(_solve(swap, np.array([4.0, 5.0])), [1.0, 2.0], rtol=1e-15)
+    # the bounds as np.clip sets them, a NaN (a singular step) kept for the cost to refuse
+    x = np.array([np.nan, -5.0, 5.0, 0.5])
+    lo, hi = np.zeros(4), np.ones(4)
+    np.testing.assert_array_equal(_clip(x, lo, hi), np.minimum(np.maximum(x, lo), hi))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
