@@ -252,8 +252,8 @@ async def compile_ahead(log: structlog.stdlib.BoundLogger) -> None:
     """On an empty or outdated numba cache (`precompile.stale`), `python -m
     controller.precompile` first: its groups side by side (faster than one kernel after
     another in here: docs/loop.md has the figures), in a session of its own, so that a stop
-    (the run's task cancelled) kills it and its workers at once. If it fails, the warm-ups compile what is
-    missing, as before."""
+    (the run's task cancelled) kills it and its workers at once. If it fails, the warm-ups
+    compile what is missing, as before."""
     reason = precompile.stale()
     if reason is None:
         return
