@@ -16,7 +16,6 @@ import os
 import sys
 import time
 from collections.abc import Callable, Mapping
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from firmware_sim.numba_cache import SOURCE_CACHE, SOURCES, ensure_writable_cache
@@ -70,7 +69,6 @@ GROUPS: dict[str, Callable[[], None]] = {"plant": _plant, "signals": _signals, "
 
 
 def _timed(name: str) -> tuple[str, float]:
-    ensure_writable_cache()
     t0 = time.perf_counter()
     GROUPS[name]()
     return name, time.perf_counter() - t0
@@ -115,9 +113,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m controller.precompile", description=__doc__)
     ap.add_argument("--jobs", type=int, default=2, help="processes at once (2)")
     args = ap.parse_args(argv)
+    # (here, not at the top: a daemon imports this module for `stale` at every start, and
+    # the pool's multiprocessing costs it 6-11 ms)
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
     if args.jobs < 1:
         ap.error(f"--jobs {args.jobs}: at least 1")
-    ensure_writable_cache()  # (here too: the stamp goes where the workers' kernels go)
+    # before the workers start: they inherit it, and the stamp goes where their kernels go
+    ensure_writable_cache()
     t0 = time.perf_counter()
     now = compiled_from()
     with ProcessPoolExecutor(max_workers=min(args.jobs, len(GROUPS))) as pool:
