@@ -1,6 +1,9 @@
 /* The floor for the loop's wake-up: a plain C loop on clock_nanosleep(TIMER_ABSTIME) at a
  * fixed rate, timer slack as given; with RT_PRIORITY > 0 under SCHED_FIFO at it, memory locked
- * (as the daemon's real-time mode). Prints one JSON line: lateness percentiles (µs) and CPU.
+ * (as the daemon's real-time mode). Prints one JSON line: lateness percentiles (µs), CPU, and
+ * `late_by_a_period` (ticks that woke after the next one was due) and overruns as the daemon's
+ * loop counts them: a tick that ends a whole period after the next deadline, whose missed ticks
+ * are then skipped, not bunched.
  * usage: floor RATE_HZ SECONDS SLACK_NS [RT_PRIORITY] */
 #define _GNU_SOURCE
 #include <stdio.h>
@@ -57,12 +60,20 @@ int main(int argc, char **argv) {
     struct rusage r0, r1;
     getrusage(RUSAGE_SELF, &r0);
     long long wall0 = now_ns();
+    long ticks = 0, overruns = 0, late_by_a_period = 0;
     for (long i = 0; i < n; i++) {
         long long due = t0 + (long long)i * period;
         struct timespec ts = {(time_t)(due / 1000000000LL), (long)(due % 1000000000LL)};
         while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) != 0) {
         }
-        late[i] = now_ns() - due;
+        long long now = now_ns();
+        late[ticks++] = now - due;
+        late_by_a_period += now - due >= period;
+        long long behind = (now - (due + period)) / period;
+        if (behind > 0) {
+            overruns++;
+            i += (long)behind;
+        }
     }
     double wall = (double)(now_ns() - wall0) / 1e9;
     getrusage(RUSAGE_SELF, &r1);
@@ -70,11 +81,12 @@ int main(int argc, char **argv) {
                           r0.ru_stime.tv_sec) +
                  (double)(r1.ru_utime.tv_usec - r0.ru_utime.tv_usec + r1.ru_stime.tv_usec -
                           r0.ru_stime.tv_usec) / 1e6;
-    qsort(late, (size_t)n, sizeof(long long), cmp);
+    qsort(late, (size_t)ticks, sizeof(long long), cmp);
     printf("{\"ticks\": %ld, \"p50\": %.3f, \"p99\": %.3f, \"p999\": %.3f, \"max\": %.3f, "
-           "\"cpu_percent\": %.3f, \"rt_priority\": %d}\n",
-           n, pct(late, n, 50), pct(late, n, 99), pct(late, n, 99.9), pct(late, n, 100),
-           100.0 * cpu / wall, rt_priority);
+           "\"late_by_a_period\": %ld, \"overruns\": %ld, \"cpu_percent\": %.3f, "
+           "\"rt_priority\": %d}\n",
+           ticks, pct(late, ticks, 50), pct(late, ticks, 99), pct(late, ticks, 99.9),
+           pct(late, ticks, 100), late_by_a_period, overruns, 100.0 * cpu / wall, rt_priority);
     free(late);
     return 0;
 }

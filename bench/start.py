@@ -206,14 +206,20 @@ def _overruns_with_calls(calls: int, seconds: float, realtime: bool) -> dict[str
     """A real-clock daemon (sim backend, auto tuner, telemetry on; `--realtime` if asked) for
     `seconds`; from its ready record on, `calls` `hammer cmd status` processes one after the
     other, as a shell loop runs them (none with calls=0); its summary's overruns and
-    lateness."""
+    lateness, and beside them those of the C loop (bench.wakeup's floor) run in the same
+    seconds under the loop's scheduling (in real-time mode one priority below it, so that it
+    never holds the loop up): what the calls did to a loop that does nothing else."""
+    from bench.wakeup import Floor
+    from controller.config import LoopConfig
     from controller.hil import Daemon
 
+    beside = Floor(rt_priority=LoopConfig().rt_priority - 1 if realtime else 0)
     flags = {"realtime": True} if realtime else {}
     daemon = Daemon(clock="real", strategy="auto", duration=seconds, **flags)
     stolen0 = steal_ms()
     try:
         daemon.ready()
+        beside.start(seconds - 1.0)  # (ends before the loop does)
         t0 = time.monotonic()
         answered = 0
         for _ in range(calls):
@@ -224,12 +230,19 @@ def _overruns_with_calls(calls: int, seconds: float, realtime: bool) -> dict[str
         calls_s = time.monotonic() - t0
         doc = daemon.summary(timeout=seconds + 60)
     finally:
-        daemon.stop()
+        try:
+            c = beside.result()
+        finally:
+            daemon.stop()
     loop = doc["loop"]
     return {
         "steal_ms": steal_ms() - stolen0,  # what the hypervisor took meanwhile (both CPUs)
         "overruns": loop["overruns"],
         "lateness_us": loop["lateness_us"],
+        "c_floor": {
+            k: c.get(k)
+            for k in ("late_by_a_period", "overruns", "p99", "max", "rt_priority", "error")
+        },
         "answered": answered,
         "calls_s": calls_s,
         "exit_reason": doc["exit_reason"],
@@ -259,9 +272,13 @@ def cmd_calls_overruns(calls: int = 40, seconds: float = 20.0) -> list[dict[str,
                 "ratio": None,
                 "with_calls": busy,
                 "without_calls": quiet,
+                # the same calls' share on the bare C loop beside the daemon: the machine's
+                "c_floor_overruns": busy["c_floor"]["overruns"],
+                "c_floor_overruns_baseline": quiet["c_floor"]["overruns"],
                 "detail": "hammer run --clock real --strategy auto (sim backend, telemetry on"
                 "; --realtime in the realtime row); baseline: the same run with no calls, "
-                "right before",
+                "right before; c_floor_overruns: the C loop's beside the daemon in the same "
+                "seconds (in the baseline's: c_floor_overruns_baseline)",
                 "goal": "value == 0 (no more than the baseline)",
             }
         )

@@ -137,22 +137,44 @@ def run_variant(name: str, seconds: float) -> dict[str, Any]:
     return {"variant": name, **row}
 
 
+class Floor:
+    """The C loop (under SCHED_FIFO at `rt_priority`, memory locked, if > 0), compiled now and
+    run in a process of its own from `start`; `result()` waits for its line. Started beside a
+    daemon, it shows what the machine did to a bare loop in the same seconds (other processes
+    starting, the host). An `error` row if no C compiler is found or the scheduler refuses."""
+
+    def __init__(self, slack_ns: int = 1000, rt_priority: int = 0) -> None:
+        self.slack_ns, self.rt_priority = slack_ns, rt_priority
+        self._tmp = tempfile.TemporaryDirectory(prefix="hammer-floor-")
+        self._exe = Path(self._tmp.name) / "floor"
+        self._proc: subprocess.Popen[str] | None = None
+        cc = shutil.which("cc") or shutil.which("gcc")
+        self._error = "" if cc is not None else "no C compiler"
+        if cc is not None:
+            subprocess.run([cc, "-O2", "-o", str(self._exe), str(HERE / "floor.c")], check=True)
+
+    def start(self, seconds: float) -> Floor:
+        if not self._error:
+            argv = [str(self._exe), str(RATE_HZ), str(seconds), str(self.slack_ns)]
+            argv.append(str(self.rt_priority))
+            self._proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
+        return self
+
+    def result(self) -> dict[str, Any]:
+        try:
+            if self._proc is None:
+                return {"variant": "c_clock_nanosleep", "error": self._error or "not started"}
+            out, _ = self._proc.communicate()
+            if self._proc.returncode != 0:
+                raise subprocess.CalledProcessError(self._proc.returncode, self._proc.args)
+            return {"variant": "c_clock_nanosleep", "slack_ns": self.slack_ns, **json.loads(out)}
+        finally:
+            self._tmp.cleanup()
+
+
 def floor(seconds: float, slack_ns: int = 1000, rt_priority: int = 0) -> dict[str, Any]:
-    """The C loop (under SCHED_FIFO at `rt_priority`, memory locked, if > 0); an `error`
-    row if no C compiler is found or the scheduler refuses."""
-    cc = shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        return {"variant": "c_clock_nanosleep", "error": "no C compiler"}
-    with tempfile.TemporaryDirectory() as tmp:
-        exe = Path(tmp) / "floor"
-        subprocess.run([cc, "-O2", "-o", str(exe), str(HERE / "floor.c")], check=True)
-        out = subprocess.run(
-            [str(exe), str(RATE_HZ), str(seconds), str(slack_ns), str(rt_priority)],
-            check=True,
-            capture_output=True,
-            text=True,
-        )
-    return {"variant": "c_clock_nanosleep", "slack_ns": slack_ns, **json.loads(out.stdout)}
+    """The C loop alone, for `seconds` from now (`Floor`)."""
+    return Floor(slack_ns, rt_priority).start(seconds).result()
 
 
 def study(seconds: float) -> list[dict[str, Any]]:
