@@ -31,6 +31,7 @@ from firmware_sim.device import DeviceSettings, SimDevice
 from firmware_sim.position import PositionSettings
 from firmware_sim.sensors import SensorSettings, max_spring_compression
 from firmware_sim.serial_board import board_thread
+from firmware_sim.shell import StagesSide
 from hal.base import open_backend
 from hal.can import CanHal
 from hal.clock import Clock, RealClock, VirtualClock
@@ -72,6 +73,9 @@ class Bench:
     current_tol_A: float = 1e-6  # of a steady current against its setpoint…
     settle_ns: int = 3_000_000  # …this long after the command's time
     first_sample_ns: int = 1_000_000  # the first sample to show a command's change
+    # the power stages beside a sensor-only board (the direct backends): their coils' currents
+    # are the truth the board hears on its push grid
+    stages: StagesSide | None = None
 
     async def run_for(self, seconds: float, heartbeats: bool = True) -> list[Event]:
         events: list[Event] = []
@@ -118,7 +122,9 @@ def bench(
                     hal = DirectHal(shell.link.name, shell.side.link.name, hold_s=0.008, link=link)
                     device = shell.board.device
                     # (a change goes down the SyRen's line, a packet of 1.04 ms, before it acts)
-                    yield Bench(hal, clock, device, shell.device_ns, 0.5, 30_000_000, 4_000_000)
+                    yield Bench(
+                        hal, clock, device, shell.device_ns, 0.5, 30_000_000, 4_000_000, shell.side
+                    )
             elif backend == "direct-cia402":
                 from hal.direct import DirectHal
 
@@ -134,8 +140,9 @@ def bench(
                     # (the drive's own loop: within 0.1 A; the target and a SYNC written at the
                     # command's time, a frame's delivery, then up to a sample period until a
                     # sample shows the coil turning: 0.4-1.7 ms under SCHED_FIFO)
+                    device = shell.board.device
                     yield Bench(
-                        hal, clock, shell.board.device, shell.device_ns, 0.1, 10_000_000, 3_000_000
+                        hal, clock, device, shell.device_ns, 0.1, 10_000_000, 3_000_000, shell.side
                     )
             elif backend == "can-virtual":
                 channel = f"contract-{os.getpid()}"
@@ -320,8 +327,15 @@ def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> No
                 break
             await b.run_for(0.1, heartbeats=False)
         assert b.device.mode == ("direct" if backend.startswith("direct") else "off")  # (at 0 A)
-        if backend.startswith("direct"):  # the stages' currents, as the sensor board last saw them
-            assert np.max(np.abs(b.device.stage_currents_A)) < 1e-3
+        if backend.startswith("direct"):
+            assert b.stages is not None
+            # the stages' own coils: off (SyRen ~1e-19 A, the CiA 402 drives' loop ~2e-5 A)
+            assert np.max(np.abs(b.stages.currents_A)) < 1e-3, b.stages.currents_A
+            # what the sensor board last heard of them lags by up to the push grid's step: a
+            # hold's mean goes out only once it moved more than moved_A (1.01 mA heard once,
+            # in a clean-clone run, over drives at 0.02 mA)
+            heard_A = np.max(np.abs(b.device.stage_currents_A))
+            assert heard_A <= b.stages.grid.moved_A + 1e-3, b.device.stage_currents_A
         # from the impact that ended the cycle the close cut short: each bounce slower
         speeds = coasting()
         assert len(speeds) >= 3 and np.all(np.diff(speeds) < 0), (speeds, closed_ns, before)
