@@ -24,6 +24,7 @@ from controller import precompile
 from controller.cli import main
 from controller.config import DaemonConfig, LoopConfig, load_config
 from controller.daemon import loop_clock
+from controller.hil import in_process_realtime
 from controller.loop import BenchLoop
 from controller.simulation import default_t_s
 from controller.strategies.online import AutoStrategy, FixedReflex, OpenLoop
@@ -781,6 +782,9 @@ def test_woken_with_little_left_the_loop_leaves_it_to_the_tick() -> None:
     assert drains_per_tick(100_000) == pytest.approx(1.0, abs=0.1)  # the tick's only
 
 
+# a real-clock loop whose fit, in a worker thread, must land within one 20 ms period: run as
+# the real-time tests run (a clean-clone run, at nice 10 beside a busy worker, saw two ticks pass)
+@pytest.mark.realtime
 def test_a_fit_done_between_ticks_is_sent_before_the_next_tick() -> None:
     """In real time the loop's thread blocks between ticks (the "sleep" wake). A fit the
     worker finishes meanwhile wakes it (the loop's `Wakeup`, given to the strategy), and its
@@ -823,7 +827,8 @@ def test_a_fit_done_between_ticks_is_sent_before_the_next_tick() -> None:
     sup = Supervisor(SafetyLimits())
     loop = BenchLoop(Watched(real), hal, strategy, sup, 50.0, wakeup=wakeup)  # type: ignore[arg-type]
     try:
-        summary = asyncio.run(asyncio.wait_for(loop.run(impacts=5), timeout=30))
+        with in_process_realtime():  # (the fit's thread, started inside, inherits it)
+            summary = asyncio.run(asyncio.wait_for(loop.run(impacts=5), timeout=30))
     finally:
         fits.shutdown()
         real.close()
