@@ -213,24 +213,22 @@ def _overruns_with_calls(calls: int, seconds: float, realtime: bool) -> dict[str
     from controller.config import LoopConfig
     from controller.hil import Daemon
 
-    beside = Floor(rt_priority=LoopConfig().rt_priority - 1 if realtime else 0)
     flags = {"realtime": True} if realtime else {}
-    daemon = Daemon(clock="real", strategy="auto", duration=seconds, **flags)
-    stolen0 = steal_ms()
-    try:
-        daemon.ready()
-        beside.start(seconds - 1.0)  # (ends before the loop does)
-        t0 = time.monotonic()
-        answered = 0
-        for _ in range(calls):
-            argv = [*HAMMER, "cmd", "status", "--connect", daemon.endpoint]
-            argv += ["--bench-id", daemon.bench_id]
-            done = subprocess.run(argv, capture_output=True, timeout=60, check=False)
-            answered += done.returncode == 0
-        calls_s = time.monotonic() - t0
-        doc = daemon.summary(timeout=seconds + 60)
-    finally:
+    with Floor(rt_priority=LoopConfig().rt_priority - 1 if realtime else 0) as beside:
+        daemon = Daemon(clock="real", strategy="auto", duration=seconds, **flags)
+        stolen0 = steal_ms()
         try:
+            daemon.ready()
+            beside.start(seconds - 1.0)  # (ends before the loop does)
+            t0 = time.monotonic()
+            answered = 0
+            for _ in range(calls):
+                argv = [*HAMMER, "cmd", "status", "--connect", daemon.endpoint]
+                argv += ["--bench-id", daemon.bench_id]
+                done = subprocess.run(argv, capture_output=True, timeout=60, check=False)
+                answered += done.returncode == 0
+            calls_s = time.monotonic() - t0
+            doc = daemon.summary(timeout=seconds + 60)
             c = beside.result()
         finally:
             daemon.stop()

@@ -138,43 +138,64 @@ def run_variant(name: str, seconds: float) -> dict[str, Any]:
 
 
 class Floor:
-    """The C loop (under SCHED_FIFO at `rt_priority`, memory locked, if > 0), compiled now and
-    run in a process of its own from `start`; `result()` waits for its line. Started beside a
-    daemon, it shows what the machine did to a bare loop in the same seconds (other processes
-    starting, the host). An `error` row if no C compiler is found or the scheduler refuses."""
+    """The C loop (under SCHED_FIFO at `rt_priority`, memory locked, if > 0), compiled on
+    entry and run in a process of its own from `start`; `result()` waits for its line. Started
+    beside a daemon, it shows what the machine did to a bare loop in the same seconds (other
+    processes starting, the host). An `error` row if no C compiler is found or the scheduler
+    refuses. A context manager: on exit the process is gone and its build removed."""
 
     def __init__(self, slack_ns: int = 1000, rt_priority: int = 0) -> None:
         self.slack_ns, self.rt_priority = slack_ns, rt_priority
-        self._tmp = tempfile.TemporaryDirectory(prefix="hammer-floor-")
-        self._exe = Path(self._tmp.name) / "floor"
         self._proc: subprocess.Popen[str] | None = None
+        self._tmp: tempfile.TemporaryDirectory[str] | None = None
+        self._error = ""
+
+    def __enter__(self) -> Floor:
         cc = shutil.which("cc") or shutil.which("gcc")
-        self._error = "" if cc is not None else "no C compiler"
-        if cc is not None:
-            subprocess.run([cc, "-O2", "-o", str(self._exe), str(HERE / "floor.c")], check=True)
+        if cc is None:
+            self._error = "no C compiler"
+            return self
+        self._tmp = tempfile.TemporaryDirectory(prefix="hammer-floor-")
+        try:
+            exe = Path(self._tmp.name) / "floor"
+            subprocess.run([cc, "-O2", "-o", str(exe), str(HERE / "floor.c")], check=True)
+        except BaseException:
+            self._tmp.cleanup()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._proc is not None and self._proc.poll() is None:
+            self._proc.kill()
+            self._proc.wait()
+        if self._tmp is not None:
+            self._tmp.cleanup()
+
+    @property
+    def pid(self) -> int | None:
+        """The loop's process, once started."""
+        return None if self._proc is None else self._proc.pid
 
     def start(self, seconds: float) -> Floor:
-        if not self._error:
-            argv = [str(self._exe), str(RATE_HZ), str(seconds), str(self.slack_ns)]
-            argv.append(str(self.rt_priority))
+        if self._tmp is not None:
+            exe = Path(self._tmp.name) / "floor"
+            argv = [str(exe), str(RATE_HZ), str(seconds), str(self.slack_ns), str(self.rt_priority)]
             self._proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
         return self
 
     def result(self) -> dict[str, Any]:
-        try:
-            if self._proc is None:
-                return {"variant": "c_clock_nanosleep", "error": self._error or "not started"}
-            out, _ = self._proc.communicate()
-            if self._proc.returncode != 0:
-                raise subprocess.CalledProcessError(self._proc.returncode, self._proc.args)
-            return {"variant": "c_clock_nanosleep", "slack_ns": self.slack_ns, **json.loads(out)}
-        finally:
-            self._tmp.cleanup()
+        if self._proc is None:
+            return {"variant": "c_clock_nanosleep", "error": self._error or "not started"}
+        out, _ = self._proc.communicate()
+        if self._proc.returncode != 0:
+            raise subprocess.CalledProcessError(self._proc.returncode, self._proc.args)
+        return {"variant": "c_clock_nanosleep", "slack_ns": self.slack_ns, **json.loads(out)}
 
 
 def floor(seconds: float, slack_ns: int = 1000, rt_priority: int = 0) -> dict[str, Any]:
     """The C loop alone, for `seconds` from now (`Floor`)."""
-    return Floor(slack_ns, rt_priority).start(seconds).result()
+    with Floor(slack_ns, rt_priority) as c:
+        return c.start(seconds).result()
 
 
 def study(seconds: float) -> list[dict[str, Any]]:

@@ -4,6 +4,7 @@ loop does, skips the ticks it missed instead of bunching them, and reports how l
 
 from __future__ import annotations
 
+import os
 import shutil
 import signal
 import time
@@ -15,13 +16,14 @@ from bench.wakeup import Floor
 
 @pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no cc")
 def test_a_stalled_floor_counts_one_overrun_and_skips_the_missed_ticks() -> None:
-    floor = Floor().start(1.0)  # 1,000 ticks at 1 kHz
-    assert floor._proc is not None
-    time.sleep(0.4)
-    floor._proc.send_signal(signal.SIGSTOP)
-    time.sleep(0.03)
-    floor._proc.send_signal(signal.SIGCONT)
-    row = floor.result()
+    with Floor() as floor:
+        pid = floor.start(1.0).pid  # 1,000 ticks at 1 kHz
+        assert pid is not None
+        time.sleep(0.4)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(0.03)
+        os.kill(pid, signal.SIGCONT)
+        row = floor.result()
     assert row["max"] >= 29_000  # µs: the whole stop, at least
     assert row["late_by_a_period"] >= 1
     assert 1 <= row["overruns"] <= row["late_by_a_period"]
