@@ -333,7 +333,7 @@ def test_close_leaves_both_coils_off_and_the_sphere_coasting(backend: str) -> No
             assert np.max(np.abs(b.stages.currents_A)) < 1e-3, b.stages.currents_A
             # what the sensor board last heard of them lags by up to the push grid's step: a
             # hold's mean goes out only once it moved more than moved_A (1.01 mA heard once,
-            # in a clean-clone run, over drives at 0.02 mA)
+            # in a clean-clone run; the drives' own current is ~0.02 mA by then)
             heard_A = np.max(np.abs(b.device.stage_currents_A))
             assert heard_A <= b.stages.grid.moved_A + 1e-3, b.device.stage_currents_A
         # from the impact that ended the cycle the close cut short: each bounce slower
