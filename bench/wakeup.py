@@ -137,6 +137,11 @@ def run_variant(name: str, seconds: float) -> dict[str, Any]:
     return {"variant": name, **row}
 
 
+def c_compiler() -> str | None:
+    """The C compiler the floor is built with (cc, else gcc), or None."""
+    return shutil.which("cc") or shutil.which("gcc")
+
+
 class Floor:
     """The C loop (under SCHED_FIFO at `rt_priority`, memory locked, if > 0), compiled on
     entry and run in a process of its own from `start`; `result()` waits for its line. Started
@@ -151,7 +156,7 @@ class Floor:
         self._error = ""
 
     def __enter__(self) -> Floor:
-        cc = shutil.which("cc") or shutil.which("gcc")
+        cc = c_compiler()
         if cc is None:
             self._error = "no C compiler"
             return self

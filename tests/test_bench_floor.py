@@ -5,16 +5,15 @@ loop does, skips the ticks it missed instead of bunching them, and reports how l
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import time
 
-import pytest
+from marks import needs_cc
 
 from bench.wakeup import Floor
 
 
-@pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no cc")
+@needs_cc
 def test_a_stalled_floor_counts_one_overrun_and_skips_the_missed_ticks() -> None:
     with Floor() as floor:
         pid = floor.start(1.0).pid  # 1,000 ticks at 1 kHz
