@@ -153,12 +153,11 @@ class Floor:
         self.slack_ns, self.rt_priority = slack_ns, rt_priority
         self._proc: subprocess.Popen[str] | None = None
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
-        self._error = ""
+        self._exe: Path | None = None  # built on entry, when a compiler is found
 
     def __enter__(self) -> Floor:
         cc = c_compiler()
         if cc is None:
-            self._error = "no C compiler"
             return self
         self._tmp = tempfile.TemporaryDirectory(prefix="hammer-floor-")
         try:
@@ -167,6 +166,7 @@ class Floor:
         except BaseException:
             self._tmp.cleanup()
             raise
+        self._exe = exe
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -182,15 +182,16 @@ class Floor:
         return None if self._proc is None else self._proc.pid
 
     def start(self, seconds: float) -> Floor:
-        if self._tmp is not None:
-            exe = Path(self._tmp.name) / "floor"
-            argv = [str(exe), str(RATE_HZ), str(seconds), str(self.slack_ns), str(self.rt_priority)]
+        if self._exe is not None:
+            argv = [str(self._exe), str(RATE_HZ), str(seconds), str(self.slack_ns)]
+            argv.append(str(self.rt_priority))
             self._proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
         return self
 
     def result(self) -> dict[str, Any]:
         if self._proc is None:
-            return {"variant": "c_clock_nanosleep", "error": self._error or "not started"}
+            error = "no C compiler" if self._exe is None else "not started"
+            return {"variant": "c_clock_nanosleep", "error": error}
         out, _ = self._proc.communicate()
         if self._proc.returncode != 0:
             raise subprocess.CalledProcessError(self._proc.returncode, self._proc.args)
